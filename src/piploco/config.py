@@ -1,0 +1,248 @@
+"""Frozen configuration dataclasses. Each field's docstring is its `--help` text (tyro).
+
+Shape-like settings (counts, horizons, history lengths) are static Python values; every config is
+checked by its ``validate()`` before anything is traced, so a bad value fails in one line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+NOISE_LEVELS = {"none": 0.0, "low": 0.5, "medium": 1.0, "high": 2.0}
+"""Observation-noise levels as multiples of HIMLoco's noise (REFERENCE.md); the paper gives none."""
+
+
+class ConfigError(ValueError):
+    """A config value is invalid. The message is one line naming the field."""
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ConfigError(msg)
+
+
+def _check_range(name: str, lo_hi: tuple[float, float]) -> None:
+    lo, hi = lo_hi
+    _check(math.isfinite(lo) and math.isfinite(hi) and lo <= hi, f"{name}: need a finite range lo <= hi, got {lo_hi}")
+
+
+@dataclass(frozen=True)
+class RewardScales:
+    """Reward scales (before multiplication by the policy dt). HIMLoco's values plus the barrier reward."""
+
+    tracking_lin_vel: float = 1.0
+    """exp(-|cmd_xy - v_xy|^2 / 0.25), base frame."""
+    tracking_ang_vel: float = 0.5
+    """exp(-(cmd_wz - w_z)^2 / 0.25)."""
+    lin_vel_z: float = -2.0
+    """v_z^2."""
+    ang_vel_xy: float = -0.05
+    """w_x^2 + w_y^2."""
+    orientation: float = -0.2
+    """g_x^2 + g_y^2 of the projected gravity."""
+    dof_acc: float = -2.5e-7
+    """sum((qdot_t - qdot_{t-1}) / dt)^2."""
+    joint_power: float = -2e-5
+    """sum |qdot| |tau|."""
+    base_height: float = -1.0
+    """(base height above the terrain under the trunk - 0.30)^2."""
+    foot_clearance: float = -0.01
+    """sum_feet (foot z in base frame + 0.20)^2 * |foot xy velocity in base frame|."""
+    action_rate: float = -0.01
+    """sum (a_t - a_{t-1})^2."""
+    smoothness: float = -0.01
+    """sum (a_t - 2 a_{t-1} + a_{t-2})^2."""
+    barrier: float = 0.1
+    """Joint-limit control-barrier reward (paper; A=0.1269, B=11). Scale is ours: the paper gives none."""
+    collision: float = -1.0
+    """Number of thigh/calf contacts with the terrain (only with collision='full')."""
+
+    def names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(self))
+
+
+@dataclass(frozen=True)
+class TerrainConfig:
+    """The terrain map and its curriculum."""
+
+    kind: str = "mixed"
+    """'flat' (a plane) or 'mixed' (the HIMLoco heightfield curriculum)."""
+    num_rows: int = 10
+    """Difficulty levels (rows)."""
+    num_cols: int = 20
+    """Terrain-type columns."""
+    tile_size: float = 8.0
+    """Tile edge length (m)."""
+    horizontal_scale: float = 0.1
+    """Heightfield grid spacing (m)."""
+    border: float = 4.0
+    """Flat border around the map (m)."""
+    proportions: tuple[float, float, float, float, float] = (0.1, 0.2, 0.3, 0.3, 0.1)
+    """Share of columns: smooth slope, rough slope, stairs up, stairs down, discrete obstacles."""
+    max_init_level: int = 5
+    """Robots start on levels 0..max_init_level."""
+    curriculum: bool = True
+    """Promote after walking > tile/2, demote below half the commanded distance."""
+    seed: int = 0
+    """Seed of the terrain generator."""
+
+    def validate(self) -> None:
+        _check(self.kind in ("flat", "mixed"), f"terrain.kind must be 'flat' or 'mixed', got {self.kind!r}")
+        _check(self.num_rows >= 1 and self.num_cols >= 1, "terrain.num_rows and num_cols must be >= 1")
+        _check(self.tile_size > 3.5, f"terrain.tile_size must exceed the 3 m platform, got {self.tile_size}")
+        _check(0.02 <= self.horizontal_scale <= 0.5, "terrain.horizontal_scale must be in [0.02, 0.5] m")
+        _check(self.border >= 0, "terrain.border must be >= 0")
+        _check(
+            len(self.proportions) == 5 and all(p >= 0 for p in self.proportions) and sum(self.proportions) > 0,
+            f"terrain.proportions must be 5 non-negative shares with a positive sum, got {self.proportions}",
+        )
+        _check(0 <= self.max_init_level < self.num_rows, "terrain.max_init_level must be in [0, num_rows)")
+
+
+@dataclass(frozen=True)
+class CommandConfig:
+    """Velocity commands."""
+
+    vx_range: tuple[float, float] = (-1.0, 1.0)
+    """Initial forward velocity range (m/s); the curriculum widens it."""
+    vy_range: tuple[float, float] = (-1.0, 1.0)
+    """Lateral velocity range (m/s)."""
+    wz_range: tuple[float, float] = (-1.0, 1.0)
+    """Yaw-rate range (rad/s) when heading_command is off."""
+    heading_command: bool = True
+    """Sample a heading and track it with wz = clip(0.5 * heading error, -2, 2)."""
+    resample_time: float = 10.0
+    """Seconds between command resamples."""
+    zero_below: float = 0.2
+    """|cmd_xy| at or below this is set to zero."""
+    curriculum: bool = True
+    """Widen vx by 0.2 when linear tracking exceeds 80 % of its maximum."""
+    max_vx: float = 2.0
+    """Curriculum limit of |vx| (m/s)."""
+
+    def validate(self) -> None:
+        for name in ("vx_range", "vy_range", "wz_range"):
+            _check_range(f"commands.{name}", getattr(self, name))
+        _check(self.resample_time > 0, "commands.resample_time must be > 0")
+        _check(self.zero_below >= 0, "commands.zero_below must be >= 0")
+        _check(self.max_vx >= max(abs(v) for v in self.vx_range), "commands.max_vx must cover vx_range")
+
+
+@dataclass(frozen=True)
+class RandomizationConfig:
+    """Per-robot domain randomization and perturbations (HIMLoco ranges)."""
+
+    enabled: bool = True
+    """Master switch; off gives nominal parameters and no perturbations."""
+    friction: tuple[float, float] = (0.2, 1.25)
+    """Ground friction coefficient."""
+    payload: tuple[float, float] = (-1.0, 2.0)
+    """Mass added to the trunk (kg)."""
+    com_shift: tuple[float, float] = (-0.05, 0.05)
+    """Trunk centre-of-mass shift per axis (m)."""
+    kp_factor: tuple[float, float] = (0.9, 1.1)
+    """Multiplier of Kp, per joint."""
+    kd_factor: tuple[float, float] = (0.9, 1.1)
+    """Multiplier of Kd, per joint."""
+    motor_strength: tuple[float, float] = (0.9, 1.1)
+    """Multiplier of the PD torque, per joint (HIMLoco samples it but never applies it; we apply it)."""
+    max_delay_substeps: int = 3
+    """Action delay drawn from 0..max physics substeps (0 disables)."""
+    base_force: float = 30.0
+    """Random force on the trunk, U(-f, f) N per axis."""
+    force_interval: int = 8
+    """Policy steps between base-force resamples."""
+    push_vel: float = 1.0
+    """Pushes set the base xy velocity to U(-v, v) m/s."""
+    push_interval_s: float = 16.0
+    """Seconds between pushes."""
+
+    def validate(self) -> None:
+        for name in ("friction", "payload", "com_shift", "kp_factor", "kd_factor", "motor_strength"):
+            _check_range(f"randomization.{name}", getattr(self, name))
+        _check(self.friction[0] > 0, "randomization.friction must be > 0")
+        _check(0 <= self.max_delay_substeps <= 3, "randomization.max_delay_substeps must be in 0..3")
+        _check(self.base_force >= 0 and self.push_vel >= 0, "randomization forces must be >= 0")
+        _check(self.force_interval >= 1, "randomization.force_interval must be >= 1")
+        _check(self.push_interval_s > 0, "randomization.push_interval_s must be > 0")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The Go1 locomotion environment."""
+
+    collision: str = "feet"
+    """'feet' (foot spheres only, fast) or 'full' (trunk/hip/thigh/calf contacts terminate or are penalized)."""
+    physics_dt: float = 0.005
+    """Physics step (s): PD at 200 Hz."""
+    substeps: int = 4
+    """Physics steps per policy step (policy at 50 Hz)."""
+    episode_length_s: float = 20.0
+    """Episode length (s) before a time-out."""
+    kp: float = 40.0
+    """PD stiffness (N m / rad)."""
+    kd: float = 1.0
+    """PD damping (N m s / rad)."""
+    action_scale: float = 0.25
+    """Joint target = nominal + action_scale * action."""
+    clip_actions: float = 100.0
+    """Actions are clipped to +-this."""
+    noise_level: str = "medium"
+    """Observation noise: none, low (0.5x), medium (1x HIMLoco), high (2x)."""
+    use_ang_vel: bool = True
+    """Keep base angular velocity in o_t (45 dims); off gives the paper's list (42 dims)."""
+    history_len: int = 6
+    """Observation history length M kept in the state (newest first)."""
+    solver_iterations: int = 4
+    """Newton iterations."""
+    ls_iterations: int = 5
+    """Line-search iterations."""
+    min_base_height: float = 0.15
+    """Terminate when the trunk is lower than this above the terrain (m)."""
+    max_tilt_cos: float = 0.5
+    """Terminate when the projected gravity's z exceeds -this (tilt past 60 degrees)."""
+    auto_reset: bool = True
+    """Reset finished robots inside step (off for brax's own AutoResetWrapper)."""
+    reset_joint_scale: tuple[float, float] = (0.5, 1.5)
+    """Reset joints at q_nominal * U(lo, hi)."""
+    reset_base_vel: float = 0.5
+    """Reset base velocities U(-v, v)."""
+    reset_xy: float = 1.0
+    """Reset base xy offset U(-d, d) from the tile origin (m)."""
+    terrain: TerrainConfig = field(default_factory=TerrainConfig)
+    commands: CommandConfig = field(default_factory=CommandConfig)
+    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
+    rewards: RewardScales = field(default_factory=RewardScales)
+
+    @property
+    def dt(self) -> float:
+        return self.physics_dt * self.substeps
+
+    @property
+    def episode_steps(self) -> int:
+        return int(round(self.episode_length_s / self.dt))
+
+    @property
+    def obs_size(self) -> int:
+        return 45 if self.use_ang_vel else 42
+
+    def validate(self) -> None:
+        _check(self.collision in ("feet", "full"), f"env.collision must be 'feet' or 'full', got {self.collision!r}")
+        _check(
+            self.noise_level in NOISE_LEVELS,
+            f"env.noise_level must be one of {tuple(NOISE_LEVELS)}, got {self.noise_level!r}",
+        )
+        _check(0 < self.physics_dt <= 0.02, f"env.physics_dt must be in (0, 0.02], got {self.physics_dt}")
+        _check(self.substeps >= 1, f"env.substeps must be >= 1, got {self.substeps}")
+        _check(self.episode_length_s > self.dt, "env.episode_length_s must exceed one policy step")
+        _check(self.kp > 0 and self.kd >= 0, "env.kp must be > 0 and env.kd >= 0")
+        _check(self.action_scale > 0 and self.clip_actions > 0, "env.action_scale and clip_actions must be > 0")
+        _check(1 <= self.history_len <= 64, f"env.history_len must be in 1..64, got {self.history_len}")
+        _check(self.solver_iterations >= 1 and self.ls_iterations >= 1, "env solver iterations must be >= 1")
+        _check(0 < self.max_tilt_cos <= 1, "env.max_tilt_cos must be in (0, 1]")
+        _check_range("env.reset_joint_scale", self.reset_joint_scale)
+        self.terrain.validate()
+        self.commands.validate()
+        self.randomization.validate()

@@ -1,0 +1,524 @@
+"""The Go1 locomotion environment on MJX: pure ``reset(key)`` and ``step(state, action)`` for ONE robot.
+
+Batch with ``jax.vmap`` at the call site. The class follows brax's ``Env`` interface
+(``observation_size``, ``action_size``, ``reset``, ``step``; a state with ``pipeline_state``, ``obs``,
+``reward``, ``done``, ``metrics``, ``info``) so brax's own PPO can train it; set
+``EnvConfig.auto_reset=False`` for brax, whose wrapper resets. With ``auto_reset`` on (piploco's
+trainer), a finished robot is reset inside ``step`` to a freshly drawn state, and
+``info["truncation"]`` marks time-outs so that a trainer can bootstrap them.
+
+Observations are a dict:
+
+* ``state``: o_t [45] (or [42] without base angular velocity), HIMLoco order and scales, noisy.
+* ``history``: [M, 45] the last M noisy observations, newest first.
+* ``privileged_state``: critic input, noise-free: o_t, true base linear velocity * 2, external force
+  * 0.1, 187 terrain heights, friction, payload, CoM shift, foot contacts.
+* ``velocity``: [3] the true base linear velocity (m/s, base frame), the velocity estimator's target.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from piploco import terrain as terrain_lib
+from piploco.config import NOISE_LEVELS, EnvConfig
+from piploco.go1 import constants as C
+from piploco.go1.model import go1_model
+from piploco.rewards import StepQuantities, compute_rewards
+
+# Uniform noise half-widths in scaled units (HIMLoco, noise level 1.0).
+_NOISE_ANG_VEL, _NOISE_GRAVITY, _NOISE_Q, _NOISE_QD = 0.05, 0.05, 0.01, 0.075
+OBS_SCALES = {"lin_vel": 2.0, "ang_vel": 0.25, "dof_pos": 1.0, "dof_vel": 0.05, "cmd": (2.0, 2.0, 0.25)}
+NUM_HEIGHTS = terrain_lib.SCAN_POINTS.shape[0]
+PRIVILEGED_EXTRA = 3 + 3 + NUM_HEIGHTS + 1 + 1 + 3 + 4
+
+
+@struct.dataclass
+class DomainParams:
+    """Per-robot randomized physical parameters, drawn at every reset."""
+
+    friction: jax.Array  # []
+    payload: jax.Array  # [] kg added to the trunk
+    com_shift: jax.Array  # [3] m
+    kp_factor: jax.Array  # [12]
+    kd_factor: jax.Array  # [12]
+    motor_strength: jax.Array  # [12]
+    delay: jax.Array  # [] int32 substeps of action delay
+
+
+@struct.dataclass
+class TaskState:
+    """What the task carries between policy steps for one robot."""
+
+    key: jax.Array
+    command: jax.Array  # [3] vx, vy, wz
+    heading_target: jax.Array  # []
+    vx_range: jax.Array  # [2] current command-curriculum range
+    last_action: jax.Array  # [12]
+    last_last_action: jax.Array  # [12]
+    last_qd: jax.Array  # [12]
+    last_feet_pos: jax.Array  # [4, 3] world
+    force: jax.Array  # [3] external force on the trunk (N)
+    step: jax.Array  # [] int32 policy steps in this episode
+    level: jax.Array  # [] int32 terrain row
+    col: jax.Array  # [] int32 terrain column
+    origin: jax.Array  # [3] spawn tile origin
+    domain: DomainParams
+    history: jax.Array  # [M, obs_size] newest first
+    ep_return: jax.Array  # []
+
+
+@struct.dataclass
+class EnvState:
+    pipeline_state: mjx.Data
+    obs: dict
+    reward: jax.Array
+    done: jax.Array
+    task: TaskState
+    metrics: dict = struct.field(default_factory=dict)
+    info: dict = struct.field(default_factory=dict)
+
+
+def quat_to_mat(q: jax.Array) -> jax.Array:
+    """Rotation matrix [3, 3] of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = q
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def yaw_of(rot: jax.Array) -> jax.Array:
+    return jnp.arctan2(rot[1, 0], rot[0, 0])
+
+
+def wrap_to_pi(a: jax.Array) -> jax.Array:
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def pd_torque(target, q, qd, kp, kd, domain: DomainParams) -> jax.Array:
+    """The actuator: PD with randomized gains and motor strength (swap for a learned actuator net)."""
+    tau = domain.motor_strength * (kp * domain.kp_factor * (target - q) - kd * domain.kd_factor * qd)
+    return jnp.clip(tau, -C.TORQUE_LIMIT, C.TORQUE_LIMIT)
+
+
+class Go1Env:
+    """Unitree Go1 velocity-tracking on flat ground or HIMLoco's terrain curriculum."""
+
+    def __init__(self, config: EnvConfig | None = None):
+        config = config or EnvConfig()
+        config.validate()
+        self.config = config
+        tc = config.terrain
+        if tc.kind == "flat":
+            self.terrain = terrain_lib.flat_terrain()
+            heights = None
+        else:
+            heights, origins, types = terrain_lib.generate(
+                tc.num_rows, tc.num_cols, tc.tile_size, tc.horizontal_scale, tc.border, tc.proportions, tc.seed
+            )
+            self.terrain = terrain_lib.Terrain(
+                heights=jnp.asarray(heights),
+                origins=jnp.asarray(origins),
+                col_types=jnp.asarray(types, jnp.int32),
+                horizontal_scale=tc.horizontal_scale,
+                flat=False,
+            )
+        self.mj_model = go1_model(
+            config.collision,
+            heights=heights,
+            horizontal_scale=tc.horizontal_scale,
+            timestep=config.physics_dt,
+            solver_iterations=config.solver_iterations,
+            ls_iterations=config.ls_iterations,
+        )
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self._data0 = mjx.make_data(self.mjx_model)
+        m = self.mj_model
+        gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
+        self._trunk = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "trunk")
+        self._feet = np.array([gid(f) for f in C.FOOT_GEOMS])
+        self._terrain_geom = gid("terrain")
+        body_of = m.geom_bodyid
+        names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in body_of]
+        collide = (m.geom_contype > 0) & (np.arange(m.ngeom) != self._terrain_geom)
+        is_foot = np.isin(np.arange(m.ngeom), self._feet)
+        self._fatal_geoms = np.where(collide & np.array([n == "trunk" or n.endswith("hip") for n in names]))[0]
+        self._penalty_geoms = np.where(collide & ~is_foot & np.array([n.endswith(("thigh", "calf")) for n in names]))[0]
+        self._noise_scale = NOISE_LEVELS[config.noise_level]
+
+    # ---- brax Env interface -------------------------------------------------------------------
+    @property
+    def action_size(self) -> int:
+        return C.NUM_JOINTS
+
+    @property
+    def observation_size(self) -> dict[str, tuple[int, ...]]:
+        n = self.config.obs_size
+        return {
+            "state": (n,),
+            "history": (self.config.history_len, n),
+            "privileged_state": (n + PRIVILEGED_EXTRA,),
+            "velocity": (3,),
+        }
+
+    @property
+    def dt(self) -> float:
+        return self.config.dt
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def unwrapped(self) -> Go1Env:
+        return self
+
+    # ---- reset ----------------------------------------------------------------------------------
+    def reset(self, key: jax.Array) -> EnvState:
+        """A fresh robot: random tile (level <= max_init_level), pose, velocities, command and domain."""
+        k_level, k_col, k_spawn = jax.random.split(key, 3)
+        tc = self.config.terrain
+        if self.terrain.flat:
+            level = col = jnp.zeros((), jnp.int32)
+        else:
+            level = jax.random.randint(k_level, (), 0, tc.max_init_level + 1)
+            col = jax.random.randint(k_col, (), 0, tc.num_cols)
+        vx_range = jnp.asarray(self.config.commands.vx_range, jnp.float32)
+        data, task = self._spawn(k_spawn, level, col, vx_range)
+        obs, task = self._observe(data, task, reset=jnp.ones((), bool))
+        zero = jnp.zeros(())
+        metrics = self._zero_metrics()
+        info = {"truncation": zero, "first_step": jnp.ones(())}
+        return EnvState(data, obs, zero, zero, task, metrics, info)
+
+    def sample_domain(self, key: jax.Array) -> DomainParams:
+        """Per-robot physical parameters; nominal ones when randomization is off."""
+        r = self.config.randomization
+        ks = jax.random.split(key, 7)
+        n = C.NUM_JOINTS
+        if not r.enabled:
+            one = jnp.ones(n)
+            return DomainParams(jnp.ones(()), jnp.zeros(()), jnp.zeros(3), one, one, one, jnp.zeros((), jnp.int32))
+        u = lambda k, lohi, shape=(): jax.random.uniform(k, shape, minval=lohi[0], maxval=lohi[1])  # noqa: E731
+        return DomainParams(
+            friction=u(ks[0], r.friction),
+            payload=u(ks[1], r.payload),
+            com_shift=u(ks[2], r.com_shift, (3,)),
+            kp_factor=u(ks[3], r.kp_factor, (n,)),
+            kd_factor=u(ks[4], r.kd_factor, (n,)),
+            motor_strength=u(ks[5], r.motor_strength, (n,)),
+            delay=jax.random.randint(ks[6], (), 0, r.max_delay_substeps + 1),
+        )
+
+    def sample_command(self, key: jax.Array, vx_range: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(command [3], heading target []) with small xy commands zeroed."""
+        cc = self.config.commands
+        k1, k2, k3 = jax.random.split(key, 3)
+        vx = jax.random.uniform(k1, minval=vx_range[0], maxval=vx_range[1])
+        vy = jax.random.uniform(k2, minval=cc.vy_range[0], maxval=cc.vy_range[1])
+        if cc.heading_command:
+            heading = jax.random.uniform(k3, minval=-jnp.pi, maxval=jnp.pi)
+            wz = jnp.zeros(())
+        else:
+            heading = jnp.zeros(())
+            wz = jax.random.uniform(k3, minval=cc.wz_range[0], maxval=cc.wz_range[1])
+        keep = jnp.hypot(vx, vy) > cc.zero_below
+        return jnp.stack([vx * keep, vy * keep, wz]), heading
+
+    def _spawn(self, key, level, col, vx_range) -> tuple[mjx.Data, TaskState]:
+        cfg = self.config
+        k_xy, k_yaw, k_q, k_v, k_cmd, k_dom, k_next = jax.random.split(key, 7)
+        origin = self.terrain.origins[level, col]
+        xy = origin[:2] + jax.random.uniform(k_xy, (2,), minval=-cfg.reset_xy, maxval=cfg.reset_xy)
+        z = terrain_lib.height_at(self.terrain, xy) + C.START_HEIGHT
+        yaw = jax.random.uniform(k_yaw, minval=-jnp.pi, maxval=jnp.pi)
+        quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
+        lo, hi = cfg.reset_joint_scale
+        q = C.NOMINAL_Q * jax.random.uniform(k_q, (C.NUM_JOINTS,), minval=lo, maxval=hi)
+        q = jnp.clip(q, C.JOINT_RANGE[:, 0], C.JOINT_RANGE[:, 1])
+        qpos = jnp.concatenate([xy, z[None], quat, q])
+        v = cfg.reset_base_vel
+        qvel = jnp.concatenate([jax.random.uniform(k_v, (6,), minval=-v, maxval=v), jnp.zeros(C.NUM_JOINTS)])
+        # Only the state is set: mjx.step recomputes every derived quantity from qpos/qvel.
+        data = self._data0.replace(qpos=qpos, qvel=qvel)
+        command, heading = self.sample_command(k_cmd, vx_range)
+        zeros = jnp.zeros(C.NUM_JOINTS)
+        task = TaskState(
+            key=k_next,
+            command=command,
+            heading_target=heading,
+            vx_range=vx_range,
+            last_action=zeros,
+            last_last_action=zeros,
+            last_qd=zeros,
+            last_feet_pos=jnp.zeros((4, 3)),
+            force=jnp.zeros(3),
+            step=jnp.zeros((), jnp.int32),
+            level=jnp.asarray(level, jnp.int32),
+            col=jnp.asarray(col, jnp.int32),
+            origin=origin,
+            domain=self.sample_domain(k_dom),
+            history=jnp.zeros((cfg.history_len, cfg.obs_size)),
+            ep_return=jnp.zeros(()),
+        )
+        return data, task
+
+    # ---- step -----------------------------------------------------------------------------------
+    def randomized_model(self, domain: DomainParams) -> mjx.Model:
+        """The MJX model with this robot's friction, payload and CoM shift."""
+        m = self.mjx_model
+        friction = m.geom_friction.at[:, 0].set(domain.friction)
+        mass = m.body_mass.at[self._trunk].add(domain.payload)
+        ipos = m.body_ipos.at[self._trunk].add(domain.com_shift)
+        return m.replace(geom_friction=friction, body_mass=mass, body_ipos=ipos)
+
+    def physics(self, data: mjx.Data, action: jax.Array, task: TaskState) -> tuple[mjx.Data, jax.Array]:
+        """Run ``substeps`` PD-controlled physics steps; returns (data, last torque [12])."""
+        cfg = self.config
+        model = self.randomized_model(task.domain) if cfg.randomization.enabled else self.mjx_model
+        target = C.NOMINAL_Q + cfg.action_scale * action
+        prev_target = C.NOMINAL_Q + cfg.action_scale * task.last_action
+
+        def substep(data, i):
+            tgt = jnp.where(i < task.domain.delay, prev_target, target)
+            tau = pd_torque(tgt, data.qpos[7:], data.qvel[6:], cfg.kp, cfg.kd, task.domain)
+            data = mjx.step(model, data.replace(ctrl=tau))
+            return data, tau
+
+        data, taus = jax.lax.scan(substep, data, jnp.arange(cfg.substeps))
+        return data, taus[-1]
+
+    def _perturb(self, data: mjx.Data, task: TaskState, key: jax.Array) -> tuple[mjx.Data, TaskState]:
+        """Random base forces every ``force_interval`` steps and velocity pushes every ``push_interval_s``."""
+        r = self.config.randomization
+        if not r.enabled:
+            return data, task
+        k_force, k_push = jax.random.split(key)
+        new_force = jax.random.uniform(k_force, (3,), minval=-r.base_force, maxval=r.base_force)
+        force = jnp.where(task.step % r.force_interval == 0, new_force, task.force)
+        xfrc = data.xfrc_applied.at[self._trunk, :3].set(force)
+        push_every = max(int(round(r.push_interval_s / self.dt)), 1)
+        push = (task.step > 0) & (task.step % push_every == 0)
+        push_v = jax.random.uniform(k_push, (2,), minval=-r.push_vel, maxval=r.push_vel)
+        qvel = data.qvel.at[:2].set(jnp.where(push, push_v, data.qvel[:2]))
+        return data.replace(xfrc_applied=xfrc, qvel=qvel), task.replace(force=force)
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        cfg = self.config
+        task = state.task
+        key, k_perturb, k_cmd, k_reset = jax.random.split(task.key, 4)
+        action = jnp.clip(action, -cfg.clip_actions, cfg.clip_actions)
+        data, task = self._perturb(state.pipeline_state, task, k_perturb)
+        data, tau = self.physics(data, action, task)
+
+        bad = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
+        # Work on a finite state so that nothing below sees NaN; the robot is reset anyway.
+        safe_qpos = jnp.where(bad, self._data0.qpos.at[3].set(1.0), data.qpos)
+        safe_qvel = jnp.where(bad, 0.0, data.qvel)
+        data = data.replace(qpos=safe_qpos, qvel=safe_qvel)
+
+        k = self._kinematics(data, task)
+        first = task.step == 0
+        feet_vel_w = jnp.where(first, 0.0, (k["feet_pos"] - task.last_feet_pos) / self.dt)
+        rot = k["rot"]
+        quantities = StepQuantities(
+            command=task.command,
+            lin_vel=k["lin_vel"],
+            ang_vel=k["ang_vel"],
+            gravity=k["gravity"],
+            q=k["q"],
+            qd=k["qd"],
+            last_qd=jnp.where(first, k["qd"], task.last_qd),
+            tau=tau,
+            action=action,
+            last_action=task.last_action,
+            last_last_action=task.last_last_action,
+            base_height=k["base_height"],
+            feet_pos_b=(k["feet_pos"] - data.qpos[:3]) @ rot,
+            feet_vel_b=feet_vel_w @ rot,
+            collisions=self._count_contacts(data, self._penalty_geoms),
+            dt=self.dt,
+        )
+        reward, terms = compute_rewards(quantities, cfg.rewards)
+        reward = jnp.where(bad, 0.0, reward)
+
+        fatal = self._count_contacts(data, self._fatal_geoms) > 0
+        fallen = (k["base_height"] < cfg.min_base_height) | (k["gravity"][2] > -cfg.max_tilt_cos) | fatal
+        timeout = task.step + 1 >= cfg.episode_steps
+        terminated = fallen | bad
+        done = terminated | timeout
+
+        # Commands: resample on schedule, then track the heading.
+        resample = (task.step + 1) % max(int(round(cfg.commands.resample_time / self.dt)), 1) == 0
+        new_cmd, new_heading = self.sample_command(k_cmd, task.vx_range)
+        command = jnp.where(resample, new_cmd, task.command)
+        heading = jnp.where(resample, new_heading, task.heading_target)
+        if cfg.commands.heading_command:
+            wz = jnp.clip(0.5 * wrap_to_pi(heading - yaw_of(rot)), -2.0, 2.0)
+            command = command.at[2].set(wz)
+
+        ep_return = task.ep_return + reward
+        task = task.replace(
+            key=key,
+            command=command,
+            heading_target=heading,
+            last_action=action,
+            last_last_action=task.last_action,
+            last_qd=k["qd"],
+            last_feet_pos=k["feet_pos"],
+            step=task.step + 1,
+            ep_return=ep_return,
+        )
+        metrics = {f"reward/{n}": v for n, v in terms.items()}
+        metrics.update(
+            {
+                "episode/return": ep_return * done,
+                "episode/length": (task.step * done).astype(jnp.float32),
+                "episode/done": done.astype(jnp.float32),
+                "episode/fall": (terminated & ~bad).astype(jnp.float32),
+                "nan_resets": bad.astype(jnp.float32),
+                "terrain_level": task.level.astype(jnp.float32),
+                "command_vx_max": task.vx_range[1],
+            }
+        )
+        if cfg.auto_reset:
+            data, task = self._auto_reset(data, task, done, k["base_pos"], k_reset)
+            reset_flag = done
+        else:
+            reset_flag = jnp.zeros((), bool)
+        obs, task = self._observe(data, task, reset=reset_flag, kin=None if cfg.auto_reset else k)
+        info = dict(state.info)
+        info["truncation"] = (timeout & ~terminated).astype(jnp.float32)
+        info["first_step"] = reset_flag.astype(jnp.float32)
+        return state.replace(
+            pipeline_state=data,
+            obs=obs,
+            reward=reward,
+            done=done.astype(jnp.float32),
+            task=task,
+            metrics=metrics,
+            info=info,
+        )
+
+    def _auto_reset(self, data, task, done, base_pos, key) -> tuple[mjx.Data, TaskState]:
+        """Replace finished robots with freshly drawn ones, moving them on the terrain curriculum."""
+        tc = self.config.terrain
+        level = task.level
+        if not self.terrain.flat and tc.curriculum:
+            dist = jnp.linalg.norm(base_pos[:2] - task.origin[:2])
+            promote = dist > tc.tile_size / 2
+            demote = (dist < jnp.linalg.norm(task.command[:2]) * self.config.episode_length_s * 0.5) & ~promote
+            level = level + promote.astype(jnp.int32) - demote.astype(jnp.int32)
+            k_lvl, key = jax.random.split(key)
+            level = jnp.where(level >= tc.num_rows, jax.random.randint(k_lvl, (), 0, tc.num_rows), level)
+            level = jnp.maximum(level, 0)
+        new_data, new_task = self._spawn(key, level, task.col, task.vx_range)
+        new_task = new_task.replace(key=task.key)
+        pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
+        return jax.tree.map(pick, new_data, data), jax.tree.map(pick, new_task, task)
+
+    # ---- measurements ---------------------------------------------------------------------------
+    def _kinematics(self, data: mjx.Data, task: TaskState) -> dict[str, jax.Array]:
+        rot = quat_to_mat(data.qpos[3:7] / jnp.linalg.norm(data.qpos[3:7]))
+        base_pos = data.qpos[:3]
+        scan = terrain_lib.height_scan(self.terrain, base_pos, yaw_of(rot))
+        return {
+            "rot": rot,
+            "base_pos": base_pos,
+            "lin_vel": rot.T @ data.qvel[:3],
+            "ang_vel": data.qvel[3:6],  # free-joint angular velocity is in the body frame
+            "gravity": rot.T @ jnp.array([0.0, 0.0, -1.0]),
+            "q": data.qpos[7:],
+            "qd": data.qvel[6:],
+            "feet_pos": data.geom_xpos[self._feet],
+            "scan": scan,
+            "base_height": base_pos[2] - jnp.mean(scan),
+        }
+
+    def _count_contacts(self, data: mjx.Data, geoms: np.ndarray) -> jax.Array:
+        if geoms.size == 0:
+            return jnp.zeros(())
+        con = data._impl.contact
+        hit = jnp.isin(con.geom1, geoms) | jnp.isin(con.geom2, geoms)
+        return jnp.sum(hit & (con.dist < 0)).astype(jnp.float32)
+
+    def _observe(self, data, task: TaskState, reset, kin=None) -> tuple[dict, TaskState]:
+        """(obs dict, task with updated history) for the current state."""
+        cfg = self.config
+        k = kin if kin is not None else self._kinematics(data, task)
+        key, k_noise = jax.random.split(task.key)
+        cmd = task.command * jnp.asarray(OBS_SCALES["cmd"])
+        parts = [
+            cmd,
+            k["ang_vel"] * OBS_SCALES["ang_vel"],
+            k["gravity"],
+            (k["q"] - C.NOMINAL_Q) * OBS_SCALES["dof_pos"],
+            k["qd"] * OBS_SCALES["dof_vel"],
+            task.last_action,
+        ]
+        noise = [0.0, _NOISE_ANG_VEL, _NOISE_GRAVITY, _NOISE_Q, _NOISE_QD, 0.0]
+        if not cfg.use_ang_vel:
+            parts.pop(1)
+            noise.pop(1)
+        clean = jnp.clip(jnp.concatenate(parts), -100.0, 100.0)
+        scale = jnp.concatenate([jnp.full(p.shape, s) for p, s in zip(parts, noise)]) * self._noise_scale
+        noisy = jnp.clip(clean + scale * jax.random.uniform(k_noise, clean.shape, minval=-1.0, maxval=1.0), -100, 100)
+
+        feet_h = k["feet_pos"][:, 2] - terrain_lib.height_at(self.terrain, k["feet_pos"][:, :2]) - C.FOOT_RADIUS
+        contacts = jnp.where(reset, 0.0, (feet_h < 0.01).astype(jnp.float32))
+        heights = jnp.clip(k["base_pos"][2] - 0.5 - k["scan"], -1.0, 1.0) * 5.0
+        d = task.domain
+        privileged = jnp.concatenate(
+            [
+                clean,
+                k["lin_vel"] * OBS_SCALES["lin_vel"],
+                task.force * 0.1,
+                heights,
+                d.friction[None],
+                d.payload[None],
+                d.com_shift,
+                contacts,
+            ]
+        )
+        history = jnp.where(
+            reset, jnp.broadcast_to(noisy, task.history.shape), jnp.concatenate([noisy[None], task.history[:-1]])
+        )
+        obs = {"state": noisy, "history": history, "privileged_state": privileged, "velocity": k["lin_vel"]}
+        return obs, task.replace(key=key, history=history)
+
+    def _zero_metrics(self) -> dict[str, jax.Array]:
+        names = [f"reward/{n}" for n in self.config.rewards.names() if getattr(self.config.rewards, n) != 0.0]
+        names += [
+            "episode/return",
+            "episode/length",
+            "episode/done",
+            "episode/fall",
+            "nan_resets",
+            "terrain_level",
+            "command_vx_max",
+        ]
+        return {n: jnp.zeros(()) for n in names}
+
+
+def command_curriculum(task: TaskState, tracking_fraction: jax.Array, config: EnvConfig) -> TaskState:
+    """Widen every robot's vx range by 0.2 (up to max_vx) when mean linear tracking > 80 % of its max.
+
+    ``tracking_fraction`` is the batch's mean tracking_lin_vel term over its maximum (1.0 per step).
+    Works on a batched ``TaskState`` (vx_range [..., 2]).
+    """
+    cc = config.commands
+    if not cc.curriculum:
+        return task
+    grow = tracking_fraction > 0.8
+    lo = jnp.where(grow, jnp.maximum(task.vx_range[..., 0] - 0.2, -cc.max_vx), task.vx_range[..., 0])
+    hi = jnp.where(grow, jnp.minimum(task.vx_range[..., 1] + 0.2, cc.max_vx), task.vx_range[..., 1])
+    return task.replace(vx_range=jnp.stack([lo, hi], -1))

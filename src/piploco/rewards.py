@@ -1,0 +1,118 @@
+"""Reward terms: one small pure function per term, summed with `RewardScales` of the same names.
+
+Each function takes a `StepQuantities` (what the env measured this policy step) and returns a
+scalar for one robot. The env logs ``scale * term * dt`` of each as ``reward/<name>``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from piploco.go1.constants import JOINT_RANGE, NOMINAL_Q
+
+BARRIER_A = 0.1269
+BARRIER_B = 11.0
+# Bounds of the joint deviation from nominal, l < q - q_nom < h.
+BARRIER_LOW = JOINT_RANGE[:, 0] - NOMINAL_Q
+BARRIER_HIGH = JOINT_RANGE[:, 1] - NOMINAL_Q
+
+
+@struct.dataclass
+class StepQuantities:
+    """Per-robot quantities after a policy step (base frame unless said otherwise)."""
+
+    command: jax.Array  # [3] vx, vy, wz
+    lin_vel: jax.Array  # [3]
+    ang_vel: jax.Array  # [3]
+    gravity: jax.Array  # [3] projected gravity
+    q: jax.Array  # [12]
+    qd: jax.Array  # [12]
+    last_qd: jax.Array  # [12]
+    tau: jax.Array  # [12]
+    action: jax.Array  # [12]
+    last_action: jax.Array  # [12]
+    last_last_action: jax.Array  # [12]
+    base_height: jax.Array  # [] above the mean terrain height under the trunk
+    feet_pos_b: jax.Array  # [4, 3] foot positions in the base frame (relative to the base)
+    feet_vel_b: jax.Array  # [4, 3] foot velocities in the base frame
+    collisions: jax.Array  # [] number of thigh/calf terrain contacts
+    dt: float = struct.field(pytree_node=False, default=0.02)
+
+
+def _reward_tracking_lin_vel(s: StepQuantities) -> jax.Array:
+    return jnp.exp(-jnp.sum(jnp.square(s.command[:2] - s.lin_vel[:2])) / 0.25)
+
+
+def _reward_tracking_ang_vel(s: StepQuantities) -> jax.Array:
+    return jnp.exp(-jnp.square(s.command[2] - s.ang_vel[2]) / 0.25)
+
+
+def _reward_lin_vel_z(s: StepQuantities) -> jax.Array:
+    return jnp.square(s.lin_vel[2])
+
+
+def _reward_ang_vel_xy(s: StepQuantities) -> jax.Array:
+    return jnp.sum(jnp.square(s.ang_vel[:2]))
+
+
+def _reward_orientation(s: StepQuantities) -> jax.Array:
+    return jnp.sum(jnp.square(s.gravity[:2]))
+
+
+def _reward_dof_acc(s: StepQuantities) -> jax.Array:
+    return jnp.sum(jnp.square((s.qd - s.last_qd) / s.dt))
+
+
+def _reward_joint_power(s: StepQuantities) -> jax.Array:
+    return jnp.sum(jnp.abs(s.qd) * jnp.abs(s.tau))
+
+
+def _reward_base_height(s: StepQuantities) -> jax.Array:
+    return jnp.square(s.base_height - 0.30)
+
+
+def _reward_foot_clearance(s: StepQuantities) -> jax.Array:
+    height_err = jnp.square(s.feet_pos_b[:, 2] + 0.20)
+    speed = jnp.linalg.norm(s.feet_vel_b[:, :2], axis=-1)
+    return jnp.sum(height_err * speed)
+
+
+def _reward_action_rate(s: StepQuantities) -> jax.Array:
+    return jnp.sum(jnp.square(s.action - s.last_action))
+
+
+def _reward_smoothness(s: StepQuantities) -> jax.Array:
+    return jnp.sum(jnp.square(s.action - 2 * s.last_action + s.last_last_action))
+
+
+def barrier_phi(dq: jax.Array) -> jax.Array:
+    """phi(q) = A (1 - e^{B (q - h)} - e^{B (l - q)}) per joint, q the deviation from nominal."""
+    return BARRIER_A * (1 - jnp.exp(BARRIER_B * (dq - BARRIER_HIGH)) - jnp.exp(BARRIER_B * (BARRIER_LOW - dq)))
+
+
+def _reward_barrier(s: StepQuantities) -> jax.Array:
+    dq = s.q - NOMINAL_Q
+    dphi = BARRIER_A * BARRIER_B * (-jnp.exp(BARRIER_B * (dq - BARRIER_HIGH)) + jnp.exp(BARRIER_B * (BARRIER_LOW - dq)))
+    return jnp.sum(barrier_phi(dq) + dphi * s.qd * 0.05)
+
+
+def _reward_collision(s: StepQuantities) -> jax.Array:
+    return s.collisions
+
+
+REWARD_FUNCTIONS = {
+    name[len("_reward_") :]: fn for name, fn in globals().items() if name.startswith("_reward_") and callable(fn)
+}
+
+
+def compute_rewards(s: StepQuantities, scales) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """(total reward, {name: scale * term * dt}) for the nonzero scales of a `RewardScales`."""
+    terms = {}
+    for name in scales.names():
+        scale = getattr(scales, name)
+        if scale != 0.0:
+            terms[name] = scale * REWARD_FUNCTIONS[name](s) * s.dt
+    total = sum(terms.values()) if terms else jnp.zeros(())
+    return total, terms
