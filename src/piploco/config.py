@@ -246,3 +246,107 @@ class EnvConfig:
         self.terrain.validate()
         self.commands.validate()
         self.randomization.validate()
+
+
+VARIANTS = ("none", "himloco", "nlm", "plm", "flm")
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Asymmetric actor-critic PPO (HIMLoco / rsl_rl settings)."""
+
+    num_envs: int = 4096
+    """Parallel robots."""
+    num_steps: int = 24
+    """Policy steps per robot per iteration."""
+    num_epochs: int = 5
+    """Passes over each rollout."""
+    num_minibatches: int = 4
+    """Minibatches per epoch (split over robots, whole sequences kept)."""
+    gamma: float = 0.99
+    """Discount."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip: float = 0.2
+    """Policy ratio clip."""
+    value_clip: float = 0.2
+    """Value clip around the rollout's values."""
+    value_coef: float = 1.0
+    """Value-loss weight."""
+    entropy_coef: float = 0.01
+    """Entropy bonus weight."""
+    learning_rate: float = 1e-3
+    """Initial Adam learning rate."""
+    schedule: str = "adaptive"
+    """'adaptive' (KL-driven) or 'fixed' learning rate."""
+    desired_kl: float = 0.01
+    """KL target of the adaptive schedule (> 2x: lr / 1.5, < x/2: lr * 1.5)."""
+    min_lr: float = 1e-5
+    """Lower bound of the adaptive learning rate."""
+    max_lr: float = 1e-2
+    """Upper bound of the adaptive learning rate."""
+    max_grad_norm: float = 1.0
+    """Global-norm gradient clip."""
+    init_std: float = 1.0
+    """Initial action std."""
+    actor_hidden: tuple[int, ...] = (512, 256, 128)
+    """Actor MLP widths."""
+    critic_hidden: tuple[int, ...] = (512, 256, 128)
+    """Critic MLP widths."""
+    normalize_obs: bool = True
+    """Running mean/std normalization of actor and critic observations (saved with the policy)."""
+
+    def validate(self) -> None:
+        _check(self.num_envs >= 1 and self.num_steps >= 1, "ppo.num_envs and ppo.num_steps must be >= 1")
+        _check(self.num_epochs >= 1 and self.num_minibatches >= 1, "ppo.num_epochs and num_minibatches must be >= 1")
+        _check(
+            self.num_envs % self.num_minibatches == 0,
+            f"ppo.num_envs ({self.num_envs}) must be divisible by ppo.num_minibatches ({self.num_minibatches})",
+        )
+        _check(0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1, "ppo.gamma must be in (0, 1], gae_lambda in [0, 1]")
+        _check(self.clip > 0 and self.value_clip > 0, "ppo.clip and ppo.value_clip must be > 0")
+        _check(self.learning_rate > 0, f"ppo.learning_rate must be > 0, got {self.learning_rate}")
+        _check(self.schedule in ("adaptive", "fixed"), f"ppo.schedule must be 'adaptive' or 'fixed', got {self.schedule!r}")
+        _check(0 < self.min_lr <= self.max_lr, "ppo.min_lr must be in (0, max_lr]")
+        _check(self.desired_kl > 0 and self.max_grad_norm > 0 and self.init_std > 0, "ppo kl/grad-norm/std must be > 0")
+        _check(all(h >= 1 for h in self.actor_hidden + self.critic_hidden), "ppo hidden widths must be >= 1")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The internal model: velocity estimator and Dreamer (or HIMLoco's estimator)."""
+
+    variant: str = "nlm"
+    """'none' (plain asymmetric PPO), 'himloco', 'nlm', 'plm' or 'flm'."""
+    horizon: int = 5
+    """Dream horizon H."""
+    history: int = 6
+    """Observation history M for the estimator and PLM (FLM uses M = H)."""
+    latent_dim: int = 16
+    """Encoder latent size."""
+    num_prototypes: int = 32
+    """SwAV prototypes."""
+    hidden: tuple[int, ...] = (512, 256, 128)
+    """Dreamer MLP widths (dynamics, cloned policy, reward, value)."""
+    estimator_hidden: tuple[int, ...] = (128, 64)
+    """Velocity-estimator and encoder MLP widths (HIMLoco)."""
+    max_grad_norm: float = 10.0
+    """Global-norm clip of the internal model's Adam."""
+    sinkhorn_eps: float = 0.05
+    """Sinkhorn entropy."""
+    sinkhorn_iters: int = 3
+    """Sinkhorn iterations."""
+    swav_temperature: float = 3.0
+    """Temperature of the swapped prediction's softmax (REFERENCE.md)."""
+
+    @property
+    def history_len(self) -> int:
+        return self.horizon if self.variant == "flm" else self.history
+
+    def validate(self) -> None:
+        _check(self.variant in VARIANTS, f"model.variant must be one of {VARIANTS}, got {self.variant!r}")
+        _check(1 <= self.horizon <= 32, f"model.horizon must be in 1..32, got {self.horizon}")
+        _check(1 <= self.history <= 64, f"model.history must be in 1..64, got {self.history}")
+        _check(self.latent_dim >= 1 and self.num_prototypes >= 2, "model.latent_dim >= 1 and num_prototypes >= 2")
+        _check(self.sinkhorn_eps > 0 and self.sinkhorn_iters >= 1, "model sinkhorn eps > 0 and iters >= 1")
+        _check(self.max_grad_norm > 0 and self.swav_temperature > 0, "model grad norm and temperature must be > 0")

@@ -1,0 +1,291 @@
+"""The internal model: velocity estimator v_phi, the Dreamer (NLM / PLM / FLM) and HIMLoco's estimator.
+
+Everything is a pure function of a params dict, so training (`piploco.ppo`) and planning
+(`piploco.planner`) call the very same ``dynamics`` / ``reward`` / ``value`` / ``policy``.
+
+A Dreamer step works on a *window* of observations ``[M, obs]`` (newest first): NLM uses M = 1
+and its features are o itself; PLM/FLM features are ``[o, z, v]`` with ``z = alpha(window)`` and
+``v = v_phi(window)``. Dreaming pushes each predicted observation into the window (paper eq. 1-2).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from piploco.config import ModelConfig
+from piploco.networks import MLP
+
+
+def l2_normalize(x: jax.Array, axis: int = -1) -> jax.Array:
+    return x / (jnp.linalg.norm(x, axis=axis, keepdims=True) + 1e-8)
+
+
+def sinkhorn(scores: jax.Array, eps: float, iters: int, mask: jax.Array | None = None) -> jax.Array:
+    """SwAV's Sinkhorn-Knopp on scores [B, K]: soft assignments whose rows sum to 1 and whose
+    prototypes share the (masked) batch equally. Rows with ``mask`` False get zero weight."""
+    b, k = scores.shape
+    mask = jnp.ones(b, bool) if mask is None else mask
+    logits = scores / eps
+    logits = logits - jnp.max(jnp.where(mask[:, None], logits, -jnp.inf))
+    q = jnp.where(mask[:, None], jnp.exp(logits), 0.0).T  # [K, B]
+    n = jnp.maximum(jnp.sum(mask), 1)
+    q = q / jnp.sum(q)
+    for _ in range(iters):
+        q = q / jnp.maximum(jnp.sum(q, axis=1, keepdims=True), 1e-12) / k
+        q = q / jnp.maximum(jnp.sum(q, axis=0, keepdims=True), 1e-12) / n
+    return jax.lax.stop_gradient((q * n).T * mask[:, None])
+
+
+def swav_loss(z_a, z_b, protos, cfg: ModelConfig, mask) -> jax.Array:
+    """Swapped prediction between two L2-normalized views [B, D] against prototypes [K, D]."""
+    c = l2_normalize(protos)
+    s_a, s_b = z_a @ c.T, z_b @ c.T
+    q_a = sinkhorn(s_a, cfg.sinkhorn_eps, cfg.sinkhorn_iters, mask)
+    q_b = sinkhorn(s_b, cfg.sinkhorn_eps, cfg.sinkhorn_iters, mask)
+    p_a = jax.nn.log_softmax(s_a / cfg.swav_temperature, -1)
+    p_b = jax.nn.log_softmax(s_b / cfg.swav_temperature, -1)
+    per = -0.5 * jnp.sum(q_a * p_b + q_b * p_a, -1)
+    return jnp.sum(per * mask) / jnp.maximum(jnp.sum(mask), 1)
+
+
+class ModelBatch(NamedTuple):
+    """Whole sequences for the internal-model losses; time-major."""
+
+    obs: jax.Array  # [T+1, B, obs]  (o_T is the observation after the rollout)
+    history: jax.Array  # [T+1, B, M, obs]
+    velocity: jax.Array  # [T+1, B, 3]
+    actions: jax.Array  # [T, B, A]
+    rewards: jax.Array  # [T, B]
+    dones: jax.Array  # [T, B]  1 where o_{t+1} starts a new episode
+    expert_mean: jax.Array  # [T, B, A]  current expert actor's mean (BC target)
+    critic_value: jax.Array  # [T, B]  current privileged critic (value target)
+
+
+class DreamerFns(NamedTuple):
+    """Pure NLM Dreamer functions over observations, as the planner uses them."""
+
+    dynamics: callable  # (o [obs], a [A]) -> o' [obs]
+    reward: callable  # (o, a) -> []
+    value: callable  # (o) -> []
+    policy: callable  # (o) -> a
+
+
+class InternalModel:
+    """Builds and applies one internal-model variant for observations of ``obs_size``."""
+
+    def __init__(self, cfg: ModelConfig, obs_size: int, action_size: int):
+        cfg.validate()
+        self.cfg, self.obs_size, self.action_size = cfg, obs_size, action_size
+        v, h, hid, est = cfg.variant, cfg.latent_dim, cfg.hidden, cfg.estimator_hidden
+        self.window = 1 if v == "nlm" else cfg.history_len
+        feat = self.feature_size
+        self.nets: dict[str, tuple[MLP, int]] = {}
+        if v == "himloco":
+            self.nets["enc"] = (MLP(est, 3 + h), cfg.history * obs_size)
+        if v in ("nlm", "plm", "flm"):
+            self.nets["vel"] = (MLP(est, 3), cfg.history_len * obs_size)
+            self.nets["dyn"] = (MLP(hid, obs_size), feat + action_size)
+            self.nets["pi"] = (MLP(hid, action_size), feat)
+            self.nets["rew"] = (MLP(hid, 1), feat + action_size)
+            self.nets["val"] = (MLP(hid, 1), feat)
+        if v in ("plm", "flm"):
+            self.nets["enc"] = (MLP(est, h), self.window * obs_size)
+        if v in ("himloco", "plm", "flm"):
+            self.nets["target"] = (MLP(est, h), obs_size)
+
+    # ---- sizes ---------------------------------------------------------------------------------
+    @property
+    def feature_size(self) -> int:
+        """Size of the Dreamer's per-step features: o (NLM) or [o, z, v] (PLM/FLM)."""
+        if self.cfg.variant in ("plm", "flm"):
+            return self.obs_size + self.cfg.latent_dim + 3
+        return self.obs_size
+
+    @property
+    def extra_size(self) -> int:
+        """Size of what the expert actor receives besides o_t: [v_hat, y_t]."""
+        v, h, H, n = self.cfg.variant, self.cfg.latent_dim, self.cfg.horizon, self.obs_size
+        return {"none": 0, "himloco": 3 + h, "nlm": 3 + H * n, "plm": 3 + h + H * n, "flm": 3 + 2 * h}[v]
+
+    def init(self, key: jax.Array) -> dict:
+        params = {}
+        keys = jax.random.split(key, len(self.nets) + 1)
+        for k, (name, (net, size)) in zip(keys, self.nets.items()):
+            params[name] = net.init(k, jnp.zeros(size))
+        if self.cfg.variant in ("himloco", "plm", "flm"):
+            params["protos"] = l2_normalize(jax.random.normal(keys[-1], (self.cfg.num_prototypes, self.cfg.latent_dim)))
+        return params
+
+    def _apply(self, params, name, x):
+        return self.nets[name][0].apply(params[name], x)
+
+    # ---- the Dreamer's pure functions -----------------------------------------------------------
+    def velocity(self, params, history: jax.Array) -> jax.Array:
+        """v_phi: history [M, obs] -> base linear velocity [3]."""
+        if self.cfg.variant == "himloco":
+            return self._apply(params, "enc", history[: self.cfg.history].reshape(-1))[:3]
+        return self._apply(params, "vel", history[: self.cfg.history_len].reshape(-1))
+
+    def encode(self, params, window: jax.Array) -> jax.Array:
+        """alpha: window [M, obs] -> L2-normalized latent."""
+        if self.cfg.variant == "himloco":
+            return l2_normalize(self._apply(params, "enc", window.reshape(-1))[3:])
+        return l2_normalize(self._apply(params, "enc", window.reshape(-1)))
+
+    def features(self, params, window: jax.Array, vel_window: jax.Array | None = None) -> jax.Array:
+        if self.cfg.variant == "nlm":
+            return window[0]
+        v = self.velocity(params, window if vel_window is None else vel_window)
+        return jnp.concatenate([window[0], self.encode(params, window), v])
+
+    def dynamics(self, params, feat: jax.Array, action: jax.Array) -> jax.Array:
+        """d_theta: next observation, predicted as a residual on the current one."""
+        return feat[: self.obs_size] + self._apply(params, "dyn", jnp.concatenate([feat, action]))
+
+    def reward(self, params, feat, action) -> jax.Array:
+        return self._apply(params, "rew", jnp.concatenate([feat, action]))[0]
+
+    def value(self, params, feat) -> jax.Array:
+        return self._apply(params, "val", feat)[0]
+
+    def policy(self, params, feat) -> jax.Array:
+        return self._apply(params, "pi", feat)
+
+    def nlm_fns(self, params) -> DreamerFns:
+        """The NLM Dreamer as plain functions of observations (for the planner)."""
+        if self.cfg.variant != "nlm":
+            raise ValueError(f"the planner uses the NLM Dreamer; this model is {self.cfg.variant!r}")
+        return DreamerFns(
+            dynamics=lambda o, a: self.dynamics(params, o, a),
+            reward=lambda o, a: self.reward(params, o, a),
+            value=lambda o: self.value(params, o),
+            policy=lambda o: self.policy(params, o),
+        )
+
+    @staticmethod
+    def push(window: jax.Array, obs: jax.Array) -> jax.Array:
+        return jnp.concatenate([obs[None], window[:-1]])
+
+    def dream(self, params, window: jax.Array, actions: jax.Array | None = None, horizon: int | None = None):
+        """Dream H steps from ``window`` [M, obs]; with ``actions`` [H, A] given, follow them,
+        otherwise act with the cloned policy. Returns (observations [H, obs], features [H, f]
+        at the dream's start of each step, actions [H, A])."""
+        horizon = horizon or self.cfg.horizon
+
+        def step(win, a_given):
+            f = self.features(params, win)
+            a = self.policy(params, f) if a_given is None else a_given
+            o_next = self.dynamics(params, f, a)
+            return self.push(win, o_next), (o_next, f, a)
+
+        if actions is None:
+            _, out = jax.lax.scan(lambda w, _: step(w, None), window, None, length=horizon)
+        else:
+            _, out = jax.lax.scan(step, window, actions)
+        return out
+
+    # ---- what the actor sees --------------------------------------------------------------------
+    def actor_extra(self, params, obs: jax.Array, history: jax.Array) -> jax.Array:
+        """[v_hat, y_t] for one robot (obs [obs], history [M_env, obs]); callers stop gradients."""
+        v = self.cfg.variant
+        if v == "none":
+            return jnp.zeros(0)
+        if v == "himloco":
+            out = self._apply(params, "enc", history[: self.cfg.history].reshape(-1))
+            return jnp.concatenate([out[:3], l2_normalize(out[3:])])
+        window = obs[None] if v == "nlm" else history[: self.window]
+        v_hat = self.velocity(params, history)
+        dreamed, _, _ = self.dream(params, window)
+        if v == "nlm":
+            return jnp.concatenate([v_hat, dreamed.reshape(-1)])
+        z = self.encode(params, window)
+        if v == "plm":
+            return jnp.concatenate([v_hat, z, dreamed.reshape(-1)])
+        return jnp.concatenate([v_hat, self.encode(params, dreamed[::-1]), z])  # flm: future and past latents
+
+    # ---- training losses ------------------------------------------------------------------------
+    def loss(self, params, batch: ModelBatch) -> tuple[jax.Array, dict[str, jax.Array]]:
+        v = self.cfg.variant
+        if v == "none":
+            return jnp.zeros(()), {}
+        T = batch.actions.shape[0]
+        valid_next = 1.0 - batch.dones  # [T, B]: o_{t+1} continues o_t's episode
+        metrics = {}
+        if v == "himloco":
+            return self._himloco_loss(params, batch, valid_next)
+
+        # Velocity estimator: current true velocity from the history.
+        vel_pred = jax.vmap(jax.vmap(lambda h: self.velocity(params, h)))(batch.history[:T])
+        vel_err = jnp.mean(jnp.sum(jnp.square(vel_pred - batch.velocity[:T]), -1))
+        metrics["model/velocity_rmse"] = jnp.sqrt(vel_err / 3)
+        loss = vel_err
+
+        # Multi-step dynamics and reward, from every start t with a full horizon in the rollout.
+        H = min(self.cfg.horizon, T)
+        starts = jnp.arange(T - H + 1)
+        idx = starts[:, None] + jnp.arange(H)[None]  # [S, H]
+        windows = batch.obs[starts][:, :, None] if v == "nlm" else batch.history[starts][:, :, : self.window]
+        acts = jnp.swapaxes(batch.actions[idx], 1, 2)  # [S, B, H, A]
+        target_obs = jnp.swapaxes(batch.obs[idx + 1], 1, 2)  # [S, B, H, obs]
+        target_rew = jnp.swapaxes(batch.rewards[idx], 1, 2)  # [S, B, H]
+        alive = jnp.cumprod(jnp.swapaxes(valid_next[idx], 1, 2), -1)  # [S, B, H] o_{t+k+1} valid
+        alive_rew = jnp.concatenate([jnp.ones_like(alive[..., :1]), alive[..., :-1]], -1)  # r_{t+k} valid
+
+        def roll(win, a_seq):
+            obs_pred, feats, _ = self.dream(params, win, a_seq, H)
+            rew_pred = jax.vmap(lambda f, a: self.reward(params, f, a))(feats, a_seq)
+            return obs_pred, rew_pred
+
+        obs_pred, rew_pred = jax.vmap(jax.vmap(roll))(windows, acts)
+        dyn_err = jnp.sum(jnp.square(obs_pred - target_obs), -1)  # [S, B, H]
+        per_step = jnp.sum(dyn_err * alive, (0, 1)) / jnp.maximum(jnp.sum(alive, (0, 1)), 1)
+        dyn_loss = jnp.mean(per_step)
+        rew_loss = jnp.sum(jnp.square(rew_pred - target_rew) * alive_rew) / jnp.maximum(jnp.sum(alive_rew), 1)
+        for k in range(H):
+            metrics[f"model/dynamics_error_step{k + 1}"] = per_step[k] / self.obs_size
+        metrics["model/dynamics_loss"] = dyn_loss
+        metrics["model/reward_error"] = rew_loss
+
+        # Behaviour cloning and value matching on every step's real features.
+        wins = batch.obs[:T, :, None] if v == "nlm" else batch.history[:T, :, :, : self.window]
+        feats = jax.vmap(jax.vmap(lambda w, h: self.features(params, w, h)))(wins, batch.history[:T])
+        pi = jax.vmap(jax.vmap(lambda f: self.policy(params, f)))(feats)
+        val = jax.vmap(jax.vmap(lambda f: self.value(params, f)))(feats)
+        bc_loss = jnp.mean(jnp.sum(jnp.square(pi - batch.expert_mean), -1))
+        val_loss = jnp.mean(jnp.square(val - batch.critic_value))
+        metrics["model/bc_error"] = bc_loss
+        metrics["model/value_error"] = val_loss
+        loss = loss + dyn_loss + rew_loss + bc_loss + val_loss
+
+        if v in ("plm", "flm"):
+            z_a = jax.vmap(jax.vmap(lambda w: self.encode(params, w)))(wins)
+            z_b = l2_normalize(self._apply(params, "target", batch.obs[1 : T + 1]))
+            mask = valid_next.reshape(-1) > 0
+            c_loss = swav_loss(z_a.reshape(-1, z_a.shape[-1]), z_b.reshape(-1, z_b.shape[-1]), params["protos"], self.cfg, mask)
+            metrics["model/contrastive_loss"] = c_loss
+            loss = loss + c_loss
+        metrics["model/loss"] = loss
+        return loss, metrics
+
+    def _himloco_loss(self, params, batch: ModelBatch, valid_next):
+        T = batch.actions.shape[0]
+        out = jax.vmap(jax.vmap(lambda h: self._apply(params, "enc", h[: self.cfg.history].reshape(-1))))(
+            batch.history[:T]
+        )
+        vel, z_a = out[..., :3], l2_normalize(out[..., 3:])
+        z_b = l2_normalize(self._apply(params, "target", batch.obs[1 : T + 1]))
+        mask = valid_next.reshape(-1) > 0
+        c_loss = swav_loss(z_a.reshape(-1, z_a.shape[-1]), z_b.reshape(-1, z_b.shape[-1]), params["protos"], self.cfg, mask)
+        err = jnp.sum(jnp.square(vel - batch.velocity[1 : T + 1]), -1)
+        vel_loss = jnp.sum(err * valid_next) / jnp.maximum(jnp.sum(valid_next), 1)
+        # Report against the current velocity, like the other variants.
+        cur = jnp.mean(jnp.sum(jnp.square(vel - batch.velocity[:T]), -1))
+        loss = vel_loss + c_loss
+        return loss, {
+            "model/velocity_rmse": jnp.sqrt(cur / 3),
+            "model/contrastive_loss": c_loss,
+            "model/loss": loss,
+        }

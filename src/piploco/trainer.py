@@ -1,0 +1,344 @@
+"""``make_train(config)``: asymmetric actor-critic PPO co-training the internal model, one jitted program.
+
+Data flows env -> ``rollout`` -> ``compute_gae`` -> ``update_minibatch`` (PPO loss + internal-model
+loss, two optimizers, one jitted step). ``Trainer.train(key)`` is a pure function of a key built
+from ``lax.scan``, so ``jax.jit(jax.vmap(trainer.train))(keys)`` trains several seeds at once; the
+host loop in `piploco.train` runs ``Trainer.run_chunk`` for progress, logging and checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from piploco.config import ConfigError, EnvConfig, ModelConfig, PPOConfig, _check
+from piploco.env import Go1Env, command_curriculum
+from piploco.internal_model import InternalModel, ModelBatch
+from piploco.networks import ActorCritic, RunningStats, gaussian_log_prob
+from piploco.ppo import PPOBatch, adapt_learning_rate, compute_gae, ppo_loss
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A training run."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    num_iterations: int = 2000
+    """PPO iterations (each num_envs x num_steps policy steps)."""
+    seed: int = 0
+    """Random seed (training and initialization; the terrain has its own)."""
+    num_seeds: int = 1
+    """Seeds trained side by side in one vmapped program (seed, seed+1, ...)."""
+    log_every: int = 10
+    """Iterations per jitted chunk: progress and TensorBoard are updated between chunks."""
+    checkpoint_every: int = 100
+    """Iterations between checkpoints (rounded up to whole chunks); 0 keeps only the final one."""
+    run_dir: str = "runs/piploco"
+    """Where checkpoints, TensorBoard events and the summary go."""
+    resume: bool = False
+    """Continue from the latest checkpoint in run_dir."""
+    tensorboard: bool = True
+    """Write TensorBoard event files."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def validate(self) -> None:
+        self.env.validate()
+        self.ppo.validate()
+        self.model.validate()
+        _check(self.num_iterations >= 1, f"num_iterations must be >= 1, got {self.num_iterations}")
+        _check(self.num_seeds >= 1, f"num_seeds must be >= 1, got {self.num_seeds}")
+        _check(self.log_every >= 1, f"log_every must be >= 1, got {self.log_every}")
+        _check(self.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
+        _check(bool(self.run_dir), "run_dir must be a path")
+
+    def resolved(self) -> TrainConfig:
+        """The config with derived values filled in (env history long enough for the model)."""
+        need = max(self.env.history_len, self.model.history_len)
+        return dataclasses.replace(self, env=dataclasses.replace(self.env, history_len=need))
+
+
+@struct.dataclass
+class TrainState:
+    params: dict  # {"ac": actor-critic, "im": internal model}
+    opt_ac: Any
+    opt_im: Any
+    norm_state: RunningStats
+    norm_priv: RunningStats
+    lr: jax.Array
+    env_state: Any
+    key: jax.Array
+    iteration: jax.Array
+
+
+class Transition(NamedTuple):
+    state: jax.Array
+    history: jax.Array
+    priv: jax.Array
+    velocity: jax.Array
+    actor_in: jax.Array
+    critic_in: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    truncation: jax.Array
+    mean: jax.Array
+    std: jax.Array
+
+
+def split_obs(obs) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """(state, history, privileged, velocity) of a Go1 obs dict, or of any brax env's obs.
+
+    A plain array is used for actor and critic; a dict with 'state' / 'privileged_state' (brax and
+    mujoco_playground's convention) is split; missing history/velocity become stand-ins.
+    """
+    if isinstance(obs, dict):
+        s = obs["state"]
+        priv = obs.get("privileged_state", s)
+    else:
+        s = priv = obs
+    hist = obs["history"] if isinstance(obs, dict) and "history" in obs else s[..., None, :]
+    vel = obs["velocity"] if isinstance(obs, dict) and "velocity" in obs else jnp.zeros(s.shape[:-1] + (3,))
+    return s, hist, priv, vel
+
+
+class AutoReset:
+    """Auto-reset and time limit for any brax-interface env whose step does not reset itself.
+
+    A finished env is replaced by ``env.reset`` of a fresh key (no cached first state);
+    ``info['truncation']`` flags time-outs.
+    """
+
+    def __init__(self, env, episode_length: int = 1000):
+        self.env, self.episode_length = env, episode_length
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, key):
+        key, k = jax.random.split(key)
+        state = self.env.reset(k)
+        info = dict(state.info, steps=jnp.zeros(()), truncation=jnp.zeros(()), reset_key=key)
+        return state.replace(info=info)
+
+    def step(self, state, action):
+        key, k = jax.random.split(state.info["reset_key"])
+        nxt = self.env.step(state, action)
+        steps = state.info["steps"] + 1
+        timeout = steps >= self.episode_length
+        done = jnp.maximum(nxt.done, timeout.astype(nxt.done.dtype))
+        fresh = self.env.reset(k)
+        fresh = fresh.replace(info=dict(nxt.info))
+        out = jax.tree.map(lambda a, b: jnp.where(done > 0, a, b), fresh, nxt)
+        info = dict(out.info, steps=jnp.where(done > 0, 0.0, steps), reset_key=key)
+        info["truncation"] = (timeout & (nxt.done == 0)).astype(jnp.float32)
+        return out.replace(done=done, reward=nxt.reward, metrics=nxt.metrics, info=info)
+
+
+class Trainer:
+    """Holds the static pieces of a run; its methods are pure functions of `TrainState`."""
+
+    def __init__(self, config: TrainConfig, env=None):
+        config.validate()
+        config = config.resolved()
+        self.config = config
+        self.env = env if env is not None else Go1Env(config.env)
+        self.is_go1 = isinstance(self.env, Go1Env)
+        if not self.is_go1 and config.model.variant != "none":
+            raise ConfigError("model.variant must be 'none' for a non-Go1 environment (the internal model needs Go1 obs)")
+        obs_shapes = self.env.observation_size
+        if isinstance(obs_shapes, dict):
+            self.obs_size = obs_shapes["state"][-1]
+            self.priv_size = obs_shapes.get("privileged_state", obs_shapes["state"])[-1]
+        else:
+            self.obs_size = self.priv_size = int(obs_shapes)
+        self.action_size = self.env.action_size
+        p = config.ppo
+        self.im = InternalModel(config.model, self.obs_size, self.action_size)
+        self.ac = ActorCritic(self.action_size, p.actor_hidden, p.critic_hidden, p.init_std)
+        self.tx_ac = optax.chain(optax.clip_by_global_norm(p.max_grad_norm), optax.scale_by_adam())
+        self.tx_im = optax.chain(optax.clip_by_global_norm(config.model.max_grad_norm), optax.scale_by_adam())
+        self._vreset = jax.vmap(self.env.reset)
+        self._vstep = jax.vmap(self.env.step)
+
+    @property
+    def actor_in_size(self) -> int:
+        return self.obs_size + self.im.extra_size
+
+    # ---- init -----------------------------------------------------------------------------------
+    def init(self, key: jax.Array) -> TrainState:
+        k_ac, k_im, k_env, key = jax.random.split(key, 4)
+        params = {
+            "ac": self.ac.init(k_ac, jnp.zeros(self.actor_in_size), jnp.zeros(self.priv_size)),
+            "im": self.im.init(k_im),
+        }
+        env_state = self._vreset(jax.random.split(k_env, self.config.ppo.num_envs))
+        return TrainState(
+            params=params,
+            opt_ac=self.tx_ac.init(params["ac"]),
+            opt_im=self.tx_im.init(params["im"]),
+            norm_state=RunningStats.create(self.obs_size),
+            norm_priv=RunningStats.create(self.priv_size),
+            lr=jnp.asarray(self.config.ppo.learning_rate, jnp.float32),
+            env_state=env_state,
+            key=key,
+            iteration=jnp.zeros((), jnp.int32),
+        )
+
+    # ---- acting ---------------------------------------------------------------------------------
+    def inputs(self, params, norm_state, norm_priv, obs):
+        """(actor input, critic input) for a batch of observations; internal-model outputs carry no gradient."""
+        s, hist, priv, _ = split_obs(obs)
+        extra = jax.lax.stop_gradient(jax.vmap(self.im.actor_extra, (None, 0, 0))(params["im"], s, hist))
+        if self.config.ppo.normalize_obs:
+            s, priv = norm_state.normalize(s), norm_priv.normalize(priv)
+        return jnp.concatenate([s, extra], -1), priv
+
+    def make_policy(self, params, norm_state, norm_priv, deterministic: bool = True):
+        """A batched acting function ``(obs, key) -> action`` built from trained parameters."""
+
+        def act(obs, key):
+            actor_in, _ = self.inputs(params, norm_state, norm_priv, obs)
+            mean, std = self.ac.apply(params["ac"], actor_in, method=ActorCritic.policy)
+            return mean if deterministic else mean + std * jax.random.normal(key, mean.shape)
+
+        return act
+
+    def rollout(self, ts: TrainState):
+        """``num_steps`` policy steps of every env; returns (env state, key, transitions, metrics)."""
+
+        def step(carry, _):
+            env_state, key = carry
+            key, k_act = jax.random.split(key)
+            actor_in, critic_in = self.inputs(ts.params, ts.norm_state, ts.norm_priv, env_state.obs)
+            (mean, std), value = self.ac.apply(ts.params["ac"], actor_in, critic_in)
+            action = mean + std * jax.random.normal(k_act, mean.shape)
+            nxt = self._vstep(env_state, action)
+            s, hist, priv, vel = split_obs(env_state.obs)
+            std_b = jnp.broadcast_to(std, mean.shape)
+            tr = Transition(
+                s, hist, priv, vel, actor_in, critic_in, action, gaussian_log_prob(action, mean, std_b), value,
+                nxt.reward, nxt.done, nxt.info["truncation"], mean, std_b,
+            )
+            m = nxt.metrics
+            done_n = jnp.sum(m["episode/done"]) if "episode/done" in m else jnp.zeros(())
+            step_metrics = {k: jnp.mean(v) for k, v in m.items() if not k.startswith("episode/")}
+            step_metrics.update({k: jnp.sum(v) for k, v in m.items() if k.startswith("episode/")})
+            step_metrics["episode/done"] = done_n
+            step_metrics["reward/total"] = jnp.mean(nxt.reward)
+            return (nxt, key), (tr, step_metrics)
+
+        (env_state, key), (traj, metrics) = jax.lax.scan(
+            step, (ts.env_state, ts.key), None, length=self.config.ppo.num_steps
+        )
+        return env_state, key, traj, metrics
+
+    # ---- update ---------------------------------------------------------------------------------
+    def _losses(self, params, mb: PPOBatch, model_batch: ModelBatch):
+        """PPO loss on the actor-critic and the internal-model loss, with their metrics."""
+        (mean, std), value = self.ac.apply(params["ac"], mb.actor_in, mb.critic_in)
+        loss_ac, metrics = ppo_loss((mean, std), value, mb, self.config.ppo)
+        seq = model_batch.actions.shape[:2]  # minibatch rows are time-major [T * B]
+        targets = model_batch._replace(
+            expert_mean=jax.lax.stop_gradient(mean.reshape(seq + mean.shape[-1:])),
+            critic_value=jax.lax.stop_gradient(value.reshape(seq)),
+        )
+        loss_im, im_metrics = self.im.loss(params["im"], targets)
+        metrics.update(im_metrics)
+        return loss_ac + loss_im, metrics
+
+    def update_minibatch(self, ts: TrainState, mb: PPOBatch, model_batch: ModelBatch):
+        grads, metrics = jax.grad(self._losses, has_aux=True)(ts.params, mb, model_batch)
+        lr = ts.lr
+        up_ac, opt_ac = self.tx_ac.update(grads["ac"], ts.opt_ac, ts.params["ac"])
+        up_im, opt_im = self.tx_im.update(grads["im"], ts.opt_im, ts.params["im"])
+        apply = lambda p, u: jax.tree.map(lambda a, b: a - lr * b, p, u)  # noqa: E731
+        params = {"ac": apply(ts.params["ac"], up_ac), "im": apply(ts.params["im"], up_im)}
+        metrics["train/grad_norm"] = optax.global_norm(grads["ac"])
+        new_lr = adapt_learning_rate(lr, metrics["train/kl"], self.config.ppo)
+        return ts.replace(params=params, opt_ac=opt_ac, opt_im=opt_im, lr=new_lr), metrics
+
+    def iteration(self, ts: TrainState) -> tuple[TrainState, dict]:
+        """One PPO iteration: rollout, GAE, epochs x minibatches of the joint update."""
+        p = self.config.ppo
+        env_state, key, traj, roll_metrics = self.rollout(ts)
+        last_actor_in, last_critic_in = self.inputs(ts.params, ts.norm_state, ts.norm_priv, env_state.obs)
+        last_value = self.ac.apply(ts.params["ac"], last_critic_in, method=ActorCritic.value)
+        del last_actor_in
+        # Time-outs are not failures: bootstrap them with the critic (rsl_rl's approximation).
+        rewards = traj.reward + p.gamma * traj.value * traj.truncation
+        adv, returns = compute_gae(rewards, traj.value, traj.done, last_value, p.gamma, p.gae_lambda)
+
+        s_last, h_last, _, v_last = split_obs(env_state.obs)
+        model_full = ModelBatch(
+            obs=jnp.concatenate([traj.state, s_last[None]]),
+            history=jnp.concatenate([traj.history, h_last[None]]),
+            velocity=jnp.concatenate([traj.velocity, v_last[None]]),
+            actions=traj.action,
+            rewards=traj.reward,
+            dones=traj.done,
+            expert_mean=traj.mean,
+            critic_value=traj.value,
+        )
+        ppo_full = PPOBatch(
+            traj.actor_in, traj.critic_in, traj.action, traj.log_prob, traj.value, adv, returns, traj.mean, traj.std
+        )
+        n_mb = p.num_minibatches
+        per_mb = p.num_envs // n_mb
+
+        def epoch(carry, _):
+            ts, key = carry
+            key, k_perm = jax.random.split(key)
+            perm = jax.random.permutation(k_perm, p.num_envs).reshape(n_mb, per_mb)
+
+            def minibatch(ts, idx):
+                take = lambda x: jnp.take(x, idx, axis=1)  # noqa: E731  env axis; whole sequences
+                mb = jax.tree.map(lambda x: take(x).reshape((-1,) + x.shape[2:]), ppo_full)
+                return self.update_minibatch(ts, mb, jax.tree.map(take, model_full))
+
+            ts, metrics = jax.lax.scan(minibatch, ts, perm)
+            return (ts, key), metrics
+
+        (ts, key), upd_metrics = jax.lax.scan(epoch, (ts, key), None, length=p.num_epochs)
+        if self.is_go1:
+            scale = self.config.env.rewards.tracking_lin_vel * self.env.dt
+            frac = jnp.mean(roll_metrics["reward/tracking_lin_vel"]) / scale if scale else jnp.zeros(())
+            env_state = env_state.replace(task=command_curriculum(env_state.task, frac, self.config.env))
+        if p.normalize_obs:  # after the update, so the stored inputs stay consistent with it
+            ts = ts.replace(norm_state=ts.norm_state.update(traj.state), norm_priv=ts.norm_priv.update(traj.priv))
+        ts = ts.replace(env_state=env_state, key=key, iteration=ts.iteration + 1)
+        return ts, self._summarize(roll_metrics, upd_metrics, ts)
+
+    def _summarize(self, roll, upd, ts: TrainState) -> dict:
+        out = {k: jnp.mean(v) for k, v in upd.items()}
+        done = jnp.sum(roll.pop("episode/done"))
+        for k in [k for k in roll if k.startswith("episode/")]:
+            out[k.replace("episode/", "episode/mean_")] = jnp.sum(roll.pop(k)) / jnp.maximum(done, 1)
+        out.update({k: jnp.mean(v) for k, v in roll.items()})
+        out["episode/count"] = done
+        out["train/learning_rate"] = ts.lr
+        out["train/action_std"] = jnp.mean(jnp.exp(ts.params["ac"]["params"]["log_std"]))
+        return out
+
+    # ---- programs -------------------------------------------------------------------------------
+    def run_chunk(self, ts: TrainState, length: int) -> tuple[TrainState, dict]:
+        """``length`` iterations in one scan; metrics are stacked [length]."""
+        return jax.lax.scan(lambda t, _: self.iteration(t), ts, None, length=length)
+
+    def train(self, key: jax.Array) -> tuple[TrainState, dict]:
+        """The whole run as one pure function of a key (vmap it over keys for several seeds)."""
+        return self.run_chunk(self.init(key), self.config.num_iterations)
+
+
+def make_train(config: TrainConfig, env=None) -> Trainer:
+    return Trainer(config, env)
