@@ -250,7 +250,7 @@ class InternalModel:
         metrics["model/reward_error"] = rew_loss
 
         # Behaviour cloning and value matching on every step's real features.
-        wins = batch.obs[:T, :, None] if v == "nlm" else batch.history[:T, :, :, : self.window]
+        wins = batch.obs[:T, :, None] if v == "nlm" else batch.history[:T, :, : self.window]
         feats = jax.vmap(jax.vmap(lambda w, h: self.features(params, w, h)))(wins, batch.history[:T])
         pi = jax.vmap(jax.vmap(lambda f: self.policy(params, f)))(feats)
         val = jax.vmap(jax.vmap(lambda f: self.value(params, f)))(feats)

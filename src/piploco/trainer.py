@@ -49,6 +49,8 @@ class TrainConfig:
     """Write TensorBoard event files."""
     progress: bool = True
     """Show a progress bar."""
+    time_limit_s: float = 0.0
+    """Stop after this many seconds of training (checkpointing first); 0 means no limit."""
 
     def validate(self) -> None:
         self.env.validate()
@@ -176,19 +178,25 @@ class Trainer:
         return self.obs_size + self.im.extra_size
 
     # ---- init -----------------------------------------------------------------------------------
-    def init(self, key: jax.Array) -> TrainState:
-        k_ac, k_im, k_env, key = jax.random.split(key, 4)
+    def init_policy(self, key: jax.Array):
+        """(params, state normalizer, privileged normalizer) of a fresh policy."""
+        k_ac, k_im = jax.random.split(key)
         params = {
             "ac": self.ac.init(k_ac, jnp.zeros(self.actor_in_size), jnp.zeros(self.priv_size)),
             "im": self.im.init(k_im),
         }
+        return params, RunningStats.create(self.obs_size), RunningStats.create(self.priv_size)
+
+    def init(self, key: jax.Array) -> TrainState:
+        k_pol, k_env, key = jax.random.split(key, 3)
+        params, norm_state, norm_priv = self.init_policy(k_pol)
         env_state = self._vreset(jax.random.split(k_env, self.config.ppo.num_envs))
         return TrainState(
             params=params,
             opt_ac=self.tx_ac.init(params["ac"]),
             opt_im=self.tx_im.init(params["im"]),
-            norm_state=RunningStats.create(self.obs_size),
-            norm_priv=RunningStats.create(self.priv_size),
+            norm_state=norm_state,
+            norm_priv=norm_priv,
             lr=jnp.asarray(self.config.ppo.learning_rate, jnp.float32),
             env_state=env_state,
             key=key,

@@ -1,0 +1,95 @@
+"""Env throughput: policy steps per second and peak device memory of the jitted, vmapped Go1 env.
+
+    python experiments/bench_env.py [--envs 1024 4096 8192 32768] [--terrain flat mixed]
+                                    [--randomization on off] [--steps 20] [--repeats 5] [--out FILE]
+
+Random actions in U(-1, 1); each timed call is one jitted ``lax.scan`` of ``--steps`` policy steps
+(4 physics substeps each) of every robot. Warm-up runs twice before timing; medians are reported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from piploco.config import EnvConfig, RandomizationConfig, TerrainConfig
+from piploco.env import Go1Env
+
+
+def bench(num_envs: int, terrain: str, randomization: bool, steps: int, repeats: int) -> dict:
+    cfg = EnvConfig(terrain=TerrainConfig(kind=terrain), randomization=RandomizationConfig(enabled=randomization))
+    env = Go1Env(cfg)
+    reset = jax.jit(jax.vmap(env.reset))
+    vstep = jax.vmap(env.step)
+
+    @jax.jit
+    def run(state, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
+            return vstep(s, a), ()
+
+        state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return state
+
+    state = reset(jax.random.split(jax.random.PRNGKey(0), num_envs))
+    key = jax.random.PRNGKey(1)
+    t0 = time.perf_counter()
+    for _ in range(2):
+        key, k = jax.random.split(key)
+        state = jax.block_until_ready(run(state, k))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        key, k = jax.random.split(key)
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(run(state, k))
+        times.append(time.perf_counter() - t0)
+    med = float(np.median(times))
+    stats = jax.devices()[0].memory_stats() or {}
+    return {
+        "num_envs": num_envs,
+        "terrain": terrain,
+        "randomization": randomization,
+        "steps_per_s": num_envs * steps / med,
+        "median_call_s": med,
+        "warmup_s": compile_s,
+        "peak_mem_gib": stats.get("peak_bytes_in_use", 0) / 2**30,
+        "nan_resets": float(jnp.sum(state.metrics["nan_resets"])),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--envs", type=int, nargs="+", default=[1024, 4096, 8192, 32768])
+    p.add_argument("--terrain", nargs="+", default=["flat", "mixed"], choices=["flat", "mixed"])
+    p.add_argument("--randomization", nargs="+", default=["on", "off"], choices=["on", "off"])
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")
+    rows = []
+    for terrain in args.terrain:
+        for rand in args.randomization:
+            for n in args.envs:
+                r = bench(n, terrain, rand == "on", args.steps, args.repeats)
+                rows.append(r)
+                print(json.dumps(r), flush=True)
+    print(f"\n{'envs':>7} {'terrain':>7} {'rand':>5} {'steps/s':>12} {'peak GiB':>9} {'warmup s':>9}")
+    for r in rows:
+        print(
+            f"{r['num_envs']:>7} {r['terrain']:>7} {str(r['randomization']):>5} {r['steps_per_s']:>12,.0f} "
+            f"{r['peak_mem_gib']:>9.2f} {r['warmup_s']:>9.1f}"
+        )
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"device": jax.devices()[0].device_kind, "jax": jax.__version__, "rows": rows}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

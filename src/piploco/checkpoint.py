@@ -1,0 +1,153 @@
+"""Orbax checkpoints of the whole training state, the run's config as JSON, and a policy loader.
+
+A run directory holds ``config.json`` and ``checkpoints/<iteration>/`` with two items: ``state``
+(the whole `TrainState`: params, optimizer states, normalizers, env state with curriculum, keys,
+iteration) and ``policy`` (params and normalizers only, enough to act).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import orbax.checkpoint as ocp
+
+from piploco.trainer import TrainConfig, Trainer
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint or run directory cannot be used; the message is one line."""
+
+
+# Fields that may differ between a run and its resumption.
+_RESUMABLE = {"num_iterations", "resume", "progress", "tensorboard", "run_dir", "checkpoint_every", "time_limit_s"}
+
+
+def config_to_dict(cfg) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(cls, data: dict):
+    """Rebuild a (nested) frozen config dataclass from ``config_to_dict`` output."""
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise CheckpointError(f"config has unknown fields for {cls.__name__}: {sorted(unknown)}")
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        value, hint = data[f.name], hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            value = config_from_dict(hint, value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+def read_config(run_dir: str | Path) -> TrainConfig:
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise CheckpointError(f"no config.json in {run_dir}: not a piploco run directory")
+    try:
+        return config_from_dict(TrainConfig, json.loads(path.read_text()))
+    except (json.JSONDecodeError, TypeError) as e:
+        raise CheckpointError(f"unreadable {path}: {e}") from None
+
+
+def check_resumable(saved: TrainConfig, current: TrainConfig) -> None:
+    a, b = config_to_dict(saved), config_to_dict(current)
+    diff = [k for k in a if k not in _RESUMABLE and a[k] != b.get(k)]
+    if diff:
+        raise CheckpointError(f"cannot resume: config differs from the checkpoint's in {diff}")
+
+
+def _pack(tree) -> dict:
+    """Leaves by index, without zero-size arrays (orbax cannot save those; mjx.Data has some)."""
+    return {str(i): x for i, x in enumerate(jax.tree.leaves(tree)) if x.size > 0}
+
+
+def _unpack(abstract, packed: dict):
+    leaves, treedef = jax.tree.flatten(abstract)
+    out = [packed[str(i)] if x.size > 0 else jnp.zeros(x.shape, x.dtype) for i, x in enumerate(leaves)]
+    return jax.tree.unflatten(treedef, out)
+
+
+def _abstract_packed(abstract) -> dict:
+    return _pack(abstract)
+
+
+class Checkpointer:
+    """Saves and restores `TrainState`s of one run directory."""
+
+    def __init__(self, run_dir: str | Path, max_to_keep: int = 3):
+        self.run_dir = Path(run_dir).absolute()
+        self.manager = ocp.CheckpointManager(
+            self.run_dir / "checkpoints",
+            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+        )
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def write_config(self, config: TrainConfig) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+
+    def save(self, step: int, ts) -> None:
+        policy = {"params": ts.params, "norm_state": ts.norm_state, "norm_priv": ts.norm_priv}
+        self.manager.save(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(_pack(ts)), policy=ocp.args.StandardSave(_pack(policy))
+            ),
+        )
+        self.manager.wait_until_finished()
+
+    def restore_state(self, trainer: Trainer, abstract_state, step: int | None = None):
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no checkpoint in {self.run_dir / 'checkpoints'}")
+        try:
+            target = ocp.args.StandardRestore(_abstract_packed(abstract_state))
+            out = self.manager.restore(step, args=ocp.args.Composite(state=target))
+            return _unpack(abstract_state, out.state)
+        except Exception as e:  # orbax raises many types; report one line
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise CheckpointError(f"checkpoint {step} in {self.run_dir} does not match this config: {msg}") from None
+
+    def restore_policy(self, abstract_policy, step: int | None = None):
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no checkpoint in {self.run_dir / 'checkpoints'}")
+        try:
+            target = ocp.args.StandardRestore(_abstract_packed(abstract_policy))
+            out = self.manager.restore(step, args=ocp.args.Composite(policy=target))
+            return _unpack(abstract_policy, out.policy)
+        except Exception as e:
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise CheckpointError(f"checkpoint {step} in {self.run_dir} is unreadable or mismatched: {msg}") from None
+
+
+def load_policy(run_dir: str | Path, config_overrides=None):
+    """(trainer, policy dict) from a run directory alone; ``trainer.make_policy(**policy)`` acts.
+
+    ``config_overrides(config) -> config`` may change the env (e.g. evaluation terrain) but not shapes.
+    """
+    config = read_config(run_dir)
+    if config_overrides is not None:
+        config = config_overrides(config)
+    trainer = Trainer(config)
+    abstract = jax.eval_shape(lambda k: _policy_of(trainer.init_policy(k)), jax.random.PRNGKey(0))
+    policy = Checkpointer(run_dir).restore_policy(abstract)
+    return trainer, policy
+
+
+def _policy_of(p):
+    return {"params": p[0], "norm_state": p[1], "norm_priv": p[2]}

@@ -1,0 +1,220 @@
+"""``python -m piploco.train [--preset paper|cpu] [--field.sub value ...]``
+
+Presets: ``paper`` (4096 robots, mixed terrain curriculum, 2000 iterations of 24 steps; the
+default on a GPU) and ``cpu`` (a small flat-ground run that finishes in minutes on 2 cores; the
+default without a GPU). Every config field can be overridden; ``--help`` lists them all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from piploco.checkpoint import Checkpointer, CheckpointError, check_resumable, read_config
+from piploco.config import ConfigError, EnvConfig, ModelConfig, PPOConfig, RandomizationConfig, TerrainConfig
+from piploco.trainer import TrainConfig, Trainer
+
+PRESETS = {
+    "paper": TrainConfig(run_dir="runs/paper"),
+    "cpu": TrainConfig(
+        env=EnvConfig(
+            terrain=TerrainConfig(kind="flat"),
+            randomization=RandomizationConfig(base_force=0.0, push_vel=0.0),
+            noise_level="low",
+        ),
+        ppo=PPOConfig(num_envs=64, num_steps=24, num_minibatches=2, num_epochs=4, actor_hidden=(128, 128), critic_hidden=(128, 128)),
+        model=ModelConfig(variant="nlm", horizon=3, hidden=(128, 128)),
+        num_iterations=60,
+        log_every=10,
+        checkpoint_every=30,
+        run_dir="runs/cpu",
+    ),
+}
+
+KEY_METRICS = {
+    "return": "episode/mean_return",
+    "len": "episode/mean_length",
+    "lin": "reward/tracking_lin_vel",
+    "ang": "reward/tracking_ang_vel",
+    "level": "terrain_level",
+    "vx": "command_vx_max",
+    "lr": "train/learning_rate",
+    "kl": "train/kl",
+}
+FINITE_CHECK = ("train/policy_loss", "train/value_loss", "model/loss")
+
+
+def default_preset() -> str:
+    return "paper" if jax.default_backend() == "gpu" else "cpu"
+
+
+def parse_args(argv: list[str]) -> TrainConfig:
+    """Preset first, then tyro over the dataclasses for every override and `--help`."""
+    import tyro
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", choices=sorted(PRESETS), default=None)
+    known, rest = pre.parse_known_args(argv)
+    preset = known.preset or default_preset()
+    return tyro.cli(
+        TrainConfig,
+        default=PRESETS[preset],
+        args=rest,
+        description=f"Train PIP-Loco (preset {preset!r}; choose with --preset {{{','.join(sorted(PRESETS))}}}).",
+    )
+
+
+def _mean_over_seeds(metrics: dict) -> dict:
+    return {k: np.asarray(v).reshape(np.asarray(v).shape[0], -1).mean(-1) if np.ndim(v) > 1 else np.asarray(v) for k, v in metrics.items()}
+
+
+class Run:
+    """The host loop: jitted chunks, progress bar, TensorBoard, checkpoints, resume."""
+
+    def __init__(self, config: TrainConfig):
+        config.validate()
+        self.config = config
+        self.ckpt = Checkpointer(config.run_dir)
+        start = self.ckpt.latest_step()
+        if config.resume:
+            if start is None:
+                raise CheckpointError(f"--resume: no checkpoint in {config.run_dir}")
+            check_resumable(read_config(config.run_dir), config)
+        elif start is not None:
+            raise CheckpointError(
+                f"{config.run_dir} already holds checkpoints (latest {start}); pass --resume or another --run-dir"
+            )
+        self.start = start or 0
+        self.trainer = Trainer(config)
+        n = config.num_seeds
+        keys = jax.random.split(jax.random.PRNGKey(config.seed), n) if n > 1 else jax.random.PRNGKey(config.seed)
+        init = jax.vmap(self.trainer.init) if n > 1 else self.trainer.init
+        chunk = self.trainer.run_chunk
+        if n > 1:
+            chunk = jax.vmap(chunk, in_axes=(0, None))
+        self._init = jax.jit(init)
+        self._chunk = jax.jit(chunk, static_argnums=1, donate_argnums=0)
+        self._keys = keys
+
+    def initial_state(self):
+        if self.config.resume:
+            abstract = jax.eval_shape(self._init, self._keys)
+            return self.ckpt.restore_state(self.trainer, abstract, self.start)
+        self.ckpt.write_config(self.trainer.config)
+        return self._init(self._keys)
+
+    def __call__(self) -> dict:
+        cfg = self.config
+        ts = self.initial_state()
+        writer = self._writer()
+        bar = self._bar()
+        steps_per_it = cfg.ppo.num_envs * cfg.ppo.num_steps * cfg.num_seeds
+        it, history, last = self.start, [], {}
+        t_start = time.time()
+        while it < cfg.num_iterations:
+            # Chunks stay aligned to multiples of log_every, so a resumed run replays the same programs.
+            n = min(cfg.log_every - it % cfg.log_every, cfg.num_iterations - it)
+            t0 = time.time()
+            ts_new, metrics = self._chunk(ts, n)
+            metrics = jax.device_get(metrics)
+            dt = time.time() - t0
+            bad = [k for k in FINITE_CHECK if k in metrics and not np.all(np.isfinite(metrics[k]))]
+            if bad:
+                print(
+                    f"error: non-finite {bad} in iterations {it}..{it + n}; stopped. "
+                    f"The last good checkpoint ({self.ckpt.latest_step()}) is kept.",
+                    file=sys.stderr,
+                )
+                raise SystemExit(1)
+            ts, it = ts_new, it + n
+            metrics = _mean_over_seeds(metrics) if cfg.num_seeds > 1 else metrics
+            last = {k: float(np.asarray(v)[-1]) for k, v in metrics.items()}
+            last["perf/steps_per_second"] = steps_per_it * n / dt
+            last["iteration"] = it
+            history.append(last)
+            self._log(writer, metrics, it - n, last)
+            if bar is not None:
+                bar.update(n)
+                bar.set_postfix({k: f"{last.get(m, float('nan')):.3g}" for k, m in KEY_METRICS.items()} | {"sps": f"{last['perf/steps_per_second']:.3g}"})
+            if cfg.checkpoint_every and (it % max(cfg.checkpoint_every, 1) < n or it == cfg.num_iterations):
+                self.ckpt.save(it, ts)
+            if cfg.time_limit_s and time.time() - t_start > cfg.time_limit_s:
+                print(f"time limit {cfg.time_limit_s:.0f} s reached at iteration {it}", file=sys.stderr)
+                break
+        if self.ckpt.latest_step() != it:
+            self.ckpt.save(it, ts)
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
+        summary = {"wall_clock_s": time.time() - t_start, "iterations": it, "final": last}
+        if history:
+            summary["steps_per_second_median"] = float(np.median([h["perf/steps_per_second"] for h in history[1:] or history]))
+        Path(cfg.run_dir, "summary.json").write_text(json.dumps(summary, indent=2))
+        Path(cfg.run_dir, "history.json").write_text(json.dumps(history))
+        return summary
+
+    def _writer(self):
+        if not self.config.tensorboard:
+            return None
+        from tensorboardX import SummaryWriter
+
+        return SummaryWriter(str(Path(self.config.run_dir, "tb")))
+
+    def _bar(self):
+        if not self.config.progress:
+            return None
+        from tqdm import tqdm
+
+        return tqdm(total=self.config.num_iterations, initial=self.start, desc="train", unit="it")
+
+    @staticmethod
+    def _log(writer, metrics, first_it, last):
+        if writer is None:
+            return
+        for k, v in metrics.items():
+            for i, x in enumerate(np.asarray(v).reshape(len(np.asarray(v)), -1).mean(-1)):
+                writer.add_scalar(k, float(x), first_it + i + 1)
+        writer.add_scalar("perf/steps_per_second", last["perf/steps_per_second"], last["iteration"])
+
+
+def print_summary(summary: dict) -> None:
+    f = summary["final"]
+    rows = [("iterations", summary["iterations"]), ("wall clock (s)", f"{summary['wall_clock_s']:.1f}")]
+    rows.append(("steps/s (median chunk)", f"{summary.get('steps_per_second_median', float('nan')):.4g}"))
+    for name, key in KEY_METRICS.items():
+        if key in f:
+            rows.append((f"{name} ({key})", f"{f[key]:.4g}"))
+    for key in ("model/velocity_rmse", "model/dynamics_loss", "model/bc_error"):
+        if key in f:
+            rows.append((key, f"{f[key]:.4g}"))
+    width = max(len(r[0]) for r in rows)
+    print("\n".join(f"{a:<{width}}  {b}" for a, b in rows))
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        config = parse_args(argv)
+        config.validate()
+        run = Run(config)
+        summary = run()
+    except (ConfigError, CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print_summary(summary)
+    print(f"run directory: {config.run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+

@@ -1,0 +1,55 @@
+"""Shared fixtures: MJX compiles slowly on CPU, so each jitted env function is built once per session."""
+
+from __future__ import annotations
+
+import jax
+import pytest
+
+from piploco.config import EnvConfig, RandomizationConfig, TerrainConfig
+from piploco.env import Go1Env
+
+NUM = 4
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "gpu: needs a GPU (skipped on CPU)")
+
+
+def pytest_collection_modifyitems(config, items):
+    if jax.default_backend() != "gpu":
+        skip = pytest.mark.skip(reason="GPU-scale check; no GPU here")
+        for item in items:
+            if "gpu" in item.keywords:
+                item.add_marker(skip)
+
+
+class Jitted:
+    def __init__(self, env: Go1Env):
+        self.env = env
+        self.reset = jax.jit(jax.vmap(env.reset))
+        self.step = jax.jit(jax.vmap(env.step))
+
+    def fresh(self, seed: int = 0, n: int = NUM):
+        return self.reset(jax.random.split(jax.random.PRNGKey(seed), n))
+
+
+@pytest.fixture(scope="session")
+def nominal():
+    """Flat ground, no randomization, no noise: the physics-sanity env."""
+    cfg = EnvConfig(
+        terrain=TerrainConfig(kind="flat"), randomization=RandomizationConfig(enabled=False), noise_level="none"
+    )
+    return Jitted(Go1Env(cfg))
+
+
+@pytest.fixture(scope="session")
+def randomized():
+    """Flat ground with every randomization and perturbation on (the training setting)."""
+    return Jitted(Go1Env(EnvConfig(terrain=TerrainConfig(kind="flat"))))
+
+
+@pytest.fixture(scope="session")
+def small_mixed_env():
+    """A small mixed-terrain map (3 levels x 5 types of 4 m tiles); nothing jitted."""
+    tc = TerrainConfig(kind="mixed", num_rows=3, num_cols=5, tile_size=4.0, border=1.0, max_init_level=1)
+    return Go1Env(EnvConfig(terrain=tc))

@@ -1,0 +1,166 @@
+"""Environment behaviour: shapes, no recompiles, physics sanity, MJX vs MuJoCo C, flags, NaN isolation."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from piploco.config import ConfigError, EnvConfig, RandomizationConfig, TerrainConfig
+from piploco.env import PRIVILEGED_EXTRA, Go1Env
+from piploco.go1 import constants as C
+
+from .conftest import NUM
+
+
+def test_shapes_dtypes_and_no_recompile(randomized):
+    s = randomized.fresh()
+    a = jnp.zeros((NUM, 12))
+    s1 = randomized.step(s, a)
+    s2 = randomized.step(s1, a)
+    s3 = randomized.step(s2, a)
+    assert randomized.step._cache_size() == 1, "step retraced on the 2nd/3rd call"
+    for st in (s, s3):
+        assert st.obs["state"].shape == (NUM, 45) and st.obs["state"].dtype == jnp.float32
+        assert st.obs["history"].shape == (NUM, 6, 45)
+        assert st.obs["privileged_state"].shape == (NUM, 45 + PRIVILEGED_EXTRA)
+        assert st.obs["velocity"].shape == (NUM, 3)
+        assert st.reward.shape == (NUM,) and st.done.shape == (NUM,)
+    # reset and step agree leaf by leaf on shape and dtype (what makes jit reuse its program)
+    for x, y in zip(jax.tree.leaves(s), jax.tree.leaves(s3)):
+        assert x.shape == y.shape and x.dtype == y.dtype
+    assert set(s.metrics) == set(s3.metrics)
+    assert all(k.startswith(("reward/", "episode/")) or k in ("nan_resets", "terrain_level", "command_vx_max") for k in s3.metrics)
+    np.testing.assert_allclose(s3.obs["history"][:, 0], s3.obs["state"])
+    np.testing.assert_allclose(s3.obs["history"][:, 1], s2.obs["state"])
+
+
+def test_pd_stand_upright_for_two_seconds(nominal):
+    s = nominal.fresh(1)
+    a = jnp.zeros((NUM, 12))
+    heights = []
+    for _ in range(100):  # 2 s at 50 Hz
+        s = nominal.step(s, a)
+        heights.append(np.asarray(s.pipeline_state.qpos[:, 2]))
+        assert not np.any(np.asarray(s.done)), "a standing robot terminated"
+    heights = np.array(heights)
+    assert np.all((heights[50:] > 0.25) & (heights[50:] < 0.40)), heights[-1]
+    gravity = np.asarray(s.obs["state"][:, 6:9])
+    assert np.all(gravity[:, 2] < -0.98), gravity
+    # near the nominal pose: Kp = 40 leaves ~0.13 rad of calf sag under the body weight
+    np.testing.assert_allclose(np.asarray(s.obs["state"][:, 9:21]), 0.0, atol=0.2)
+
+
+def test_mjx_matches_mujoco_c(nominal):
+    """Same model, same PD law, 40 physics steps (0.2 s) from the home pose dropped 5 cm."""
+    env = nominal.env
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    d.qpos[2] = 0.35
+    dx = mjx.put_data(m, d)
+    step = jax.jit(lambda md, tau: mjx.step(env.mjx_model, md.replace(ctrl=tau)))
+    kp, kd = env.config.kp, env.config.kd
+    for _ in range(40):
+        tau = np.clip(kp * (C.NOMINAL_Q - d.qpos[7:]) - kd * d.qvel[6:], -C.TORQUE_LIMIT, C.TORQUE_LIMIT)
+        d.ctrl[:] = tau
+        mujoco.mj_step(m, d)
+        tau_x = jnp.clip(kp * (C.NOMINAL_Q - dx.qpos[7:]) - kd * dx.qvel[6:], -C.TORQUE_LIMIT, C.TORQUE_LIMIT)
+        dx = step(dx, tau_x)
+    # float32 MJX vs float64 C through contact onset: millimetre agreement on positions
+    np.testing.assert_allclose(np.asarray(dx.qpos), d.qpos, atol=5e-3)
+    np.testing.assert_allclose(np.asarray(dx.qvel), d.qvel, atol=0.15)
+
+
+def test_timeout_vs_termination_flags(nominal):
+    env = nominal.env
+    s = nominal.fresh(2)
+    steps = env.config.episode_steps
+    task = s.task.replace(step=s.task.step.at[0].set(steps - 1))
+    flipped = s.pipeline_state.qpos.at[1, 3:7].set(jnp.array([0.0, 1.0, 0.0, 0.0]))  # upside down
+    s = s.replace(task=task, pipeline_state=s.pipeline_state.replace(qpos=flipped))
+    out = nominal.step(s, jnp.zeros((NUM, 12)))
+    done, trunc = np.asarray(out.done), np.asarray(out.info["truncation"])
+    assert done[0] == 1 and trunc[0] == 1, "time-out must be done and truncated"
+    assert done[1] == 1 and trunc[1] == 0, "a fall is done, not truncated"
+    assert done[2] == 0 and done[3] == 0
+    assert out.metrics["episode/fall"][1] == 1 and out.metrics["episode/fall"][0] == 0
+    assert np.all(np.asarray(out.task.step[:2]) == 0), "finished robots are reset"
+    assert np.asarray(out.metrics["episode/length"])[0] == steps
+
+
+def test_nan_resets_only_that_robot(nominal):
+    s = nominal.fresh(3)
+    qvel = s.pipeline_state.qvel.at[0].set(jnp.nan)
+    s = s.replace(pipeline_state=s.pipeline_state.replace(qvel=qvel))
+    out = nominal.step(s, jnp.zeros((NUM, 12)))
+    assert np.asarray(out.metrics["nan_resets"]).tolist() == [1.0, 0.0, 0.0, 0.0]
+    assert np.asarray(out.done)[0] == 1
+    for leaf in jax.tree.leaves((out.obs, out.reward, out.pipeline_state.qpos, out.pipeline_state.qvel)):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+def test_randomization_ranges(randomized):
+    env = randomized.env
+    r = env.config.randomization
+    d = jax.vmap(env.sample_domain)(jax.random.split(jax.random.PRNGKey(0), 2000))
+    for name in ("friction", "payload", "com_shift", "kp_factor", "kd_factor", "motor_strength"):
+        v, (lo, hi) = np.asarray(getattr(d, name)), getattr(r, name)
+        assert v.min() >= lo and v.max() <= hi, name
+        assert v.max() - v.min() > 0.9 * (hi - lo), f"{name} does not cover its range"
+    assert set(np.unique(np.asarray(d.delay))) == {0, 1, 2, 3}
+    m = jax.vmap(env.randomized_model)(d)
+    trunk = env._trunk
+    np.testing.assert_allclose(np.asarray(m.body_mass[:, trunk]), env.mj_model.body_mass[trunk] + np.asarray(d.payload), rtol=1e-5)
+    off = Go1Env(dataclasses.replace(env.config, randomization=RandomizationConfig(enabled=False)))
+    nd = off.sample_domain(jax.random.PRNGKey(0))
+    assert float(nd.friction) == 1.0 and float(nd.payload) == 0.0 and int(nd.delay) == 0
+
+
+def test_commands_zero_small_and_heading(randomized):
+    env = randomized.env
+    cmds, heading = jax.vmap(env.sample_command, (0, None))(jax.random.split(jax.random.PRNGKey(0), 3000), jnp.array([-1.0, 1.0]))
+    xy = np.linalg.norm(np.asarray(cmds[:, :2]), axis=1)
+    assert np.all((xy == 0) | (xy > 0.2))
+    assert np.all(np.abs(np.asarray(heading)) <= np.pi)
+
+
+def test_terrain_curriculum_promote_demote_and_wrap(small_mixed_env):
+    env = small_mixed_env
+    s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+    task = s.task.replace(
+        level=jnp.array([0, 1, 2]),
+        command=jnp.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+    )
+    origin = task.origin
+    # robot 0 walked 3 m (> tile/2 = 2 m): promote; robot 1 stayed: demote; robot 2 at the top walked 3 m.
+    base = origin + jnp.array([[3.0, 0.0, 0.0], [0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    done = jnp.ones(3, bool)
+    _, new = jax.vmap(env._auto_reset)(s.pipeline_state, task, done, base, jax.random.split(jax.random.PRNGKey(1), 3))
+    lv = np.asarray(new.level)
+    assert lv[0] == 1 and lv[1] == 0 and 0 <= lv[2] < 3
+    np.testing.assert_allclose(np.asarray(new.origin[0]), np.asarray(env.terrain.origins[1, task.col[0]]))
+
+
+@pytest.mark.parametrize(
+    "cfg, needle",
+    [
+        (EnvConfig(noise_level="loud"), "noise_level"),
+        (EnvConfig(substeps=0), "substeps"),
+        (EnvConfig(collision="mesh"), "collision"),
+        (EnvConfig(terrain=TerrainConfig(kind="lava")), "terrain.kind"),
+        (EnvConfig(terrain=TerrainConfig(proportions=(0.1, -0.2, 0.3, 0.3, 0.1))), "proportions"),
+        (EnvConfig(terrain=TerrainConfig(num_rows=-1)), "num_rows"),
+        (EnvConfig(randomization=RandomizationConfig(friction=(1.0, 0.5))), "friction"),
+        (EnvConfig(randomization=RandomizationConfig(max_delay_substeps=7)), "max_delay"),
+    ],
+)
+def test_bad_config_fails_in_one_line(cfg, needle):
+    with pytest.raises(ConfigError) as e:
+        Go1Env(cfg)
+    assert needle in str(e.value) and "\n" not in str(e.value)
