@@ -35,7 +35,10 @@ def test_shapes_dtypes_and_no_recompile(randomized):
     for x, y in zip(jax.tree.leaves(s), jax.tree.leaves(s3)):
         assert x.shape == y.shape and x.dtype == y.dtype
     assert set(s.metrics) == set(s3.metrics)
-    assert all(k.startswith(("reward/", "episode/")) or k in ("nan_resets", "terrain_level", "command_vx_max") for k in s3.metrics)
+    assert all(
+        k.startswith(("reward/", "episode/")) or k in ("nan_resets", "terrain_level", "command_vx_max")
+        for k in s3.metrics
+    )
     np.testing.assert_allclose(s3.obs["history"][:, 0], s3.obs["state"])
     np.testing.assert_allclose(s3.obs["history"][:, 1], s2.obs["state"])
 
@@ -116,7 +119,9 @@ def test_randomization_ranges(randomized):
     assert set(np.unique(np.asarray(d.delay))) == {0, 1, 2, 3}
     m = jax.vmap(env.randomized_model)(d)
     trunk = env._trunk
-    np.testing.assert_allclose(np.asarray(m.body_mass[:, trunk]), env.mj_model.body_mass[trunk] + np.asarray(d.payload), rtol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(m.body_mass[:, trunk]), env.mj_model.body_mass[trunk] + np.asarray(d.payload), rtol=1e-5
+    )
     off = Go1Env(dataclasses.replace(env.config, randomization=RandomizationConfig(enabled=False)))
     nd = off.sample_domain(jax.random.PRNGKey(0))
     assert float(nd.friction) == 1.0 and float(nd.payload) == 0.0 and int(nd.delay) == 0
@@ -124,7 +129,9 @@ def test_randomization_ranges(randomized):
 
 def test_commands_zero_small_and_heading(randomized):
     env = randomized.env
-    cmds, heading = jax.vmap(env.sample_command, (0, None))(jax.random.split(jax.random.PRNGKey(0), 3000), jnp.array([-1.0, 1.0]))
+    cmds, heading = jax.vmap(env.sample_command, (0, None))(
+        jax.random.split(jax.random.PRNGKey(0), 3000), jnp.array([-1.0, 1.0])
+    )
     xy = np.linalg.norm(np.asarray(cmds[:, :2]), axis=1)
     assert np.all((xy == 0) | (xy > 0.2))
     assert np.all(np.abs(np.asarray(heading)) <= np.pi)

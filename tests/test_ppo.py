@@ -41,8 +41,17 @@ def test_ppo_loss_hand_worked():
     actions = jnp.array([[0.5], [0.5]])
     logp_old = gaussian_log_prob(actions, mean_old, std)
     new_mean = jnp.array([[0.5], [0.5]])  # ratio = exp(0.125) = 1.1331 for both
-    batch = PPOBatch(None, None, actions, logp_old, jnp.array([0.0, 0.0]), jnp.array([1.0, -1.0]),
-                     jnp.array([1.0, -0.5]), mean_old, std)
+    batch = PPOBatch(
+        None,
+        None,
+        actions,
+        logp_old,
+        jnp.array([0.0, 0.0]),
+        jnp.array([1.0, -1.0]),
+        jnp.array([1.0, -0.5]),
+        mean_old,
+        std,
+    )
     loss, m = ppo_loss((new_mean, std), jnp.array([0.5, 0.5]), batch, cfg)
     ratio = np.exp(0.125)
     a = 1 / np.sqrt(1.0 + 1e-16)
@@ -113,8 +122,17 @@ def test_probe_env_ppo_finds_the_known_optimum():
     from piploco.trainer import AutoReset
 
     cfg = TrainConfig(
-        ppo=PPOConfig(num_envs=64, num_steps=8, num_minibatches=2, num_epochs=4, actor_hidden=(32,), critic_hidden=(32,),
-                      init_std=0.5, entropy_coef=0.0, normalize_obs=False),
+        ppo=PPOConfig(
+            num_envs=64,
+            num_steps=8,
+            num_minibatches=2,
+            num_epochs=4,
+            actor_hidden=(32,),
+            critic_hidden=(32,),
+            init_std=0.5,
+            entropy_coef=0.0,
+            normalize_obs=False,
+        ),
         model=ModelConfig(variant="none"),
         num_iterations=60,
     )
@@ -132,7 +150,9 @@ def test_cli_presets_and_overrides():
 
     cfg = parse_args(["--preset", "paper"])
     assert cfg == PRESETS["paper"] and cfg.ppo.num_envs == 4096 and cfg.env.terrain.kind == "mixed"
-    cfg = parse_args(["--preset", "cpu", "--ppo.num-envs", "128", "--model.variant", "himloco", "--env.noise-level", "high"])
+    cfg = parse_args(
+        ["--preset", "cpu", "--ppo.num-envs", "128", "--model.variant", "himloco", "--env.noise-level", "high"]
+    )
     assert cfg.ppo.num_envs == 128 and cfg.model.variant == "himloco" and cfg.env.noise_level == "high"
     assert cfg.env.terrain.kind == "flat"
     with pytest.raises(ConfigError, match="num_minibatches"):

@@ -46,7 +46,10 @@ def test_layout_difficulty_rows_and_type_columns():
     np.testing.assert_allclose(T.height_at(terrain, jnp.asarray(origins[:, :, :2])), origins[:, :, 2], atol=1e-5)
     # harder rows are rougher
     stairs_col = int(np.flatnonzero(types == 3)[0])
-    spans = [np.ptp(heights[20 + stairs_col * 80 : 20 + (stairs_col + 1) * 80, 20 + r * 80 : 20 + (r + 1) * 80]) for r in range(4)]
+    spans = [
+        np.ptp(heights[20 + stairs_col * 80 : 20 + (stairs_col + 1) * 80, 20 + r * 80 : 20 + (r + 1) * 80])
+        for r in range(4)
+    ]
     assert spans == sorted(spans)
 
 
@@ -67,9 +70,21 @@ def test_height_scan_on_a_known_plane():
 def _q(**kw):
     z3, z12 = jnp.zeros(3), jnp.zeros(12)
     base = dict(
-        command=z3, lin_vel=z3, ang_vel=z3, gravity=jnp.array([0.0, 0.0, -1.0]), q=jnp.asarray(NOMINAL_Q), qd=z12,
-        last_qd=z12, tau=z12, action=z12, last_action=z12, last_last_action=z12, base_height=jnp.asarray(0.30),
-        feet_pos_b=jnp.tile(jnp.array([0.0, 0.0, -0.2]), (4, 1)), feet_vel_b=jnp.zeros((4, 3)), collisions=jnp.zeros(()),
+        command=z3,
+        lin_vel=z3,
+        ang_vel=z3,
+        gravity=jnp.array([0.0, 0.0, -1.0]),
+        q=jnp.asarray(NOMINAL_Q),
+        qd=z12,
+        last_qd=z12,
+        tau=z12,
+        action=z12,
+        last_action=z12,
+        last_last_action=z12,
+        base_height=jnp.asarray(0.30),
+        feet_pos_b=jnp.tile(jnp.array([0.0, 0.0, -0.2]), (4, 1)),
+        feet_vel_b=jnp.zeros((4, 3)),
+        collisions=jnp.zeros(()),
         dt=0.02,
     )
     base.update(kw)
@@ -88,9 +103,18 @@ def test_reward_terms_by_hand():
     assert terms["orientation"] == 0 and terms["base_height"] == 0 and terms["foot_clearance"] == 0
     assert float(total) == pytest.approx(float(sum(terms.values())), rel=1e-6)
     a = jnp.ones(12) * 0.5
-    _, t2 = compute_rewards(_q(action=a, last_action=a * 0, qd=jnp.ones(12), tau=jnp.full(12, 2.0), base_height=jnp.asarray(0.2),
-                               feet_vel_b=jnp.tile(jnp.array([3.0, 4.0, 0.0]), (4, 1)),
-                               feet_pos_b=jnp.tile(jnp.array([0.0, 0.0, -0.1]), (4, 1))), scales)
+    _, t2 = compute_rewards(
+        _q(
+            action=a,
+            last_action=a * 0,
+            qd=jnp.ones(12),
+            tau=jnp.full(12, 2.0),
+            base_height=jnp.asarray(0.2),
+            feet_vel_b=jnp.tile(jnp.array([3.0, 4.0, 0.0]), (4, 1)),
+            feet_pos_b=jnp.tile(jnp.array([0.0, 0.0, -0.1]), (4, 1)),
+        ),
+        scales,
+    )
     assert t2["action_rate"] == pytest.approx(-0.01 * 12 * 0.25 * dt, rel=1e-5)
     assert t2["smoothness"] == pytest.approx(-0.01 * 12 * 0.25 * dt, rel=1e-5)
     assert t2["joint_power"] == pytest.approx(-2e-5 * 24 * dt, rel=1e-5)

@@ -306,7 +306,9 @@ class PPOConfig:
         _check(0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1, "ppo.gamma must be in (0, 1], gae_lambda in [0, 1]")
         _check(self.clip > 0 and self.value_clip > 0, "ppo.clip and ppo.value_clip must be > 0")
         _check(self.learning_rate > 0, f"ppo.learning_rate must be > 0, got {self.learning_rate}")
-        _check(self.schedule in ("adaptive", "fixed"), f"ppo.schedule must be 'adaptive' or 'fixed', got {self.schedule!r}")
+        _check(
+            self.schedule in ("adaptive", "fixed"), f"ppo.schedule must be 'adaptive' or 'fixed', got {self.schedule!r}"
+        )
         _check(0 < self.min_lr <= self.max_lr, "ppo.min_lr must be in (0, max_lr]")
         _check(self.desired_kl > 0 and self.max_grad_norm > 0 and self.init_std > 0, "ppo kl/grad-norm/std must be > 0")
         _check(all(h >= 1 for h in self.actor_hidden + self.critic_hidden), "ppo hidden widths must be >= 1")

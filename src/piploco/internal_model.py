@@ -264,7 +264,9 @@ class InternalModel:
             z_a = jax.vmap(jax.vmap(lambda w: self.encode(params, w)))(wins)
             z_b = l2_normalize(self._apply(params, "target", batch.obs[1 : T + 1]))
             mask = valid_next.reshape(-1) > 0
-            c_loss = swav_loss(z_a.reshape(-1, z_a.shape[-1]), z_b.reshape(-1, z_b.shape[-1]), params["protos"], self.cfg, mask)
+            c_loss = swav_loss(
+                z_a.reshape(-1, z_a.shape[-1]), z_b.reshape(-1, z_b.shape[-1]), params["protos"], self.cfg, mask
+            )
             metrics["model/contrastive_loss"] = c_loss
             loss = loss + c_loss
         metrics["model/loss"] = loss
@@ -278,7 +280,9 @@ class InternalModel:
         vel, z_a = out[..., :3], l2_normalize(out[..., 3:])
         z_b = l2_normalize(self._apply(params, "target", batch.obs[1 : T + 1]))
         mask = valid_next.reshape(-1) > 0
-        c_loss = swav_loss(z_a.reshape(-1, z_a.shape[-1]), z_b.reshape(-1, z_b.shape[-1]), params["protos"], self.cfg, mask)
+        c_loss = swav_loss(
+            z_a.reshape(-1, z_a.shape[-1]), z_b.reshape(-1, z_b.shape[-1]), params["protos"], self.cfg, mask
+        )
         err = jnp.sum(jnp.square(vel - batch.velocity[1 : T + 1]), -1)
         vel_loss = jnp.sum(err * valid_next) / jnp.maximum(jnp.sum(valid_next), 1)
         # Report against the current velocity, like the other variants.

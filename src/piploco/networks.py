@@ -36,7 +36,9 @@ class ActorCritic(nn.Module):
     def setup(self):
         self.actor = MLP(self.actor_hidden, self.action_size, kernel_scale=0.01)
         self.critic = MLP(self.critic_hidden, 1)
-        self.log_std = self.param("log_std", lambda _: jnp.full((self.action_size,), jnp.log(self.init_std), jnp.float32))
+        self.log_std = self.param(
+            "log_std", lambda _: jnp.full((self.action_size,), jnp.log(self.init_std), jnp.float32)
+        )
 
     def __call__(self, actor_in, critic_in):
         return self.policy(actor_in), self.value(critic_in)
@@ -60,7 +62,9 @@ def gaussian_entropy(std):
 def gaussian_kl(mean_old, std_old, mean_new, std_new):
     """KL(old || new) summed over action dims."""
     return jnp.sum(
-        jnp.log(std_new / std_old) + (jnp.square(std_old) + jnp.square(mean_old - mean_new)) / (2 * jnp.square(std_new)) - 0.5,
+        jnp.log(std_new / std_old)
+        + (jnp.square(std_old) + jnp.square(mean_old - mean_new)) / (2 * jnp.square(std_new))
+        - 0.5,
         axis=-1,
     )
 

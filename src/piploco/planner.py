@@ -203,9 +203,9 @@ class Planner:
         H, A = self.cfg.horizon, self.action_size
         return PlanState(
             mean=jnp.zeros((H, A)),
-            std=jnp.full((H, A), self.cfg.init_std),
+            std=jnp.full((H, A), self.cfg.init_std, jnp.float32),
             cmd_mean=jnp.zeros(3),
-            cmd_std=jnp.full(3, self.cfg.command_std),
+            cmd_std=jnp.full(3, self.cfg.command_std, jnp.float32),
             started=jnp.zeros((), bool),
         )
 
@@ -243,9 +243,9 @@ class Planner:
         H = self.cfg.horizon
         cold = PlanState(
             mean=self.policy_rollout(params, obs, target, jnp.zeros((H, self.action_size))),
-            std=jnp.full((H, self.action_size), self.cfg.init_std),
+            std=jnp.full((H, self.action_size), self.cfg.init_std, jnp.float32),
             cmd_mean=target,
-            cmd_std=jnp.full(3, self.cfg.command_std),
+            cmd_std=jnp.full(3, self.cfg.command_std, jnp.float32),
             started=jnp.ones((), bool),
         )
         return jax.tree.map(lambda a, b: jnp.where(state.started, a, b), state, cold)

@@ -28,7 +28,14 @@ PRESETS = {
             randomization=RandomizationConfig(base_force=0.0, push_vel=0.0),
             noise_level="low",
         ),
-        ppo=PPOConfig(num_envs=64, num_steps=24, num_minibatches=2, num_epochs=4, actor_hidden=(128, 128), critic_hidden=(128, 128)),
+        ppo=PPOConfig(
+            num_envs=64,
+            num_steps=24,
+            num_minibatches=2,
+            num_epochs=4,
+            actor_hidden=(128, 128),
+            critic_hidden=(128, 128),
+        ),
         model=ModelConfig(variant="nlm", horizon=3, hidden=(128, 128)),
         num_iterations=60,
         log_every=10,
@@ -71,7 +78,10 @@ def parse_args(argv: list[str]) -> TrainConfig:
 
 
 def _mean_over_seeds(metrics: dict) -> dict:
-    return {k: np.asarray(v).reshape(np.asarray(v).shape[0], -1).mean(-1) if np.ndim(v) > 1 else np.asarray(v) for k, v in metrics.items()}
+    return {
+        k: np.asarray(v).reshape(np.asarray(v).shape[0], -1).mean(-1) if np.ndim(v) > 1 else np.asarray(v)
+        for k, v in metrics.items()
+    }
 
 
 class Run:
@@ -141,7 +151,10 @@ class Run:
             self._log(writer, metrics, it - n, last)
             if bar is not None:
                 bar.update(n)
-                bar.set_postfix({k: f"{last.get(m, float('nan')):.3g}" for k, m in KEY_METRICS.items()} | {"sps": f"{last['perf/steps_per_second']:.3g}"})
+                bar.set_postfix(
+                    {k: f"{last.get(m, float('nan')):.3g}" for k, m in KEY_METRICS.items()}
+                    | {"sps": f"{last['perf/steps_per_second']:.3g}"}
+                )
             if cfg.checkpoint_every and (it % max(cfg.checkpoint_every, 1) < n or it == cfg.num_iterations):
                 self.ckpt.save(it, ts)
             if cfg.time_limit_s and time.time() - t_start > cfg.time_limit_s:
@@ -155,7 +168,9 @@ class Run:
             writer.close()
         summary = {"wall_clock_s": time.time() - t_start, "iterations": it, "final": last}
         if history:
-            summary["steps_per_second_median"] = float(np.median([h["perf/steps_per_second"] for h in history[1:] or history]))
+            summary["steps_per_second_median"] = float(
+                np.median([h["perf/steps_per_second"] for h in history[1:] or history])
+            )
         Path(cfg.run_dir, "summary.json").write_text(json.dumps(summary, indent=2))
         Path(cfg.run_dir, "history.json").write_text(json.dumps(history))
         return summary
@@ -215,6 +230,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
-
-
-

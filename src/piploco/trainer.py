@@ -157,7 +157,9 @@ class Trainer:
         self.env = env if env is not None else Go1Env(config.env)
         self.is_go1 = isinstance(self.env, Go1Env)
         if not self.is_go1 and config.model.variant != "none":
-            raise ConfigError("model.variant must be 'none' for a non-Go1 environment (the internal model needs Go1 obs)")
+            raise ConfigError(
+                "model.variant must be 'none' for a non-Go1 environment (the internal model needs Go1 obs)"
+            )
         obs_shapes = self.env.observation_size
         if isinstance(obs_shapes, dict):
             self.obs_size = obs_shapes["state"][-1]
@@ -235,8 +237,20 @@ class Trainer:
             s, hist, priv, vel = split_obs(env_state.obs)
             std_b = jnp.broadcast_to(std, mean.shape)
             tr = Transition(
-                s, hist, priv, vel, actor_in, critic_in, action, gaussian_log_prob(action, mean, std_b), value,
-                nxt.reward, nxt.done, nxt.info["truncation"], mean, std_b,
+                s,
+                hist,
+                priv,
+                vel,
+                actor_in,
+                critic_in,
+                action,
+                gaussian_log_prob(action, mean, std_b),
+                value,
+                nxt.reward,
+                nxt.done,
+                nxt.info["truncation"],
+                mean,
+                std_b,
             )
             m = nxt.metrics
             done_n = jnp.sum(m["episode/done"]) if "episode/done" in m else jnp.zeros(())

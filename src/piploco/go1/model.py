@@ -54,8 +54,7 @@ def _collision_geom_xml(g: dict, variant: str) -> str:
 def _trunk_box(variant: str) -> str:
     flags = 'contype="1" conaffinity="0"' if variant == "full" else 'contype="0" conaffinity="0"'
     return (
-        f'<geom name="trunk_collision" type="box" size="0.125 0.098 0.058" {flags} group="3" '
-        'rgba="0.2 0.2 0.22 0.3"/>'
+        f'<geom name="trunk_collision" type="box" size="0.125 0.098 0.058" {flags} group="3" rgba="0.2 0.2 0.22 0.3"/>'
     )
 
 
@@ -96,8 +95,7 @@ def terrain_xml(hfield_shape: tuple[int, int] | None, hfield_size: tuple[float, 
     """(asset xml, worldbody geom xml) for a plane (None) or a heightfield of shape (nrow, ncol)."""
     if hfield_shape is None:
         return "", (
-            '<geom name="terrain" type="plane" size="0 0 0.05" contype="0" conaffinity="1" '
-            'material="grid" condim="3"/>'
+            '<geom name="terrain" type="plane" size="0 0 0.05" contype="0" conaffinity="1" material="grid" condim="3"/>'
         )
     nrow, ncol = hfield_shape
     sx, sy, sz, base = hfield_size
@@ -138,7 +136,8 @@ def go1_xml(
   </option>
   <visual><global offwidth="1280" offheight="720"/></visual>
   <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.32 0.34 0.36" rgb2="0.42 0.44 0.46" width="512" height="512"/>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.32 0.34 0.36" rgb2="0.42 0.44 0.46"
+             width="512" height="512"/>
     <material name="grid" texture="grid" texrepeat="1 1" texuniform="true"/>
     {asset}
   </asset>
