@@ -110,29 +110,24 @@ class Checkpointer:
         )
         self.manager.wait_until_finished()
 
-    def restore_state(self, trainer: Trainer, abstract_state, step: int | None = None):
+    def _restore(self, item: str, abstract, step: int | None, what: str):
         step = self.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"no checkpoint in {self.run_dir / 'checkpoints'}")
         try:
-            target = ocp.args.StandardRestore(_abstract_packed(abstract_state))
-            out = self.manager.restore(step, args=ocp.args.Composite(state=target))
-            return _unpack(abstract_state, out.state)
+            target = ocp.args.StandardRestore(_abstract_packed(abstract))
+            out = self.manager.restore(step, args=ocp.args.Composite(**{item: target}))
+            return _unpack(abstract, out[item])
         except Exception as e:  # orbax raises many types; report one line
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise CheckpointError(f"checkpoint {step} in {self.run_dir} does not match this config: {msg}") from None
+            raise CheckpointError(f"checkpoint {step} in {self.run_dir} {what}: {msg}") from None
+
+    def restore_state(self, trainer: Trainer, abstract_state, step: int | None = None):
+        del trainer
+        return self._restore("state", abstract_state, step, "does not match this config")
 
     def restore_policy(self, abstract_policy, step: int | None = None):
-        step = self.latest_step() if step is None else step
-        if step is None:
-            raise CheckpointError(f"no checkpoint in {self.run_dir / 'checkpoints'}")
-        try:
-            target = ocp.args.StandardRestore(_abstract_packed(abstract_policy))
-            out = self.manager.restore(step, args=ocp.args.Composite(policy=target))
-            return _unpack(abstract_policy, out.policy)
-        except Exception as e:
-            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise CheckpointError(f"checkpoint {step} in {self.run_dir} is unreadable or mismatched: {msg}") from None
+        return self._restore("policy", abstract_policy, step, "is unreadable or mismatched")
 
 
 def load_policy(run_dir: str | Path, config_overrides=None):
