@@ -114,6 +114,24 @@ def test_on_the_nlm_dreamer_with_deployment_constraints_and_export():
     out = load_exported(blob)(pl.init_state(), obs, target, jax.random.PRNGKey(0))
     np.testing.assert_allclose(out[0], action, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(out[1], cmd, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out[2].mean, state.mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out[3]["dream"], info["dream"], rtol=1e-5, atol=1e-5)
+    # The blob is self-contained: a fresh process with only jax runs it.
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.NamedTemporaryFile(suffix=".bin", delete=False) as f:
+        f.write(blob)
+    code = (
+        "import sys, jax, jax.numpy as jnp; from jax import export;"
+        f"call = export.deserialize(bytearray(open({f.name!r}, 'rb').read())).call;"
+        "s = (jnp.zeros((4, 12)), jnp.full((4, 12), 0.5), jnp.zeros(3), jnp.full(3, 0.3), jnp.zeros((), bool));"
+        "a = call(*s, jnp.zeros(45).at[8].set(-1.0), jnp.array([2.0, 2.0, 0.5]), jax.random.PRNGKey(0))[0];"
+        "print(a.shape)"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and "(12,)" in res.stdout, res.stderr[-500:]
 
 
 def test_bad_planner_config():

@@ -328,17 +328,23 @@ def flops_per_plan(cfg: PlannerConfig, layer_sizes: dict[str, Sequence[int]]) ->
 
 
 def export_planner(planner: Planner, params, batch: int | None = None, obs_size: int = 45) -> bytes:
-    """Serialize the jitted planner with ``params`` baked in (jax.export); batch None = one robot."""
+    """Serialize the jitted planner with ``params`` baked in (jax.export); batch None = one robot.
+
+    The exported function works on plain arrays (no piploco types), so the blob runs anywhere jax
+    does; `load_exported` wraps it back into the ``plan`` signature.
+    """
     from jax import export
 
-    fn = lambda s, o, c, k: planner.plan(params, s, o, c, k)  # noqa: E731
-    if batch is not None:
-        fn = jax.vmap(fn)
-    st = planner.init_state()
+    def flat(mean, std, cmd_mean, cmd_std, started, obs, cmd, key):
+        st = PlanState(mean, std, cmd_mean, cmd_std, started)
+        action, command, new, info = planner.plan(params, st, obs, cmd, key)
+        return action, command, tuple(jax.tree.leaves(new)), info
+
+    fn = flat if batch is None else jax.vmap(flat)
     lead = () if batch is None else (batch,)
     spec = lambda x: jax.ShapeDtypeStruct(lead + x.shape, x.dtype)  # noqa: E731
     args = (
-        jax.tree.map(spec, st),
+        *(spec(x) for x in jax.tree.leaves(planner.init_state())),
         jax.ShapeDtypeStruct(lead + (obs_size,), jnp.float32),
         jax.ShapeDtypeStruct(lead + (3,), jnp.float32),
         spec(jax.random.PRNGKey(0)),
@@ -347,7 +353,16 @@ def export_planner(planner: Planner, params, batch: int | None = None, obs_size:
 
 
 def load_exported(blob: bytes) -> Callable:
-    """The exported planner as a callable ``(plan_state, obs, target_command, key) -> outputs``."""
+    """The exported planner as ``(plan_state, obs, target_command, key) -> (action, command, plan_state, info)``.
+
+    Needs only jax and this module's `PlanState` (or any object with its five fields)."""
     from jax import export
 
-    return export.deserialize(bytearray(blob)).call
+    call = export.deserialize(bytearray(blob)).call
+
+    def run(plan_state, obs, target_command, key):
+        leaves = (plan_state.mean, plan_state.std, plan_state.cmd_mean, plan_state.cmd_std, plan_state.started)
+        action, command, new, info = call(*leaves, obs, target_command, key)
+        return action, command, PlanState(*new), info
+
+    return run
