@@ -85,6 +85,7 @@ def _q(**kw):
         feet_pos_b=jnp.tile(jnp.array([0.0, 0.0, -0.2]), (4, 1)),
         feet_vel_b=jnp.zeros((4, 3)),
         collisions=jnp.zeros(()),
+        fell=jnp.zeros(()),
         dt=0.02,
     )
     base.update(kw)
@@ -102,6 +103,9 @@ def test_reward_terms_by_hand():
     assert terms["ang_vel_xy"] == pytest.approx(-0.05 * 0.05 * dt, rel=1e-5)
     assert terms["orientation"] == 0 and terms["base_height"] == 0 and terms["foot_clearance"] == 0
     assert float(total) == pytest.approx(float(sum(terms.values())), rel=1e-6)
+    assert "termination" not in terms  # scale 0 by default
+    _, t_fall = compute_rewards(_q(fell=jnp.ones(())), RewardScales(termination=-200.0))
+    assert t_fall["termination"] == pytest.approx(-200.0 * dt)
     a = jnp.ones(12) * 0.5
     _, t2 = compute_rewards(
         _q(

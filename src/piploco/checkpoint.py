@@ -130,17 +130,35 @@ class Checkpointer:
         return self._restore("policy", abstract_policy, step, "is unreadable or mismatched")
 
 
-def load_policy(run_dir: str | Path, config_overrides=None):
+def _seeds(config: TrainConfig):
+    n = config.num_seeds
+    return (jax.random.split(jax.random.PRNGKey(0), n), True) if n > 1 else (jax.random.PRNGKey(0), False)
+
+
+def _restore_abstract(trainer: Trainer, config: TrainConfig | None = None):
+    """The abstract `TrainState` of a run (stacked over seeds when it trains several)."""
+    keys, many = _seeds(config or trainer.config)
+    return jax.eval_shape(jax.vmap(trainer.init) if many else trainer.init, keys)
+
+
+def load_policy(run_dir: str | Path, config_overrides=None, seed_index: int = 0):
     """(trainer, policy dict) from a run directory alone; ``trainer.make_policy(**policy)`` acts.
 
     ``config_overrides(config) -> config`` may change the env (e.g. evaluation terrain) but not shapes.
+    A run of several seeds gives the policy of seed ``seed_index``.
     """
     config = read_config(run_dir)
     if config_overrides is not None:
         config = config_overrides(config)
     trainer = Trainer(config)
-    abstract = jax.eval_shape(lambda k: _policy_of(trainer.init_policy(k)), jax.random.PRNGKey(0))
+    keys, many = _seeds(config)
+    init = lambda k: _policy_of(trainer.init_policy(k))  # noqa: E731
+    abstract = jax.eval_shape(jax.vmap(init) if many else init, keys)
     policy = Checkpointer(run_dir).restore_policy(abstract)
+    if many:
+        if not 0 <= seed_index < config.num_seeds:
+            raise CheckpointError(f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seeds")
+        policy = jax.tree.map(lambda x: x[seed_index], policy)
     return trainer, policy
 
 

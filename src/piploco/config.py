@@ -58,6 +58,8 @@ class RewardScales:
     """Joint-limit control-barrier reward (paper; A=0.1269, B=11). Scale is ours: the paper gives none."""
     collision: float = -1.0
     """Number of thigh/calf contacts with the terrain (only with collision='full')."""
+    termination: float = 0.0
+    """Paid once when an episode ends by a fall, not a time-out (legged_gym's term; HIMLoco keeps 0)."""
 
     def names(self) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(self))
@@ -191,6 +193,9 @@ class EnvConfig:
     """Actions are clipped to +-this."""
     noise_level: str = "medium"
     """Observation noise: none, low (0.5x), medium (1x HIMLoco), high (2x)."""
+    only_positive_rewards: bool = False
+    """Clip each step's total reward at 0 (legged_gym's option against learning to fall early).
+    Off by default: HIMLoco's figures allow negative totals."""
     use_ang_vel: bool = True
     """Keep base angular velocity in o_t (45 dims); off gives the paper's list (42 dims)."""
     history_len: int = 6

@@ -104,6 +104,29 @@ def wrap_to_pi(a: jax.Array) -> jax.Array:
     return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
+def proprio_obs(command, ang_vel, gravity, q, qd, last_action, use_ang_vel: bool = True) -> jax.Array:
+    """o_t without noise, HIMLoco order and scales: command, [ang vel], gravity, q - q0, qd, last action."""
+    parts = [
+        command * jnp.asarray(OBS_SCALES["cmd"]),
+        ang_vel * OBS_SCALES["ang_vel"],
+        gravity,
+        (q - C.NOMINAL_Q) * OBS_SCALES["dof_pos"],
+        qd * OBS_SCALES["dof_vel"],
+        last_action,
+    ]
+    if not use_ang_vel:
+        parts.pop(1)
+    return jnp.clip(jnp.concatenate(parts), -100.0, 100.0)
+
+
+def noise_vector(use_ang_vel: bool = True) -> np.ndarray:
+    """Per-element uniform noise amplitude of o_t at noise level 1 ("medium")."""
+    sizes = [(3, 0.0), (3, _NOISE_ANG_VEL), (3, _NOISE_GRAVITY), (12, _NOISE_Q), (12, _NOISE_QD), (12, 0.0)]
+    if not use_ang_vel:
+        sizes.pop(1)
+    return np.concatenate([np.full(n, a, np.float32) for n, a in sizes])
+
+
 def pd_torque(target, q, qd, kp, kd, domain: DomainParams) -> jax.Array:
     """The actuator: PD with randomized gains and motor strength (swap for a learned actuator net)."""
     tau = domain.motor_strength * (kp * domain.kp_factor * (target - q) - kd * domain.kd_factor * qd)
@@ -330,6 +353,8 @@ class Go1Env:
         first = task.step == 0
         feet_vel_w = jnp.where(first, 0.0, (k["feet_pos"] - task.last_feet_pos) / self.dt)
         rot = k["rot"]
+        fatal = self._count_contacts(data, self._fatal_geoms) > 0
+        fallen = (k["base_height"] < cfg.min_base_height) | (k["gravity"][2] > -cfg.max_tilt_cos) | fatal
         quantities = StepQuantities(
             command=task.command,
             lin_vel=k["lin_vel"],
@@ -346,13 +371,14 @@ class Go1Env:
             feet_pos_b=(k["feet_pos"] - data.qpos[:3]) @ rot,
             feet_vel_b=feet_vel_w @ rot,
             collisions=self._count_contacts(data, self._penalty_geoms),
+            fell=(fallen & ~bad).astype(jnp.float32),
             dt=self.dt,
         )
         reward, terms = compute_rewards(quantities, cfg.rewards)
+        if cfg.only_positive_rewards:
+            reward = jnp.maximum(reward, 0.0)
         reward = jnp.where(bad, 0.0, reward)
 
-        fatal = self._count_contacts(data, self._fatal_geoms) > 0
-        fallen = (k["base_height"] < cfg.min_base_height) | (k["gravity"][2] > -cfg.max_tilt_cos) | fatal
         timeout = task.step + 1 >= cfg.episode_steps
         terminated = fallen | bad
         done = terminated | timeout
@@ -456,21 +482,8 @@ class Go1Env:
         cfg = self.config
         k = kin if kin is not None else self._kinematics(data, task)
         key, k_noise = jax.random.split(task.key)
-        cmd = task.command * jnp.asarray(OBS_SCALES["cmd"])
-        parts = [
-            cmd,
-            k["ang_vel"] * OBS_SCALES["ang_vel"],
-            k["gravity"],
-            (k["q"] - C.NOMINAL_Q) * OBS_SCALES["dof_pos"],
-            k["qd"] * OBS_SCALES["dof_vel"],
-            task.last_action,
-        ]
-        noise = [0.0, _NOISE_ANG_VEL, _NOISE_GRAVITY, _NOISE_Q, _NOISE_QD, 0.0]
-        if not cfg.use_ang_vel:
-            parts.pop(1)
-            noise.pop(1)
-        clean = jnp.clip(jnp.concatenate(parts), -100.0, 100.0)
-        scale = jnp.concatenate([jnp.full(p.shape, s) for p, s in zip(parts, noise)]) * self._noise_scale
+        clean = proprio_obs(task.command, k["ang_vel"], k["gravity"], k["q"], k["qd"], task.last_action, cfg.use_ang_vel)
+        scale = jnp.asarray(noise_vector(cfg.use_ang_vel)) * self._noise_scale
         noisy = jnp.clip(clean + scale * jax.random.uniform(k_noise, clean.shape, minval=-1.0, maxval=1.0), -100, 100)
 
         feet_h = k["feet_pos"][:, 2] - terrain_lib.height_at(self.terrain, k["feet_pos"][:, :2]) - C.FOOT_RADIUS

@@ -38,6 +38,7 @@ class StepQuantities:
     feet_pos_b: jax.Array  # [4, 3] foot positions in the base frame (relative to the base)
     feet_vel_b: jax.Array  # [4, 3] foot velocities in the base frame
     collisions: jax.Array  # [] number of thigh/calf terrain contacts
+    fell: jax.Array  # [] 1.0 when this step ends the episode by a fall (not a time-out)
     dt: float = struct.field(pytree_node=False, default=0.02)
 
 
@@ -100,6 +101,10 @@ def _reward_barrier(s: StepQuantities) -> jax.Array:
 
 def _reward_collision(s: StepQuantities) -> jax.Array:
     return s.collisions
+
+
+def _reward_termination(s: StepQuantities) -> jax.Array:
+    return s.fell
 
 
 REWARD_FUNCTIONS = {

@@ -8,6 +8,8 @@ default without a GPU). Every config field can be overridden; ``--help`` lists t
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import json
 import sys
 import time
@@ -17,7 +19,15 @@ import jax
 import numpy as np
 
 from piploco.checkpoint import Checkpointer, CheckpointError, check_resumable, read_config
-from piploco.config import ConfigError, EnvConfig, ModelConfig, PPOConfig, RandomizationConfig, TerrainConfig
+from piploco.config import (
+    ConfigError,
+    EnvConfig,
+    ModelConfig,
+    PPOConfig,
+    RandomizationConfig,
+    RewardScales,
+    TerrainConfig,
+)
 from piploco.trainer import TrainConfig, Trainer
 
 PRESETS = {
@@ -27,6 +37,8 @@ PRESETS = {
             terrain=TerrainConfig(kind="flat"),
             randomization=RandomizationConfig(base_force=0.0, push_vel=0.0),
             noise_level="low",
+            # A fall penalty: with 64 robots, negative per-step totals otherwise teach falling early.
+            rewards=RewardScales(termination=-200.0),
         ),
         ppo=PPOConfig(
             num_envs=64,
@@ -84,6 +96,28 @@ def _mean_over_seeds(metrics: dict) -> dict:
     }
 
 
+_HOST_ONLY = {"num_iterations": 1, "resume": False, "progress": False, "tensorboard": False, "run_dir": "-",
+              "checkpoint_every": 0, "time_limit_s": 0.0, "seed": 0}
+
+
+def programs(config: TrainConfig):
+    """(trainer, jitted init, jitted chunk) for a config, shared by every run whose programs are the same.
+
+    Fields that only steer the host loop (run_dir, resume, iterations, ...) do not enter the key,
+    so a resumed run, a test or a notebook reuses the compiled programs of an earlier run.
+    """
+    return _programs(dataclasses.replace(config, **_HOST_ONLY))
+
+
+@functools.lru_cache(maxsize=8)
+def _programs(config: TrainConfig):
+    trainer = Trainer(config)
+    init, chunk = trainer.init, trainer.run_chunk
+    if config.num_seeds > 1:
+        init, chunk = jax.vmap(init), jax.vmap(chunk, in_axes=(0, None))
+    return trainer, jax.jit(init), jax.jit(chunk, static_argnums=1, donate_argnums=0)
+
+
 class Run:
     """The host loop: jitted chunks, progress bar, TensorBoard, checkpoints, resume."""
 
@@ -101,22 +135,15 @@ class Run:
                 f"{config.run_dir} already holds checkpoints (latest {start}); pass --resume or another --run-dir"
             )
         self.start = start or 0
-        self.trainer = Trainer(config)
+        self.trainer, self._init, self._chunk = programs(config)
         n = config.num_seeds
-        keys = jax.random.split(jax.random.PRNGKey(config.seed), n) if n > 1 else jax.random.PRNGKey(config.seed)
-        init = jax.vmap(self.trainer.init) if n > 1 else self.trainer.init
-        chunk = self.trainer.run_chunk
-        if n > 1:
-            chunk = jax.vmap(chunk, in_axes=(0, None))
-        self._init = jax.jit(init)
-        self._chunk = jax.jit(chunk, static_argnums=1, donate_argnums=0)
-        self._keys = keys
+        self._keys = jax.random.split(jax.random.PRNGKey(config.seed), n) if n > 1 else jax.random.PRNGKey(config.seed)
 
     def initial_state(self):
         if self.config.resume:
             abstract = jax.eval_shape(self._init, self._keys)
             return self.ckpt.restore_state(self.trainer, abstract, self.start)
-        self.ckpt.write_config(self.trainer.config)
+        self.ckpt.write_config(self.config.resolved())
         return self._init(self._keys)
 
     def __call__(self) -> dict:

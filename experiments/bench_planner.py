@@ -1,0 +1,166 @@
+"""Planner benchmark: latency (median, p99) and plans/s of the jitted constrained MPPI.
+
+    python experiments/bench_planner.py [--batches 1 64 256 1024 4096] [--precision highest default]
+                                        [--sweep] [--repeats 30] [--out FILE]
+
+One call plans for ``batch`` robots (``jax.vmap`` of `Planner.plan`) over the NLM Dreamer with the
+paper's [512, 256, 128] networks and Table I settings, under joint-limit, roll/pitch and command
+constraints. Weights are random: the cost does not depend on them. Every jitted function is warmed
+up twice before timing; each timed call ends in ``block_until_ready``. The FLOPs of a plan come from
+`flops_per_plan` (multiply-adds x 2 of every network evaluation); the device's dense matmul rate
+is measured here, at the same matmul precision, on 8192^3 float32 products. ``--sweep`` adds a
+sweep over M (samples) and H (horizon) at batch 1 and 1024.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from piploco.config import ModelConfig
+from piploco.internal_model import InternalModel
+from piploco.planner import (
+    ModelFns,
+    ObsLayout,
+    Planner,
+    PlannerConfig,
+    command_bounds,
+    flops_per_plan,
+    joint_position_limits,
+    roll_pitch_bounds,
+)
+
+OBS, ACT = 45, 12
+
+
+def timed(fn, *args, repeats: int) -> np.ndarray:
+    for _ in range(2):
+        jax.block_until_ready(fn(*args))
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        out.append(time.perf_counter() - t0)
+    return np.asarray(out)
+
+
+def matmul_rate(precision: str, n: int = 8192) -> float:
+    """Measured dense float32 matmul FLOP/s at ``precision`` (n x n times n x n)."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32)
+    with jax.default_matmul_precision(precision):
+        f = jax.jit(lambda x, y: x @ y)
+        t = timed(f, a, b, repeats=10)
+    return 2 * n**3 / float(np.median(t))
+
+
+def make(cfg: PlannerConfig, hidden=(512, 256, 128)):
+    im = InternalModel(ModelConfig(variant="nlm", hidden=hidden), OBS, ACT)
+    params = im.init(jax.random.PRNGKey(0))
+    layout = ObsLayout()
+    cons = [joint_position_limits(layout), roll_pitch_bounds(layout), command_bounds([-2, -2, -1], [2, 2, 1])]
+    planner = Planner(ModelFns(im.dynamics, im.reward, im.value, im.policy), ACT, cfg, cons, layout.set_command)
+    sizes = {
+        "dynamics": (OBS + ACT, *hidden, OBS),
+        "reward": (OBS + ACT, *hidden, 1),
+        "value": (OBS, *hidden, 1),
+        "policy": (OBS, *hidden, ACT),
+    }
+    return planner, params, flops_per_plan(cfg, sizes)
+
+
+def inputs(planner: Planner, batch: int):
+    st = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), planner.init_state())
+    obs = jnp.zeros((batch, OBS)).at[:, 8].set(-1.0)
+    target = jnp.broadcast_to(jnp.array([2.0, 2.0, 0.5]), (batch, 3))
+    keys = jax.random.split(jax.random.PRNGKey(1), batch)
+    return st, obs, target, keys
+
+
+def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: float) -> dict:
+    planner, params, flops = make(cfg)
+    plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))
+    args = inputs(planner, batch)
+    with jax.default_matmul_precision(precision):
+        t = timed(plan, params, *args, repeats=repeats)
+    med = float(np.median(t))
+    rate = flops * batch / med
+    return {
+        "batch": batch,
+        "samples": cfg.num_samples,
+        "horizon": cfg.horizon,
+        "precision": precision,
+        "median_ms": 1e3 * med,
+        "p99_ms": 1e3 * float(np.percentile(t, 99)),
+        "plans_per_s": batch / med,
+        "gflop_per_plan": flops / 1e9,
+        "tflop_per_s": rate / 1e12,
+        "fraction_of_matmul_peak": rate / peak,
+    }
+
+
+def precision_error(cfg: PlannerConfig, precision: str, batch: int = 64) -> float:
+    """Max |first action| difference between ``precision`` and float32 ('highest') plans, same keys."""
+    planner, params, _ = make(cfg)
+    plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))
+    args = inputs(planner, batch)
+    with jax.default_matmul_precision("highest"):
+        ref = plan(params, *args)[0]
+    with jax.default_matmul_precision(precision):
+        got = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))(params, *args)[0]
+    return float(jnp.max(jnp.abs(ref - got)))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 256, 1024, 4096])
+    p.add_argument("--precision", nargs="+", default=["highest", "default"])
+    p.add_argument("--sweep", action="store_true")
+    p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    dev = jax.devices()[0]
+    print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
+    base = PlannerConfig()
+    peaks = {prec: matmul_rate(prec, 8192 if jax.default_backend() == "gpu" else 2048) for prec in args.precision}
+    print("measured matmul TFLOP/s: " + ", ".join(f"{k} {v / 1e12:.1f}" for k, v in peaks.items()), flush=True)
+    errors = {prec: precision_error(base, prec) for prec in args.precision if prec != "highest"}
+    if errors:
+        print("max |first action - float32 plan|: " + ", ".join(f"{k} {v:.2e}" for k, v in errors.items()))
+    rows = []
+    for prec in args.precision:
+        for b in args.batches:
+            rows.append(bench(base, b, prec, args.repeats, peaks[prec]))
+            print(json.dumps(rows[-1]), flush=True)
+    if args.sweep:
+        prec = args.precision[-1]
+        for b in (1, 1024):
+            for m in (100, 250, 1000):
+                rows.append(bench(dataclasses.replace(base, num_samples=m), b, prec, args.repeats, peaks[prec]))
+                print(json.dumps(rows[-1]), flush=True)
+            for h in (5, 20):
+                rows.append(bench(dataclasses.replace(base, horizon=h), b, prec, args.repeats, peaks[prec]))
+                print(json.dumps(rows[-1]), flush=True)
+    head = f"{'batch':>6} {'M':>5} {'H':>3} {'precision':>9} {'median ms':>10} {'p99 ms':>8} {'plans/s':>10} {'TFLOP/s':>8} {'peak %':>7}"
+    print("\n" + head)
+    for r in rows:
+        print(
+            f"{r['batch']:>6} {r['samples']:>5} {r['horizon']:>3} {r['precision']:>9} {r['median_ms']:>10.3f} "
+            f"{r['p99_ms']:>8.3f} {r['plans_per_s']:>10,.0f} {r['tflop_per_s']:>8.2f} "
+            f"{100 * r['fraction_of_matmul_peak']:>6.1f}%"
+        )
+    if args.out:
+        with open(args.out, "w") as f:
+            out = {"device": dev.device_kind, "backend": jax.default_backend(), "jax": jax.__version__}
+            out.update(matmul_tflops={k: v / 1e12 for k, v in peaks.items()}, precision_error=errors, rows=rows)
+            json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,176 @@
+"""Training throughput: piploco's trainer against brax's ``ppo.train`` on the same Go1 env, one run.
+
+    python experiments/bench_train.py [--envs 4096] [--steps 24] [--iterations 10]
+                                      [--variants none nlm] [--no-brax] [--out FILE]
+
+Both train the same piploco `Go1Env` (paper preset: mixed terrain, randomization on) with the
+same robots, rollout length (24), minibatches (4), epochs (5), networks ([512, 256, 128] ELU,
+asymmetric: actor on ``state``, critic on ``privileged_state``) and observation normalization.
+piploco's figure is the median of timed calls of one jitted chunk of ``--iterations`` iterations,
+after two warm-up calls. brax's is its own ``training/sps`` of the second training epoch (the first
+includes compilation), with evaluation off. Env steps per second = robots x steps x iterations / s.
+
+brax 0.14.2's ``ppo.train`` calls ``jax.device_put_replicated`` / ``device_put_sharded``, which
+jax 0.10+ no longer has; this script (not the product) installs a small shim for them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from piploco.config import VARIANTS
+from piploco.train import PRESETS
+from piploco.trainer import Trainer
+
+
+def _shim_device_put() -> None:
+    """jax.device_put_replicated / device_put_sharded for brax, on top of jax.device_put."""
+
+    def sharded(shards, devices):
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("d",))
+        spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("d"))
+        return jax.tree.map(lambda *xs: jax.device_put(jnp.stack(xs), spec), *shards)
+
+    def replicated(x, devices):
+        return sharded([x] * len(devices), devices)
+
+    if not hasattr(jax, "device_put_replicated"):
+        jax.device_put_replicated = replicated
+    if not hasattr(jax, "device_put_sharded"):
+        jax.device_put_sharded = sharded
+
+
+def config(envs: int, steps: int, variant: str):
+    cfg = PRESETS["paper"]
+    ppo = dataclasses.replace(cfg.ppo, num_envs=envs, num_steps=steps)
+    return dataclasses.replace(cfg, ppo=ppo, model=dataclasses.replace(cfg.model, variant=variant))
+
+
+def bench_piploco(envs: int, steps: int, iterations: int, variant: str, repeats: int) -> dict:
+    trainer = Trainer(config(envs, steps, variant))
+    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    chunk = jax.jit(trainer.run_chunk, static_argnums=1, donate_argnums=0)
+    t0 = time.perf_counter()
+    for _ in range(2):
+        ts, _ = chunk(ts, iterations)
+        jax.block_until_ready(ts)
+    warm = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ts, m = chunk(ts, iterations)
+        jax.block_until_ready(ts)
+        times.append(time.perf_counter() - t0)
+    med = float(np.median(times))
+    return {
+        "trainer": "piploco",
+        "variant": variant,
+        "steps_per_s": envs * steps * iterations / med,
+        "median_chunk_s": med,
+        "warmup_s": warm,
+    }
+
+
+def bench_brax(envs: int, steps: int, iterations: int) -> dict:
+    _shim_device_put()
+    from brax.training.agents.ppo import networks as ppo_networks
+    from brax.training.agents.ppo import train as ppo
+    from brax.envs.wrappers.training import VmapWrapper
+
+    cfg = config(envs, steps, "none")
+    p = cfg.ppo
+    from piploco.env import Go1Env
+
+    env = Go1Env(cfg.env)  # resets itself with fresh draws and flags info["truncation"]
+    factory = functools.partial(
+        ppo_networks.make_ppo_networks,
+        policy_hidden_layer_sizes=p.actor_hidden,
+        value_hidden_layer_sizes=p.critic_hidden,
+        activation=jax.nn.elu,
+        policy_obs_key="state",
+        value_obs_key="privileged_state",
+    )
+    per_update = envs * steps
+    seen = []
+
+    def progress(num_steps, metrics):
+        seen.append((num_steps, time.perf_counter(), {k: float(v) for k, v in metrics.items() if np.ndim(v) == 0}))
+
+    t0 = time.perf_counter()
+    ppo.train(
+        environment=env,
+        num_timesteps=2 * iterations * per_update,
+        wrap_env_fn=lambda e, **_: VmapWrapper(e),
+        num_envs=envs,
+        episode_length=cfg.env.episode_steps,
+        unroll_length=steps,
+        batch_size=envs // p.num_minibatches,
+        num_minibatches=p.num_minibatches,
+        num_updates_per_batch=p.num_epochs,
+        learning_rate=p.learning_rate,
+        entropy_cost=p.entropy_coef,
+        discounting=p.gamma,
+        gae_lambda=p.gae_lambda,
+        clipping_epsilon=p.clip,
+        max_grad_norm=p.max_grad_norm,
+        normalize_observations=True,
+        bootstrap_on_timeout=True,
+        network_factory=factory,
+        num_evals=3,
+        run_evals=False,
+        progress_fn=progress,
+        seed=0,
+    )
+    total = time.perf_counter() - t0
+    sps = [m.get("training/sps") for _, _, m in seen if "training/sps" in m]
+    return {
+        "trainer": "brax ppo.train",
+        "variant": "none",
+        "steps_per_s": float(sps[-1]) if sps else float("nan"),
+        "all_sps": sps,
+        "total_s": total,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--envs", type=int, default=4096)
+    ap.add_argument("--steps", type=int, default=24)
+    ap.add_argument("--iterations", type=int, default=10)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--variants", nargs="+", default=["none", "nlm"], choices=list(VARIANTS))
+    ap.add_argument("--no-brax", action="store_true")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    dev = jax.devices()[0]
+    print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
+    rows = []
+    for v in args.variants:
+        rows.append(bench_piploco(args.envs, args.steps, args.iterations, v, args.repeats))
+        print(json.dumps(rows[-1]), flush=True)
+    if not args.no_brax:
+        try:
+            rows.append(bench_brax(args.envs, args.steps, args.iterations))
+        except Exception as e:  # report, keep piploco's figures
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            rows.append({"trainer": "brax ppo.train", "variant": "none", "steps_per_s": float("nan"), "error": msg})
+        print(json.dumps(rows[-1]), flush=True)
+    brax_sps = next((r["steps_per_s"] for r in rows if r["trainer"].startswith("brax")), float("nan"))
+    print(f"\n{'trainer':>15} {'variant':>8} {'steps/s':>12} {'vs brax':>8}")
+    for r in rows:
+        print(f"{r['trainer']:>15} {r['variant']:>8} {r['steps_per_s']:>12,.0f} {r['steps_per_s'] / brax_sps:>7.2f}x")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"device": dev.device_kind, "jax": jax.__version__, "envs": args.envs, "rows": rows}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,143 @@
+"""Sim deployment: drive the MJX Go1 with the planner (or a policy) in closed loop and record it all.
+
+``closed_loop(env, controller, target, key, steps, num_envs)`` holds every robot's command at
+``target``, runs ``controller`` on its observations and records, per step: the observation, the
+action, the command the controller chose, its dream (the planner's predicted trajectory), the
+value of every named deployment constraint on the *real* next observation, roll and pitch, joint
+positions, falls, and ``qpos`` for a video. One jitted ``lax.scan``; ``num_envs`` robots at once.
+
+Controllers share one signature, ``act(carry, obs_dict, target [n, 3], key) -> (action, command,
+carry, dream)``:
+
+* `planner_controller`: constrained MPPI over the NLM Dreamer (the same functions training uses);
+* `cloned_policy_controller`: the Dreamer's cloned policy pi_theta alone (the planner's warm start);
+* `expert_controller`: the trained PPO actor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from piploco.config import EnvConfig
+from piploco.env import Go1Env
+from piploco.planner import Constraint, ModelFns, ObsLayout, Planner, PlannerConfig
+from piploco.trainer import Trainer
+
+
+class Controller(NamedTuple):
+    init: Callable[[int], object]
+    act: Callable
+
+
+def deployment_config(env: EnvConfig) -> EnvConfig:
+    """The env config with commands held by the caller: no resampling, no heading mode, no curriculum."""
+    commands = dataclasses.replace(
+        env.commands, heading_command=False, resample_time=1e6, curriculum=False, zero_below=0.0
+    )
+    return dataclasses.replace(env, commands=commands, auto_reset=True)
+
+
+def layout_of(trainer: Trainer) -> ObsLayout:
+    return ObsLayout(use_ang_vel=trainer.config.env.use_ang_vel)
+
+
+def dreamer_fns(trainer: Trainer) -> ModelFns:
+    """The NLM Dreamer's (dynamics, reward, value, cloned policy), the very functions trained."""
+    im = trainer.im
+    if im.cfg.variant != "nlm":
+        raise ValueError(f"the planner plans over the NLM Dreamer; this run trained {im.cfg.variant!r}")
+    return ModelFns(im.dynamics, im.reward, im.value, im.policy)
+
+
+def make_planner(trainer: Trainer, config: PlannerConfig | None = None, constraints=(), **kw) -> Planner:
+    layout = layout_of(trainer)
+    return Planner(
+        dreamer_fns(trainer), trainer.action_size, config, constraints=constraints, set_command=layout.set_command, **kw
+    )
+
+
+def planner_controller(planner: Planner, params_im) -> Controller:
+    plan = jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0))
+
+    def init(n):
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), planner.init_state())
+
+    def act(carry, obs, target, key):
+        keys = jax.random.split(key, target.shape[0])
+        action, command, carry, info = plan(params_im, carry, obs["state"], target, keys)
+        return action, command, carry, info["dream"]
+
+    return Controller(init, act)
+
+
+def cloned_policy_controller(trainer: Trainer, params_im) -> Controller:
+    layout, fns = layout_of(trainer), dreamer_fns(trainer)
+
+    def act(carry, obs, target, key):
+        o = jax.vmap(layout.set_command)(obs["state"], target)
+        action = jax.vmap(fns.policy, in_axes=(None, 0))(params_im, o)
+        return action, target, carry, o[:, None]
+
+    return Controller(lambda n: jnp.zeros(()), act)
+
+
+def expert_controller(trainer: Trainer, policy: dict) -> Controller:
+    layout, actor = layout_of(trainer), trainer.make_policy(**policy)
+
+    def act(carry, obs, target, key):
+        obs = dict(obs, state=jax.vmap(layout.set_command)(obs["state"], target))
+        return actor(obs, key), target, carry, obs["state"][:, None]
+
+    return Controller(lambda n: jnp.zeros(()), act)
+
+
+def closed_loop(
+    env: Go1Env,
+    controller: Controller,
+    target: jax.Array,
+    key: jax.Array,
+    steps: int,
+    num_envs: int = 1,
+    constraints: Mapping[str, Constraint] | None = None,
+) -> dict[str, jax.Array]:
+    """Run ``steps`` policy steps; returns time-major records (see the module docstring)."""
+    constraints = dict(constraints or {})
+    layout = ObsLayout(use_ang_vel=env.config.use_ang_vel)
+    target = jnp.broadcast_to(jnp.asarray(target, jnp.float32), (num_envs, 3))
+    k_reset, key = jax.random.split(key)
+    state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+    hold = lambda s: s.replace(task=s.task.replace(command=target))  # noqa: E731
+    state = hold(state)
+
+    def step(carry, k):
+        state, c = carry
+        action, command, c, dream = controller.act(c, state.obs, target, k)
+        nxt = hold(jax.vmap(env.step)(state, action))
+        o_next = nxt.obs["privileged_state"][:, : env.config.obs_size]  # the noise-free o_{t+1}
+        g = o_next[:, layout.gravity]
+        rec = {
+            "obs": state.obs["state"],
+            "next_obs": o_next,
+            "action": action,
+            "command": command,
+            "dream": dream,
+            "velocity": nxt.obs["velocity"],
+            "yaw_rate": nxt.pipeline_state.qvel[:, 5],
+            "roll": jnp.arctan2(g[:, 1], -g[:, 2]),
+            "pitch": jnp.arctan2(g[:, 0], -g[:, 2]),
+            "q": nxt.pipeline_state.qpos[:, 7:],
+            "qpos": nxt.pipeline_state.qpos,
+            "fall": nxt.metrics["episode/fall"],
+            "reward": nxt.reward,
+        }
+        for name, con in constraints.items():
+            rec[f"constraint/{name}"] = jax.vmap(lambda o, a, nu: jnp.max(con(o, a, nu)))(o_next, action, command)
+        return (nxt, c), rec
+
+    _, records = jax.lax.scan(step, (state, controller.init(num_envs)), jax.random.split(key, steps))
+    return records

@@ -1,0 +1,300 @@
+"""``python -m piploco.evaluate RUN_DIR``: how well a trained policy walks, in MJX and in MuJoCo C.
+
+Figures (every robot drives its own random commands from the config's initial ranges, resampled
+every ``commands.resample_time``; steps within ``settle_s`` of a new xy command are left out of the
+tracking errors, and so are steps that end an episode):
+
+* ``lin_rmse``: sqrt(mean |v_xy - cmd_xy|^2) of the base-frame velocity (m/s);
+* ``yaw_rmse``: sqrt(mean (w_z - cmd_wz)^2) (rad/s);
+* ``fall_rate``: fraction of robots that fell (trunk/hip contact, tilt or height) at least once in
+  the rollout (default 20 s, one episode);
+* ``terrain_level``: mean terrain row of the robots during the rollout; and, for a run with a
+  terrain curriculum, ``training_terrain_level``, the curriculum's mean level in the checkpoint.
+
+``--sim2sim`` runs the same policy on the same MJCF in MuJoCo's C engine (``mujoco.mj_step``, one
+robot on flat ground, CPU, nominal dynamics) and reports the same tracking and fall figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from piploco.checkpoint import Checkpointer, CheckpointError, _restore_abstract, load_policy, read_config
+from piploco.config import ConfigError, RandomizationConfig, TerrainConfig
+from piploco.env import Go1Env, proprio_obs, quat_to_mat, wrap_to_pi, yaw_of
+from piploco.go1 import constants as C
+from piploco.trainer import TrainConfig, Trainer
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation of a run directory's latest checkpoint."""
+
+    run_dir: str = "runs/paper"
+    """The training run (config.json and checkpoints/)."""
+    num_envs: int = 1024
+    """Robots rolled out in MJX."""
+    seconds: float = 20.0
+    """Rollout length (s)."""
+    terrain: Literal["train", "flat"] = "flat"
+    """'flat' ground, or the terrain the run trained on."""
+    randomization: Literal["train", "off"] = "train"
+    """Keep the run's domain randomization and pushes, or evaluate on nominal dynamics."""
+    settle_s: float = 1.0
+    """Seconds after a new xy command left out of the tracking errors."""
+    seed: int = 1
+    """Evaluation seed (commands, spawns, noise)."""
+    video: str = ""
+    """Write a video (.mp4 or .gif) of the first robots; empty for none."""
+    video_robots: int = 2
+    """Robots side by side in the video."""
+    video_seconds: float = 6.0
+    """Length of the video (s)."""
+    sim2sim: bool = False
+    """Also run the policy in MuJoCo's C engine (one robot, flat, nominal dynamics)."""
+    sim2sim_episodes: int = 4
+    """Episodes for sim2sim (each of ``seconds``, a fresh command every resample_time)."""
+    json: str = ""
+    """Write the figures to this JSON file too."""
+
+    def validate(self) -> None:
+        _check = _require
+        _check(self.num_envs >= 1, f"num_envs must be >= 1, got {self.num_envs}")
+        _check(self.seconds > 0 and self.video_seconds > 0, "seconds and video_seconds must be > 0")
+        _check(self.settle_s >= 0, f"settle_s must be >= 0, got {self.settle_s}")
+        _check(1 <= self.video_robots <= self.num_envs, "video_robots must be in 1..num_envs")
+        _check(self.sim2sim_episodes >= 1, "sim2sim_episodes must be >= 1")
+        if self.video:
+            _check(Path(self.video).suffix.lower() in (".mp4", ".gif"), f"video must end in .mp4 or .gif: {self.video}")
+            _check(Path(self.video).absolute().parent.is_dir(), f"folder of {self.video} does not exist")
+        _check(Path(self.run_dir).is_dir(), f"run directory {self.run_dir} does not exist")
+
+
+def _require(ok: bool, msg: str) -> None:
+    if not ok:
+        raise ConfigError(msg)
+
+
+def eval_train_config(config: TrainConfig, ev: EvalConfig) -> TrainConfig:
+    """The run's config with the evaluation's robots, terrain and randomization."""
+    env = config.env
+    if ev.terrain == "flat":
+        env = dataclasses.replace(env, terrain=TerrainConfig(kind="flat"))
+    if ev.randomization == "off":
+        env = dataclasses.replace(env, randomization=RandomizationConfig(enabled=False))
+    commands = dataclasses.replace(env.commands, curriculum=False)
+    env = dataclasses.replace(env, commands=commands, auto_reset=True)
+    return dataclasses.replace(config, env=env, ppo=dataclasses.replace(config.ppo, num_envs=ev.num_envs))
+
+
+def make_rollout(trainer: Trainer, policy: dict, steps: int, settle_steps: int, record: int = 0):
+    """A jitted ``rollout(key) -> (sums, qpos [T, record, nq])`` of the deterministic policy."""
+    env: Go1Env = trainer.env
+    act = trainer.make_policy(**policy)
+    n = trainer.config.ppo.num_envs
+
+    def run(key):
+        k_reset, key = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+
+        def step(carry, _):
+            state, since, fell = carry
+            cmd = state.task.command
+            nxt = jax.vmap(env.step)(state, act(state.obs, key))
+            changed = jnp.any(jnp.abs(nxt.task.command[:, :2] - cmd[:, :2]) > 1e-6, -1) | (nxt.info["first_step"] > 0)
+            valid = (since >= settle_steps) & (nxt.done == 0)
+            vel = nxt.obs["velocity"]
+            ang = nxt.pipeline_state.qvel[:, 5]
+            lin_err = jnp.sum(jnp.square(vel[:, :2] - cmd[:, :2]), -1)
+            yaw_err = jnp.square(ang - cmd[:, 2])
+            out = {
+                "lin_sq": jnp.sum(lin_err * valid),
+                "yaw_sq": jnp.sum(yaw_err * valid),
+                "count": jnp.sum(valid),
+                "level": jnp.mean(nxt.metrics["terrain_level"]),
+                "nan": jnp.sum(nxt.metrics["nan_resets"]),
+            }
+            fell = fell | (nxt.metrics["episode/fall"] > 0)
+            since = jnp.where(changed, 0, since + 1)
+            return (nxt, since, fell), (out, nxt.pipeline_state.qpos[:record])
+
+        init = (state, jnp.zeros(n, jnp.int32), jnp.zeros(n, bool))
+        (_, _, fell), (per_step, qpos) = jax.lax.scan(step, init, None, length=steps)
+        sums = {k: jnp.sum(v) for k, v in per_step.items() if k != "level"}
+        sums["level"] = jnp.mean(per_step["level"])
+        sums["falls"] = jnp.sum(fell)
+        return sums, qpos
+
+    return jax.jit(run)
+
+
+def figures(sums: dict, num_envs: int) -> dict:
+    count = max(float(sums["count"]), 1.0)
+    return {
+        "lin_rmse": float(np.sqrt(float(sums["lin_sq"]) / count)),
+        "yaw_rmse": float(np.sqrt(float(sums["yaw_sq"]) / count)),
+        "fall_rate": float(sums["falls"]) / num_envs,
+        "terrain_level": float(sums["level"]),
+        "nan_resets": int(sums["nan"]),
+        "tracked_steps": int(count),
+    }
+
+
+class Sim2Sim:
+    """The policy on the same MJCF in MuJoCo's C engine: one robot, flat ground, nominal dynamics."""
+
+    def __init__(self, trainer: Trainer, policy: dict):
+        cfg = trainer.config.env
+        self.cfg = cfg
+        self.env = Go1Env(dataclasses.replace(cfg, terrain=TerrainConfig(kind="flat")))
+        self.model = self.env.mj_model
+        self.data = mujoco.MjData(self.model)
+        self.act = jax.jit(trainer.make_policy(**policy))
+        self.obs = jax.jit(self._obs)
+        self.command = jax.jit(self.env.sample_command)
+        self.priv_size = trainer.priv_size
+        self.qpos: list[np.ndarray] = []
+
+    def _obs(self, qpos, qvel, command, last_action):
+        rot = quat_to_mat(qpos[3:7] / jnp.linalg.norm(qpos[3:7]))
+        gravity = rot.T @ jnp.array([0.0, 0.0, -1.0])
+        o = proprio_obs(command, qvel[3:6], gravity, qpos[7:], qvel[6:], last_action, self.cfg.use_ang_vel)
+        return o, rot.T @ qvel[:3], yaw_of(rot)
+
+    def episode(self, key: jax.Array, steps: int, settle_steps: int, record: bool = False) -> dict:
+        cfg, m, d = self.cfg, self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[2], d.qpos[3], d.qpos[7:] = C.START_HEIGHT, 1.0, C.NOMINAL_Q
+        mujoco.mj_forward(m, d)
+        vx_range = jnp.asarray(cfg.commands.vx_range, jnp.float32)
+        resample = max(int(round(cfg.commands.resample_time / cfg.dt)), 1)
+        last_action = np.zeros(C.NUM_JOINTS, np.float32)
+        history = None
+        lin_sq = yaw_sq = 0.0
+        count, since, fell = 0, 0, False
+        for t in range(steps):
+            if t % resample == 0:
+                key, k = jax.random.split(key)
+                command, heading = (np.asarray(x) for x in self.command(k, vx_range))
+                since = 0
+            o, _, yaw = (np.asarray(x) for x in self.obs(d.qpos, d.qvel, command, last_action))
+            if cfg.commands.heading_command:
+                command = command.copy()
+                command[2] = np.clip(0.5 * float(wrap_to_pi(heading - yaw)), -2.0, 2.0)
+                o = np.asarray(self.obs(d.qpos, d.qvel, command, last_action)[0])
+            history = np.repeat(o[None], cfg.history_len, 0) if history is None else np.concatenate([o[None], history[:-1]])
+            obs = {
+                "state": o[None],
+                "history": history[None],
+                "privileged_state": np.zeros((1, self.priv_size), np.float32),
+                "velocity": np.zeros((1, 3), np.float32),
+            }
+            action = np.clip(np.asarray(self.act(obs, key))[0], -cfg.clip_actions, cfg.clip_actions)
+            target = C.NOMINAL_Q + cfg.action_scale * action
+            for _ in range(cfg.substeps):
+                tau = cfg.kp * (target - d.qpos[7:]) - cfg.kd * d.qvel[6:]
+                d.ctrl[:] = np.clip(tau, -C.TORQUE_LIMIT, C.TORQUE_LIMIT)
+                mujoco.mj_step(m, d)
+            last_action = action.astype(np.float32)
+            if record:
+                self.qpos.append(d.qpos.copy())
+            _, vel, _ = (np.asarray(x) for x in self.obs(d.qpos, d.qvel, command, last_action))
+            rot = np.asarray(quat_to_mat(d.qpos[3:7] / np.linalg.norm(d.qpos[3:7])))
+            if d.qpos[2] < cfg.min_base_height or -rot[2, 2] > -cfg.max_tilt_cos or not np.all(np.isfinite(d.qpos)):
+                fell = True
+                break
+            if since >= settle_steps:
+                lin_sq += float(np.sum((vel[:2] - command[:2]) ** 2))
+                yaw_sq += float((d.qvel[5] - command[2]) ** 2)
+                count += 1
+            since += 1
+        return {"lin_sq": lin_sq, "yaw_sq": yaw_sq, "count": count, "falls": int(fell), "level": 0.0, "nan": 0}
+
+
+def training_terrain_level(run_dir: str, config: TrainConfig) -> float | None:
+    """The terrain curriculum's mean level in the latest training checkpoint (None on flat ground)."""
+    if config.env.terrain.kind == "flat" or not config.env.terrain.curriculum:
+        return None
+    trainer = Trainer(config)
+    abstract = _restore_abstract(trainer, config)
+    ts = Checkpointer(run_dir).restore_state(trainer, abstract)
+    return float(np.mean(np.asarray(ts.env_state.task.level)))
+
+
+def evaluate(ev: EvalConfig) -> dict:
+    ev.validate()
+    saved = read_config(ev.run_dir)
+    trainer, policy = load_policy(ev.run_dir, lambda c: eval_train_config(c, ev))
+    dt = trainer.config.env.dt
+    steps = max(int(round(ev.seconds / dt)), 1)
+    settle = int(round(ev.settle_s / dt))
+    record = ev.video_robots if ev.video else 0
+    sums, qpos = make_rollout(trainer, policy, steps, settle, record)(jax.random.PRNGKey(ev.seed))
+    out = {"mjx": figures(jax.device_get(sums), ev.num_envs)}
+    out["mjx"]["robots"], out["mjx"]["seconds"] = ev.num_envs, ev.seconds
+    level = training_terrain_level(ev.run_dir, saved)
+    if level is not None:
+        out["training_terrain_level"] = level
+    if ev.video:
+        from piploco.render import render_rollout
+
+        keep = min(int(round(ev.video_seconds / dt)), steps)
+        render_rollout(trainer.env.mj_model, np.asarray(qpos)[:keep], ev.video, dt, every=2)
+        out["video"] = ev.video
+    if ev.sim2sim:
+        sim = Sim2Sim(trainer, policy)
+        keys = jax.random.split(jax.random.PRNGKey(ev.seed + 1), ev.sim2sim_episodes)
+        eps = [sim.episode(k, steps, settle) for k in keys]
+        total = {k: sum(e[k] for e in eps) for k in eps[0]}
+        total["level"] = 0.0
+        out["sim2sim"] = figures(total, ev.sim2sim_episodes)
+        out["sim2sim"]["episodes"] = ev.sim2sim_episodes
+        del out["sim2sim"]["terrain_level"]
+    out["config"] = dataclasses.asdict(ev)
+    if ev.json:
+        Path(ev.json).write_text(json.dumps(out, indent=2))
+    return out
+
+
+def print_figures(out: dict) -> None:
+    rows = []
+    for name in ("mjx", "sim2sim"):
+        if name in out:
+            f = out[name]
+            rows.append(
+                f"{name:8s} lin RMSE {f['lin_rmse']:.3f} m/s  yaw RMSE {f['yaw_rmse']:.3f} rad/s  "
+                f"fall rate {100 * f['fall_rate']:.1f} %" + (f"  level {f['terrain_level']:.2f}" if name == "mjx" else "")
+            )
+    if "training_terrain_level" in out:
+        rows.append(f"training curriculum mean terrain level {out['training_terrain_level']:.2f}")
+    print("\n".join(rows))
+
+
+def main(argv: list[str] | None = None) -> int:
+    import tyro
+
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and not argv[0].startswith("-"):
+        argv = ["--run-dir", argv[0], *argv[1:]]
+    try:
+        ev = tyro.cli(EvalConfig, args=argv, description="Evaluate a piploco run's latest checkpoint.")
+        out = evaluate(ev)
+    except (ConfigError, CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print_figures(out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

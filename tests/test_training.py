@@ -1,0 +1,150 @@
+"""Go1 training end to end on the CPU: learning, checkpoints, bit-exact resume, faults, evaluation.
+
+Every run here shares one config, so `piploco.train.programs` compiles its programs once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from piploco.checkpoint import CheckpointError, load_policy
+from piploco.evaluate import EvalConfig, evaluate
+from piploco.train import PRESETS, Run, main, programs
+
+ITERS = 40
+
+
+def tiny(run_dir, **kw):
+    cfg = PRESETS["cpu"]
+    ppo = dataclasses.replace(cfg.ppo, num_envs=32, actor_hidden=(64, 64), critic_hidden=(64, 64))
+    model = dataclasses.replace(cfg.model, horizon=2, hidden=(64, 64))
+    base = dict(
+        ppo=ppo,
+        model=model,
+        num_iterations=ITERS,
+        log_every=10,
+        checkpoint_every=20,
+        run_dir=str(run_dir),
+        progress=False,
+        tensorboard=False,
+    )
+    base.update(kw)
+    return dataclasses.replace(cfg, **base)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("run") / "a"
+    summary = Run(tiny(run_dir))()
+    return run_dir, summary
+
+
+def _final_state(run_dir, cfg):
+    run = Run(dataclasses.replace(cfg, resume=True))
+    return run.initial_state()
+
+
+def test_tiny_go1_run_improves_without_recompiling(trained):
+    run_dir, summary = trained
+    history = json.loads((run_dir / "history.json").read_text())
+    assert [h["iteration"] for h in history] == [10, 20, 30, 40]
+    first, last = history[0]["reward/total"], history[-1]["reward/total"]
+    # Per-step reward rises as the policy learns to stay up and move smoothly (measured: ~-0.030 -> ~-0.010).
+    assert last > first + 0.005, (first, last)
+    assert history[-1]["train/action_std"] < history[0]["train/action_std"]
+    _, _, chunk = programs(tiny(run_dir))
+    assert chunk._cache_size() == 1  # one program for all four chunks
+    assert summary["iterations"] == ITERS and (run_dir / "summary.json").is_file()
+
+
+def test_kill_and_resume_reproduces_the_uninterrupted_run_exactly(trained, tmp_path):
+    run_a, _ = trained
+    run_b = tmp_path / "b"
+    Run(tiny(run_b, num_iterations=20))()  # "killed" after its checkpoint at 20
+    Run(tiny(run_b, resume=True))()
+    a = _final_state(run_a, tiny(run_a))
+    b = _final_state(run_b, tiny(run_b))
+    leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(leaves_a) == len(leaves_b)
+    for x, y in zip(leaves_a, leaves_b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    ha = json.loads((run_a / "history.json").read_text())[-1]
+    hb = json.loads((run_b / "history.json").read_text())[-1]
+    assert ha["reward/total"] == hb["reward/total"] and ha["train/kl"] == hb["train/kl"]
+
+
+def test_policy_loader_and_checkpoint_errors(trained, tmp_path):
+    run_dir, _ = trained
+    trainer, policy = load_policy(run_dir)
+    act = trainer.make_policy(**policy)
+    env = trainer.env
+    state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+    assert act(state.obs, jax.random.PRNGKey(0)).shape == (2, 12)
+
+    with pytest.raises(CheckpointError, match="not a piploco run directory"):
+        load_policy(tmp_path)
+    with pytest.raises(CheckpointError, match="already holds checkpoints"):
+        Run(tiny(run_dir))
+    with pytest.raises(CheckpointError, match="config differs"):
+        Run(tiny(run_dir, resume=True, seed=3))
+    # A checkpoint written by another network shape: one clear line, nothing compiled.
+    cfg = json.loads((run_dir / "config.json").read_text())
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "checkpoints").symlink_to(run_dir / "checkpoints")
+    cfg["ppo"]["actor_hidden"] = [32, 32]
+    (other / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError) as err:
+        load_policy(other)
+    assert "\n" not in str(err.value)
+    assert main(["--preset", "cpu", "--ppo.num-envs", "-3"]) == 2
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(trained, tmp_path, capsys):
+    run_b = tmp_path / "nan"
+    run = Run(tiny(run_b, num_iterations=30))
+    chunk = run._chunk
+
+    def poisoned(ts, n):
+        ts, metrics = chunk(ts, n)
+        if int(ts.iteration) > 20:
+            metrics = dict(metrics, **{"train/policy_loss": metrics["train/policy_loss"] * np.nan})
+        return ts, metrics
+
+    run._chunk = poisoned
+    with pytest.raises(SystemExit):
+        run()
+    assert "non-finite" in capsys.readouterr().err
+    assert run.ckpt.latest_step() == 20
+
+
+def test_evaluate_mjx_sim2sim_and_video(trained, tmp_path):
+    run_dir, _ = trained
+    video = tmp_path / "walk.gif"
+    out = evaluate(
+        EvalConfig(
+            run_dir=str(run_dir),
+            num_envs=8,
+            seconds=2.0,
+            video=str(video),
+            video_robots=2,
+            video_seconds=0.5,
+            sim2sim=True,
+            sim2sim_episodes=1,
+            json=str(tmp_path / "eval.json"),
+        )
+    )
+    for name in ("mjx", "sim2sim"):
+        f = out[name]
+        assert np.isfinite(f["lin_rmse"]) and 0 <= f["lin_rmse"] < 5 and 0 <= f["yaw_rmse"] < 5
+        assert 0.0 <= f["fall_rate"] <= 1.0 and f["tracked_steps"] > 0
+    assert video.stat().st_size > 1000
+    assert json.loads(Path(tmp_path / "eval.json").read_text())["mjx"]["robots"] == 8
+    with pytest.raises(Exception, match="must end in"):
+        evaluate(EvalConfig(run_dir=str(run_dir), video=str(tmp_path / "x.avi")))
