@@ -2,6 +2,7 @@
 
     python experiments/bench_env.py [--envs 1024 4096 8192 32768] [--terrain flat mixed]
                                     [--randomization on off] [--steps 20] [--repeats 5] [--out FILE]
+                                    [--solver-iterations 4] [--physics-only]
 
 Random actions in U(-1, 1); each timed call is one jitted ``lax.scan`` of ``--steps`` policy steps
 (4 physics substeps each) of every robot. Warm-up runs twice before timing; medians are reported.
@@ -21,11 +22,26 @@ from piploco.config import EnvConfig, RandomizationConfig, TerrainConfig
 from piploco.env import Go1Env
 
 
-def bench(num_envs: int, terrain: str, randomization: bool, steps: int, repeats: int) -> dict:
-    cfg = EnvConfig(terrain=TerrainConfig(kind=terrain), randomization=RandomizationConfig(enabled=randomization))
+def bench(
+    num_envs: int, terrain: str, randomization: bool, steps: int, repeats: int, solver_iterations: int = 4,
+    physics_only: bool = False,
+) -> dict:
+    cfg = EnvConfig(
+        terrain=TerrainConfig(kind=terrain),
+        randomization=RandomizationConfig(enabled=randomization),
+        solver_iterations=solver_iterations,
+    )
     env = Go1Env(cfg)
     reset = jax.jit(jax.vmap(env.reset))
-    vstep = jax.vmap(env.step)
+    if physics_only:  # PD + 4 mjx.step only: no observations, rewards, terrain scan or resets
+
+        def one(state, a):
+            data, _ = env.physics(state.pipeline_state, a, state.task)
+            return state.replace(pipeline_state=data)
+
+        vstep = jax.vmap(one)
+    else:
+        vstep = jax.vmap(env.step)
 
     @jax.jit
     def run(state, key):
@@ -54,6 +70,8 @@ def bench(num_envs: int, terrain: str, randomization: bool, steps: int, repeats:
     return {
         "num_envs": num_envs,
         "terrain": terrain,
+        "solver_iterations": solver_iterations,
+        "physics_only": physics_only,
         "randomization": randomization,
         "steps_per_s": num_envs * steps / med,
         "median_call_s": med,
@@ -70,6 +88,8 @@ def main() -> None:
     p.add_argument("--randomization", nargs="+", default=["on", "off"], choices=["on", "off"])
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--solver-iterations", type=int, default=4)
+    p.add_argument("--physics-only", action="store_true", help="time PD + mjx.step alone (where the time goes)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")
@@ -77,10 +97,12 @@ def main() -> None:
     for terrain in args.terrain:
         for rand in args.randomization:
             for n in args.envs:
-                r = bench(n, terrain, rand == "on", args.steps, args.repeats)
+                r = bench(n, terrain, rand == "on", args.steps, args.repeats, args.solver_iterations, args.physics_only)
                 rows.append(r)
                 print(json.dumps(r), flush=True)
-    print(f"\n{'envs':>7} {'terrain':>7} {'rand':>5} {'steps/s':>12} {'peak GiB':>9} {'warmup s':>9}")
+    mode = "physics only" if args.physics_only else "full env step"
+    print(f"\n{mode}, solver iterations {args.solver_iterations}")
+    print(f"{'envs':>7} {'terrain':>7} {'rand':>5} {'steps/s':>12} {'peak GiB':>9} {'warmup s':>9}")
     for r in rows:
         print(
             f"{r['num_envs']:>7} {r['terrain']:>7} {str(r['randomization']):>5} {r['steps_per_s']:>12,.0f} "

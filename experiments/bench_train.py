@@ -9,6 +9,8 @@ asymmetric: actor on ``state``, critic on ``privileged_state``) and observation 
 piploco's figure is the median of timed calls of one jitted chunk of ``--iterations`` iterations,
 after two warm-up calls. brax's is its own ``training/sps`` of the second training epoch (the first
 includes compilation), with evaluation off. Env steps per second = robots x steps x iterations / s.
+brax runs the env under its own wrappers (EpisodeWrapper + AutoResetWrapper, which restores a
+cached first state), as a brax user would; piploco's trainer uses the env's own fresh-draw reset.
 
 brax 0.14.2's ``ppo.train`` calls ``jax.device_put_replicated`` / ``device_put_sharded``, which
 jax 0.10+ no longer has; this script (not the product) installs a small shim for them.
@@ -48,6 +50,31 @@ def _shim_device_put() -> None:
         jax.device_put_sharded = sharded
 
 
+class BraxObs:
+    """The Go1 env with only the flat obs entries brax's normalizer takes ('state', 'privileged_state')."""
+
+    KEYS = ("state", "privileged_state")
+
+    def __init__(self, env):
+        self.env = env
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    @property
+    def observation_size(self):
+        return {k: v for k, v in self.env.observation_size.items() if k in self.KEYS}
+
+    def _keep(self, state):
+        return state.replace(obs={k: state.obs[k] for k in self.KEYS})
+
+    def reset(self, key):
+        return self._keep(self.env.reset(key))
+
+    def step(self, state, action):
+        return self._keep(self.env.step(state, action))  # the env's step never reads state.obs
+
+
 def config(envs: int, steps: int, variant: str):
     cfg = PRESETS["paper"]
     ppo = dataclasses.replace(cfg.ppo, num_envs=envs, num_steps=steps)
@@ -83,13 +110,13 @@ def bench_brax(envs: int, steps: int, iterations: int) -> dict:
     _shim_device_put()
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo
-    from brax.envs.wrappers.training import VmapWrapper
 
     cfg = config(envs, steps, "none")
     p = cfg.ppo
     from piploco.env import Go1Env
 
-    env = Go1Env(cfg.env)  # resets itself with fresh draws and flags info["truncation"]
+    # brax wraps the env its own way (EpisodeWrapper + AutoResetWrapper): the env leaves resets to it.
+    env = BraxObs(Go1Env(dataclasses.replace(cfg.env, auto_reset=False)))
     factory = functools.partial(
         ppo_networks.make_ppo_networks,
         policy_hidden_layer_sizes=p.actor_hidden,
@@ -107,8 +134,7 @@ def bench_brax(envs: int, steps: int, iterations: int) -> dict:
     t0 = time.perf_counter()
     ppo.train(
         environment=env,
-        num_timesteps=2 * iterations * per_update,
-        wrap_env_fn=lambda e, **_: VmapWrapper(e),
+        num_timesteps=3 * iterations * per_update,
         num_envs=envs,
         episode_length=cfg.env.episode_steps,
         unroll_length=steps,
@@ -122,9 +148,9 @@ def bench_brax(envs: int, steps: int, iterations: int) -> dict:
         clipping_epsilon=p.clip,
         max_grad_norm=p.max_grad_norm,
         normalize_observations=True,
-        bootstrap_on_timeout=True,
+        bootstrap_on_timeout=False,  # brax masks truncated steps in its loss instead
         network_factory=factory,
-        num_evals=3,
+        num_evals=4,  # three training epochs: the first compiles, a second may retrace; the last is timed
         run_evals=False,
         progress_fn=progress,
         seed=0,

@@ -221,6 +221,10 @@ class Go1Env:
         zero = jnp.zeros(())
         metrics = self._zero_metrics()
         info = {"truncation": zero, "first_step": jnp.ones(())}
+        if not self.config.auto_reset:
+            # For wrappers that reset by restoring the first state (brax's AutoResetWrapper restores
+            # pipeline_state and obs): the task is restored from here on the step after a done.
+            info.update(first_task=task, needs_reset=zero)
         return EnvState(data, obs, zero, zero, task, metrics, info)
 
     def sample_domain(self, key: jax.Array) -> DomainParams:
@@ -338,6 +342,9 @@ class Go1Env:
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         cfg = self.config
         task = state.task
+        if not cfg.auto_reset:
+            first_task = state.info["first_task"].replace(key=task.key)
+            task = jax.tree.map(lambda a, b: jnp.where(state.info["needs_reset"] > 0, a, b), first_task, task)
         key, k_perturb, k_cmd, k_reset = jax.random.split(task.key, 4)
         action = jnp.clip(action, -cfg.clip_actions, cfg.clip_actions)
         data, task = self._perturb(state.pipeline_state, task, k_perturb)
@@ -425,6 +432,8 @@ class Go1Env:
         info = dict(state.info)
         info["truncation"] = (timeout & ~terminated).astype(jnp.float32)
         info["first_step"] = reset_flag.astype(jnp.float32)
+        if not cfg.auto_reset:
+            info["needs_reset"] = done.astype(jnp.float32)
         return state.replace(
             pipeline_state=data,
             obs=obs,
