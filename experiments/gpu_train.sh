@@ -19,7 +19,7 @@ cp runs/nlm/summary.json "$OUT/nlm_summary.json"; cp runs/himloco/summary.json "
 unset XLA_PYTHON_CLIENT_MEM_FRACTION
 E="python3 -m piploco.evaluate --num-envs 1024 --seconds 20"
 $E runs/nlm --sim2sim --sim2sim-episodes 4 --json "$OUT/eval_nlm_flat.json" 2>&1 | grep -v -i warp | tail -3
-$E runs/nlm --terrain train --json "$OUT/eval_nlm_mixed.json" 2>&1 | grep -v -i warp | tail -3
+
 $E runs/himloco --json "$OUT/eval_himloco_flat.json" 2>&1 | grep -v -i warp | tail -3
-python3 experiments/extreme_command.py runs/nlm --out "$OUT" 2>&1 | grep -v -i warp | tail -5
-tar czf "$OUT/nlm_run.tgz" -C runs nlm/config.json nlm/checkpoints 2>/dev/null
+timeout 200 python3 experiments/extreme_command.py runs/nlm --out "$OUT" 2>&1 | grep -v -i warp | tail -5
+(cd runs && tar czf "$OUT/nlm_policy.tgz" nlm/config.json nlm/checkpoints/*/_CHECKPOINT_METADATA nlm/checkpoints/*/policy) || true
