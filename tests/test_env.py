@@ -171,3 +171,26 @@ def test_bad_config_fails_in_one_line(cfg, needle):
     with pytest.raises(ConfigError) as e:
         Go1Env(cfg)
     assert needle in str(e.value) and "\n" not in str(e.value)
+
+
+def test_collision_variants_contacts():
+    """Lying on its back, the full model touches the ground with trunk and legs; the feet-only one cannot."""
+    from piploco.go1.model import go1_model
+
+    def contacts(variant, height, flip):
+        m = go1_model(variant)
+        d = mujoco.MjData(m)
+        d.qpos[2], d.qpos[7:] = height, C.NOMINAL_Q
+        d.qpos[3:7] = [0.0, 1.0, 0.0, 0.0] if flip else [1.0, 0.0, 0.0, 0.0]
+        mujoco.mj_forward(m, d)
+        geoms = {g for c in d.contact[: d.ncon] for g in (c.geom1, c.geom2)}
+        bodies = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]) for g in geoms}
+        feet = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f) for f in C.FOOT_GEOMS}
+        return bodies, geoms, feet, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "terrain")
+
+    bodies, _, _, _ = contacts("full", 0.05, flip=True)
+    assert "trunk" in bodies and any(n.endswith(("thigh", "calf", "hip")) for n in bodies), bodies
+    _, geoms, feet, terrain = contacts("feet", 0.05, flip=True)
+    assert geoms <= feet | {terrain}  # only feet ever collide in the training variant
+    bodies, geoms, feet, terrain = contacts("full", 0.29, flip=False)
+    assert "trunk" not in bodies and geoms & feet  # standing: feet down, trunk clear

@@ -58,7 +58,7 @@ def test_tiny_go1_run_improves_without_recompiling(trained):
     # Per-step reward rises as the policy learns to stay up and move smoothly (measured: ~-0.030 -> ~-0.010).
     assert last > first + 0.005, (first, last)
     assert history[-1]["train/action_std"] < history[0]["train/action_std"]
-    _, _, chunk = programs(tiny(run_dir))
+    _, _, chunk, _ = programs(tiny(run_dir))
     assert chunk._cache_size() == 1  # one program for all four chunks
     assert summary["iterations"] == ITERS and (run_dir / "summary.json").is_file()
 
@@ -148,3 +148,39 @@ def test_evaluate_mjx_sim2sim_and_video(trained, tmp_path):
     assert json.loads(Path(tmp_path / "eval.json").read_text())["mjx"]["robots"] == 8
     with pytest.raises(Exception, match="must end in"):
         evaluate(EvalConfig(run_dir=str(run_dir), video=str(tmp_path / "x.avi")))
+
+
+def test_closed_loop_planner_on_the_trained_dreamer(trained):
+    from piploco.config import RandomizationConfig, TerrainConfig
+    from piploco.deploy import closed_loop, cloned_policy_controller, deployment_config, make_planner, planner_controller
+    from piploco.planner import PlannerConfig, joint_position_limits, roll_pitch_bounds
+
+    run_dir, _ = trained
+
+    def deploy(cfg):
+        env = dataclasses.replace(cfg.env, terrain=TerrainConfig(kind="flat"), randomization=RandomizationConfig(enabled=False))
+        return dataclasses.replace(cfg, env=deployment_config(env))
+
+    trainer, policy = load_policy(run_dir, deploy)
+    layout_cons = {"joints": joint_position_limits(_layout(trainer)), "tilt": roll_pitch_bounds(_layout(trainer))}
+    pcfg = PlannerConfig(horizon=3, iterations=2, num_samples=16, num_policy_samples=4, num_elites=4)
+    planner = make_planner(trainer, pcfg, list(layout_cons.values()))
+    target = np.array([1.0, 0.5, 0.2], np.float32)
+    im = policy["params"]["im"]
+    rec = jax.jit(
+        lambda k: closed_loop(trainer.env, planner_controller(planner, im), target, k, 4, 2, layout_cons)
+    )(jax.random.PRNGKey(0))
+    assert rec["dream"].shape == (4, 2, 4, trainer.obs_size) and rec["action"].shape == (4, 2, 12)
+    assert rec["constraint/joints"].shape == (4, 2) and np.all(np.isfinite(rec["constraint/tilt"]))
+    # The env's command is held at the target; the dream starts from the real obs with the chosen command.
+    np.testing.assert_allclose(rec["obs"][1:, :, :3], np.broadcast_to(target * [2.0, 2.0, 0.25], (3, 2, 3)), rtol=1e-6)
+    np.testing.assert_allclose(rec["dream"][:, :, 0, 3:], rec["obs"][:, :, 3:], rtol=1e-6)
+    assert rec["command"].shape == (4, 2, 3) and np.all(np.isfinite(rec["command"]))
+    rec_pi = closed_loop(trainer.env, cloned_policy_controller(trainer, im), target, jax.random.PRNGKey(0), 2, 2)
+    assert rec_pi["action"].shape == (2, 2, 12) and np.all(np.isfinite(rec_pi["action"]))
+
+
+def _layout(trainer):
+    from piploco.deploy import layout_of
+
+    return layout_of(trainer)

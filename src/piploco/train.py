@@ -17,6 +17,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from piploco.checkpoint import Checkpointer, CheckpointError, check_resumable, read_config
 from piploco.config import (
@@ -28,6 +29,7 @@ from piploco.config import (
     RewardScales,
     TerrainConfig,
 )
+from piploco.parallel import batch_sharding, mesh_for, state_shardings
 from piploco.trainer import TrainConfig, Trainer
 
 PRESETS = {
@@ -113,9 +115,32 @@ def programs(config: TrainConfig):
 def _programs(config: TrainConfig):
     trainer = Trainer(config)
     init, chunk = trainer.init, trainer.run_chunk
-    if config.num_seeds > 1:
+    seeds = config.num_seeds > 1
+    if seeds:
         init, chunk = jax.vmap(init), jax.vmap(chunk, in_axes=(0, None))
-    return trainer, jax.jit(init), jax.jit(chunk, static_argnums=1, donate_argnums=0)
+    mesh = mesh_for(config.num_devices) if config.num_devices != 1 else None
+    if mesh is None or mesh.size == 1:
+        return trainer, jax.jit(init), jax.jit(chunk, static_argnums=1, donate_argnums=0), None
+    trainer.shard_batch = batch_sharding(mesh)  # read while tracing: robots stay split in the rollout
+    shard = state_shardings(jax.eval_shape(init, _keys(config)), mesh, seeds)
+    whole = NamedSharding(mesh, PartitionSpec())
+    chunk_fn = jax.jit(chunk, static_argnums=1, donate_argnums=0, out_shardings=(shard, whole))
+    return trainer, jax.jit(init, out_shardings=shard), chunk_fn, shard
+
+
+def _keys(config: TrainConfig):
+    n = config.num_seeds
+    return jax.random.split(jax.random.PRNGKey(config.seed), n) if n > 1 else jax.random.PRNGKey(config.seed)
+
+
+_DISTRIBUTED = []
+
+
+def _distributed_started() -> bool:
+    """jax.distributed.initialize() runs once per process, before anything touches a device."""
+    started = bool(_DISTRIBUTED)
+    _DISTRIBUTED.append(True)
+    return started
 
 
 class Run:
@@ -123,6 +148,10 @@ class Run:
 
     def __init__(self, config: TrainConfig):
         config.validate()
+        if config.distributed and not _distributed_started():
+            jax.distributed.initialize()
+        if config.num_devices > len(jax.devices()):
+            raise ConfigError(f"num_devices {config.num_devices} > the {len(jax.devices())} devices jax sees")
         self.config = config
         self.ckpt = Checkpointer(config.run_dir)
         start = self.ckpt.latest_step()
@@ -135,14 +164,14 @@ class Run:
                 f"{config.run_dir} already holds checkpoints (latest {start}); pass --resume or another --run-dir"
             )
         self.start = start or 0
-        self.trainer, self._init, self._chunk = programs(config)
-        n = config.num_seeds
-        self._keys = jax.random.split(jax.random.PRNGKey(config.seed), n) if n > 1 else jax.random.PRNGKey(config.seed)
+        self.trainer, self._init, self._chunk, self._shardings = programs(config)
+        self._keys = _keys(config)
 
     def initial_state(self):
         if self.config.resume:
             abstract = jax.eval_shape(self._init, self._keys)
-            return self.ckpt.restore_state(self.trainer, abstract, self.start)
+            ts = self.ckpt.restore_state(self.trainer, abstract, self.start)
+            return ts if self._shardings is None else jax.device_put(ts, self._shardings)
         self.ckpt.write_config(self.config.resolved())
         return self._init(self._keys)
 

@@ -51,6 +51,10 @@ class TrainConfig:
     """Show a progress bar."""
     time_limit_s: float = 0.0
     """Stop after this many seconds of training (checkpointing first); 0 means no limit."""
+    num_devices: int = 1
+    """Devices to shard the robots over (data parallel on a jax.sharding mesh); 0 uses all of them."""
+    distributed: bool = False
+    """Call jax.distributed.initialize() first (several hosts; set its coordinator through the env)."""
 
     def validate(self) -> None:
         self.env.validate()
@@ -61,6 +65,14 @@ class TrainConfig:
         _check(self.log_every >= 1, f"log_every must be >= 1, got {self.log_every}")
         _check(self.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         _check(bool(self.run_dir), "run_dir must be a path")
+        _check(self.num_devices >= 0, f"num_devices must be >= 0, got {self.num_devices}")
+        if self.num_devices > 1:
+            per_mb = self.ppo.num_envs // self.ppo.num_minibatches
+            _check(
+                self.ppo.num_envs % self.num_devices == 0 and per_mb % self.num_devices == 0,
+                f"ppo.num_envs ({self.ppo.num_envs}) and its minibatches ({per_mb}) must divide over "
+                f"num_devices ({self.num_devices})",
+            )
 
     def resolved(self) -> TrainConfig:
         """The config with derived values filled in (env history long enough for the model)."""
@@ -174,6 +186,10 @@ class Trainer:
         self.tx_im = optax.chain(optax.clip_by_global_norm(config.model.max_grad_norm), optax.scale_by_adam())
         self._vreset = jax.vmap(self.env.reset)
         self._vstep = jax.vmap(self.env.step)
+        self.shard_batch: Any = None  # set by `piploco.parallel`: keeps the robot axis sharded
+
+    def _constrain(self, tree):
+        return tree if self.shard_batch is None else jax.lax.with_sharding_constraint(tree, self.shard_batch)
 
     @property
     def actor_in_size(self) -> int:
@@ -233,7 +249,7 @@ class Trainer:
             actor_in, critic_in = self.inputs(ts.params, ts.norm_state, ts.norm_priv, env_state.obs)
             (mean, std), value = self.ac.apply(ts.params["ac"], actor_in, critic_in)
             action = mean + std * jax.random.normal(k_act, mean.shape)
-            nxt = self._vstep(env_state, action)
+            nxt = self._constrain(self._vstep(env_state, action))
             s, hist, priv, vel = split_obs(env_state.obs)
             std_b = jnp.broadcast_to(std, mean.shape)
             tr = Transition(
