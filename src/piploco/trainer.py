@@ -302,7 +302,7 @@ class Trainer:
         up_im, opt_im = self.tx_im.update(grads["im"], ts.opt_im, ts.params["im"])
         apply = lambda p, u: jax.tree.map(lambda a, b: a - lr * b, p, u)  # noqa: E731
         params = {"ac": apply(ts.params["ac"], up_ac), "im": apply(ts.params["im"], up_im)}
-        metrics["train/grad_norm"] = optax.global_norm(grads["ac"])
+        metrics["train/grad_norm"] = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads["ac"])))
         new_lr = adapt_learning_rate(lr, metrics["train/kl"], self.config.ppo)
         return ts.replace(params=params, opt_ac=opt_ac, opt_im=opt_im, lr=new_lr), metrics
 
