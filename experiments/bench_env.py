@@ -23,7 +23,12 @@ from piploco.env import Go1Env
 
 
 def bench(
-    num_envs: int, terrain: str, randomization: bool, steps: int, repeats: int, solver_iterations: int = 4,
+    num_envs: int,
+    terrain: str,
+    randomization: bool,
+    steps: int,
+    repeats: int,
+    solver_iterations: int = 4,
     physics_only: bool = False,
 ) -> dict:
     cfg = EnvConfig(

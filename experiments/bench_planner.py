@@ -147,7 +147,8 @@ def main() -> None:
             for h in (5, 20):
                 rows.append(bench(dataclasses.replace(base, horizon=h), b, prec, args.repeats, peaks[prec]))
                 print(json.dumps(rows[-1]), flush=True)
-    head = f"{'batch':>6} {'M':>5} {'H':>3} {'precision':>9} {'median ms':>10} {'p99 ms':>8} {'plans/s':>10} {'TFLOP/s':>8} {'peak %':>7}"
+    head = f"{'batch':>6} {'M':>5} {'H':>3} {'precision':>9} {'median ms':>10} {'p99 ms':>8} "
+    head += f"{'plans/s':>10} {'TFLOP/s':>8} {'peak %':>7}"
     print("\n" + head)
     for r in rows:
         print(

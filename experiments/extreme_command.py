@@ -26,8 +26,8 @@ import numpy as np
 from piploco.checkpoint import load_policy
 from piploco.config import RandomizationConfig, TerrainConfig
 from piploco.deploy import (
-    closed_loop,
     cloned_policy_controller,
+    closed_loop,
     deployment_config,
     expert_controller,
     layout_of,
@@ -85,12 +85,17 @@ def plot(records: dict, dt: float, path: Path) -> None:
         margin = np.minimum(q - JOINT_RANGE[:, 0], JOINT_RANGE[:, 1] - q)
         j = int(np.argmin(margin.min(0)))
         ax[1, 1].plot(t, q[:, j], label=f"{name} joint {j}")
-    for k, v in enumerate(TARGET):
+    for v in TARGET:
         ax[1, 0].axhline(v, color="k", lw=0.5, ls=":")
     ax[1, 1].axhline(JOINT_RANGE[:, 0].min(), color="r", lw=0.5)
     ax[0, 0].axhline(0.3, color="r", lw=0.5)
     ax[0, 0].axhline(-0.3, color="r", lw=0.5)
-    titles = ["roll / pitch (rad), bound 0.3", "base velocity (m/s), robot 0", "planner's commands", "joint nearest a limit"]
+    titles = [
+        "roll / pitch (rad), bound 0.3",
+        "base velocity (m/s), robot 0",
+        "planner's commands",
+        "joint nearest a limit",
+    ]
     for a, title in zip(ax.flat, titles):
         a.set_title(title)
         a.legend(fontsize=7)
@@ -157,7 +162,10 @@ def main() -> None:
         print(name, json.dumps(result[name]), flush=True)
     (out / "extreme_command.json").write_text(json.dumps(result, indent=2))
     plot(records, env.dt, out / "extreme_command.png")
-    print(f"\n{'controller':>14} {'vx':>6} {'vy':>6} {'wz':>6} {'max|roll|':>9} {'max|pitch|':>10} {'min margin':>10} {'falls':>5}")
+    print(
+        f"\n{'controller':>14} {'vx':>6} {'vy':>6} {'wz':>6} {'max|roll|':>9} {'max|pitch|':>10} "
+        f"{'min margin':>10} {'falls':>5}"
+    )
     for name in controllers:
         r = result[name]
         v = r["vx_vy_wz_last_half"]

@@ -152,13 +152,21 @@ def test_evaluate_mjx_sim2sim_and_video(trained, tmp_path):
 
 def test_closed_loop_planner_on_the_trained_dreamer(trained):
     from piploco.config import RandomizationConfig, TerrainConfig
-    from piploco.deploy import closed_loop, cloned_policy_controller, deployment_config, make_planner, planner_controller
+    from piploco.deploy import (
+        cloned_policy_controller,
+        closed_loop,
+        deployment_config,
+        make_planner,
+        planner_controller,
+    )
     from piploco.planner import PlannerConfig, joint_position_limits, roll_pitch_bounds
 
     run_dir, _ = trained
 
     def deploy(cfg):
-        env = dataclasses.replace(cfg.env, terrain=TerrainConfig(kind="flat"), randomization=RandomizationConfig(enabled=False))
+        env = dataclasses.replace(
+            cfg.env, terrain=TerrainConfig(kind="flat"), randomization=RandomizationConfig(enabled=False)
+        )
         return dataclasses.replace(cfg, env=deployment_config(env))
 
     trainer, policy = load_policy(run_dir, deploy)
@@ -167,9 +175,9 @@ def test_closed_loop_planner_on_the_trained_dreamer(trained):
     planner = make_planner(trainer, pcfg, list(layout_cons.values()))
     target = np.array([1.0, 0.5, 0.2], np.float32)
     im = policy["params"]["im"]
-    rec = jax.jit(
-        lambda k: closed_loop(trainer.env, planner_controller(planner, im), target, k, 4, 2, layout_cons)
-    )(jax.random.PRNGKey(0))
+    rec = jax.jit(lambda k: closed_loop(trainer.env, planner_controller(planner, im), target, k, 4, 2, layout_cons))(
+        jax.random.PRNGKey(0)
+    )
     assert rec["dream"].shape == (4, 2, 4, trainer.obs_size) and rec["action"].shape == (4, 2, 12)
     assert rec["constraint/joints"].shape == (4, 2) and np.all(np.isfinite(rec["constraint/tilt"]))
     # The env's command is held at the target; the dream starts from the real obs with the chosen command.

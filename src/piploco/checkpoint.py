@@ -24,7 +24,17 @@ class CheckpointError(RuntimeError):
 
 
 # Fields that may differ between a run and its resumption.
-_RESUMABLE = {"num_devices", "distributed", "num_iterations", "resume", "progress", "tensorboard", "run_dir", "checkpoint_every", "time_limit_s"}
+_RESUMABLE = {
+    "num_devices",
+    "distributed",
+    "num_iterations",
+    "resume",
+    "progress",
+    "tensorboard",
+    "run_dir",
+    "checkpoint_every",
+    "time_limit_s",
+}
 
 
 def config_to_dict(cfg) -> dict:

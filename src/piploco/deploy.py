@@ -136,7 +136,9 @@ def closed_loop(
             "reward": nxt.reward,
         }
         for name, con in constraints.items():
-            rec[f"constraint/{name}"] = jax.vmap(lambda o, a, nu: jnp.max(con(o, a, nu)))(o_next, action, command)
+            rec[f"constraint/{name}"] = jax.vmap(lambda o, a, nu, con=con: jnp.max(con(o, a, nu)))(
+                o_next, action, command
+            )
         return (nxt, c), rec
 
     _, records = jax.lax.scan(step, (state, controller.init(num_envs)), jax.random.split(key, steps))

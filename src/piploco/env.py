@@ -491,7 +491,9 @@ class Go1Env:
         cfg = self.config
         k = kin if kin is not None else self._kinematics(data, task)
         key, k_noise = jax.random.split(task.key)
-        clean = proprio_obs(task.command, k["ang_vel"], k["gravity"], k["q"], k["qd"], task.last_action, cfg.use_ang_vel)
+        clean = proprio_obs(
+            task.command, k["ang_vel"], k["gravity"], k["q"], k["qd"], task.last_action, cfg.use_ang_vel
+        )
         scale = jnp.asarray(noise_vector(cfg.use_ang_vel)) * self._noise_scale
         noisy = jnp.clip(clean + scale * jax.random.uniform(k_noise, clean.shape, minval=-1.0, maxval=1.0), -100, 100)
 

@@ -192,7 +192,9 @@ class Sim2Sim:
                 command = command.copy()
                 command[2] = np.clip(0.5 * float(wrap_to_pi(heading - yaw)), -2.0, 2.0)
                 o = np.asarray(self.obs(d.qpos, d.qvel, command, last_action)[0])
-            history = np.repeat(o[None], cfg.history_len, 0) if history is None else np.concatenate([o[None], history[:-1]])
+            history = (
+                np.repeat(o[None], cfg.history_len, 0) if history is None else np.concatenate([o[None], history[:-1]])
+            )
             obs = {
                 "state": o[None],
                 "history": history[None],
@@ -273,7 +275,8 @@ def print_figures(out: dict) -> None:
             f = out[name]
             rows.append(
                 f"{name:8s} lin RMSE {f['lin_rmse']:.3f} m/s  yaw RMSE {f['yaw_rmse']:.3f} rad/s  "
-                f"fall rate {100 * f['fall_rate']:.1f} %" + (f"  level {f['terrain_level']:.2f}" if name == "mjx" else "")
+                f"fall rate {100 * f['fall_rate']:.1f} %"
+                + (f"  level {f['terrain_level']:.2f}" if name == "mjx" else "")
             )
     if "training_terrain_level" in out:
         rows.append(f"training curriculum mean terrain level {out['training_terrain_level']:.2f}")

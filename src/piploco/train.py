@@ -98,8 +98,16 @@ def _mean_over_seeds(metrics: dict) -> dict:
     }
 
 
-_HOST_ONLY = {"num_iterations": 1, "resume": False, "progress": False, "tensorboard": False, "run_dir": "-",
-              "checkpoint_every": 0, "time_limit_s": 0.0, "seed": 0}
+_HOST_ONLY = {
+    "num_iterations": 1,
+    "resume": False,
+    "progress": False,
+    "tensorboard": False,
+    "run_dir": "-",
+    "checkpoint_every": 0,
+    "time_limit_s": 0.0,
+    "seed": 0,
+}
 
 
 def programs(config: TrainConfig):
