@@ -105,6 +105,7 @@ def main() -> None:
                 r = bench(n, terrain, rand == "on", args.steps, args.repeats, args.solver_iterations, args.physics_only)
                 rows.append(r)
                 print(json.dumps(r), flush=True)
+                save(args.out, rows)  # after every row: a run cut short keeps what it measured
     mode = "physics only" if args.physics_only else "full env step"
     print(f"\n{mode}, solver iterations {args.solver_iterations}")
     print(f"{'envs':>7} {'terrain':>7} {'rand':>5} {'steps/s':>12} {'peak GiB':>9} {'warmup s':>9}")
@@ -113,8 +114,11 @@ def main() -> None:
             f"{r['num_envs']:>7} {r['terrain']:>7} {str(r['randomization']):>5} {r['steps_per_s']:>12,.0f} "
             f"{r['peak_mem_gib']:>9.2f} {r['warmup_s']:>9.1f}"
         )
-    if args.out:
-        with open(args.out, "w") as f:
+
+
+def save(path, rows) -> None:
+    if path:
+        with open(path, "w") as f:
             json.dump({"device": jax.devices()[0].device_kind, "jax": jax.__version__, "rows": rows}, f, indent=2)
 
 

@@ -39,9 +39,12 @@ from piploco.planner import (
 OBS, ACT = 45, 12
 
 
-def timed(fn, *args, repeats: int) -> np.ndarray:
+def timed(fn, *args, repeats: int, warm: list | None = None) -> np.ndarray:
+    t0 = time.perf_counter()
     for _ in range(2):
         jax.block_until_ready(fn(*args))
+    if warm is not None:
+        warm.append(time.perf_counter() - t0)
     out = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -87,8 +90,9 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
     planner, params, flops = make(cfg)
     plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))
     args = inputs(planner, batch)
+    warm: list = []
     with jax.default_matmul_precision(precision):
-        t = timed(plan, params, *args, repeats=repeats)
+        t = timed(plan, params, *args, repeats=repeats, warm=warm)
     med = float(np.median(t))
     rate = flops * batch / med
     return {
@@ -102,6 +106,7 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
         "gflop_per_plan": flops / 1e9,
         "tflop_per_s": rate / 1e12,
         "fraction_of_matmul_peak": rate / peak,
+        "warmup_s": warm[0],
     }
 
 
@@ -134,19 +139,29 @@ def main() -> None:
     if errors:
         print("max |first action - float32 plan|: " + ", ".join(f"{k} {v:.2e}" for k, v in errors.items()))
     rows = []
+
+    def save():  # after every row: a run cut short keeps what it measured
+        if args.out:
+            with open(args.out, "w") as f:
+                out = {"device": dev.device_kind, "backend": jax.default_backend(), "jax": jax.__version__}
+                out.update(matmul_tflops={k: v / 1e12 for k, v in peaks.items()}, precision_error=errors, rows=rows)
+                json.dump(out, f, indent=2)
+
+    def add(row):
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        save()
+
     for prec in args.precision:
         for b in args.batches:
-            rows.append(bench(base, b, prec, args.repeats, peaks[prec]))
-            print(json.dumps(rows[-1]), flush=True)
+            add(bench(base, b, prec, args.repeats, peaks[prec]))
     if args.sweep:
         prec = args.precision[-1]
         for b in (1, 1024):
             for m in (100, 250, 1000):
-                rows.append(bench(dataclasses.replace(base, num_samples=m), b, prec, args.repeats, peaks[prec]))
-                print(json.dumps(rows[-1]), flush=True)
+                add(bench(dataclasses.replace(base, num_samples=m), b, prec, args.repeats, peaks[prec]))
             for h in (5, 20):
-                rows.append(bench(dataclasses.replace(base, horizon=h), b, prec, args.repeats, peaks[prec]))
-                print(json.dumps(rows[-1]), flush=True)
+                add(bench(dataclasses.replace(base, horizon=h), b, prec, args.repeats, peaks[prec]))
     head = f"{'batch':>6} {'M':>5} {'H':>3} {'precision':>9} {'median ms':>10} {'p99 ms':>8} "
     head += f"{'plans/s':>10} {'TFLOP/s':>8} {'peak %':>7}"
     print("\n" + head)
@@ -156,11 +171,6 @@ def main() -> None:
             f"{r['p99_ms']:>8.3f} {r['plans_per_s']:>10,.0f} {r['tflop_per_s']:>8.2f} "
             f"{100 * r['fraction_of_matmul_peak']:>6.1f}%"
         )
-    if args.out:
-        with open(args.out, "w") as f:
-            out = {"device": dev.device_kind, "backend": jax.default_backend(), "jax": jax.__version__}
-            out.update(matmul_tflops={k: v / 1e12 for k, v in peaks.items()}, precision_error=errors, rows=rows)
-            json.dump(out, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -179,9 +179,18 @@ def main() -> None:
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     rows = []
+
+    def save():  # after every row: a run cut short keeps what it measured
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(
+                    {"device": dev.device_kind, "jax": jax.__version__, "envs": args.envs, "rows": rows}, f, indent=2
+                )
+
     for v in args.variants:
         rows.append(bench_piploco(args.envs, args.steps, args.iterations, v, args.repeats))
         print(json.dumps(rows[-1]), flush=True)
+        save()
     if not args.no_brax:
         try:
             rows.append(bench_brax(args.envs, args.steps, args.iterations))
@@ -189,13 +198,11 @@ def main() -> None:
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             rows.append({"trainer": "brax ppo.train", "variant": "none", "steps_per_s": float("nan"), "error": msg})
         print(json.dumps(rows[-1]), flush=True)
+        save()
     brax_sps = next((r["steps_per_s"] for r in rows if r["trainer"].startswith("brax")), float("nan"))
     print(f"\n{'trainer':>15} {'variant':>8} {'steps/s':>12} {'vs brax':>8}")
     for r in rows:
         print(f"{r['trainer']:>15} {r['variant']:>8} {r['steps_per_s']:>12,.0f} {r['steps_per_s'] / brax_sps:>7.2f}x")
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"device": dev.device_kind, "jax": jax.__version__, "envs": args.envs, "rows": rows}, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,9 @@ python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl || 
 export PYTHONPATH=/tmp/site:src PYTHONUNBUFFERED=1 XLA_FLAGS=--xla_gpu_triton_gemm_any=true
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
 FINAL=${OUT:-/tmp/out}; OUT=/tmp/stage; mkdir -p "$OUT" "$FINAL"
-pack() { tar czf "$FINAL/results.tgz" -C "$OUT" . ; }  # at most 8 files come back: one archive, after every stage
+pack() { tar czf "$FINAL/results.tgz.tmp" -C "$OUT" . && mv "$FINAL/results.tgz.tmp" "$FINAL/results.tgz"; }
+(while sleep 15; do pack; done) & PACKER=$!  # a call that runs past its limit still brings back what it has
+trap 'kill $PACKER 2>/dev/null; pack' EXIT
 IT=${1:-250}
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 T="python3 -m piploco.train --preset paper --num-iterations $IT --checkpoint-every 0 --log-every 10 --no-progress --no-tensorboard"

@@ -192,3 +192,19 @@ def _layout(trainer):
     from piploco.deploy import layout_of
 
     return layout_of(trainer)
+
+
+@pytest.mark.parametrize("variant", ["none", "himloco", "nlm", "plm", "flm"])
+def test_every_variant_trains_under_vmapped_seeds(variant, tmp_path):
+    """jax.vmap(trainer.train) over seed keys traces for every variant (shapes only: no compile)."""
+    from piploco.trainer import Trainer
+
+    cfg = tiny(tmp_path, num_iterations=2)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, variant=variant))
+    trainer = Trainer(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    ts, metrics = jax.eval_shape(jax.vmap(trainer.train), keys)
+    assert ts.iteration.shape == (3,) and metrics["train/policy_loss"].shape == (3, 2)
+    assert jax.tree.leaves(ts.params["ac"])[0].shape[0] == 3
+    if variant != "none":
+        assert metrics["model/velocity_rmse"].shape == (3, 2)

@@ -290,7 +290,11 @@ def main(argv: list[str] | None = None) -> int:
     if argv and not argv[0].startswith("-"):
         argv = ["--run-dir", argv[0], *argv[1:]]
     try:
-        ev = tyro.cli(EvalConfig, args=argv, description="Evaluate a piploco run's latest checkpoint.")
+        ev = tyro.cli(
+            EvalConfig,
+            args=argv,
+            description="Evaluate a piploco run's latest checkpoint: python -m piploco.evaluate RUN_DIR [OPTIONS].",
+        )
         out = evaluate(ev)
     except (ConfigError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
