@@ -59,6 +59,7 @@ PRESETS = {
 }
 
 KEY_METRICS = {
+    "reward": "reward/total",
     "return": "episode/mean_return",
     "len": "episode/mean_length",
     "lin": "reward/tracking_lin_vel",
@@ -267,9 +268,12 @@ def print_summary(summary: dict) -> None:
     f = summary["final"]
     rows = [("iterations", summary["iterations"]), ("wall clock (s)", f"{summary['wall_clock_s']:.1f}")]
     rows.append(("steps/s (median chunk)", f"{summary.get('steps_per_second_median', float('nan')):.4g}"))
+    no_episodes = f.get("episode/count", 1.0) == 0
     for name, key in KEY_METRICS.items():
         if key in f:
-            rows.append((f"{name} ({key})", f"{f[key]:.4g}"))
+            none_ended = no_episodes and key.startswith("episode/")
+            value = "no episode ended in the last chunk" if none_ended else f"{f[key]:.4g}"
+            rows.append((f"{name} ({key})", value))
     for key in ("model/velocity_rmse", "model/dynamics_loss", "model/bc_error"):
         if key in f:
             rows.append((key, f"{f[key]:.4g}"))
