@@ -87,7 +87,8 @@ def plot(records: dict, dt: float, path: Path) -> None:
         ax[1, 1].plot(t, q[:, j], label=f"{name} joint {j}")
     for v in TARGET:
         ax[1, 0].axhline(v, color="k", lw=0.5, ls=":")
-    ax[1, 1].axhline(JOINT_RANGE[:, 0].min(), color="r", lw=0.5)
+    for limit in JOINT_RANGE[j]:  # the limits of the last controller's nearest joint
+        ax[1, 1].axhline(limit, color="r", lw=0.5)
     ax[0, 0].axhline(0.3, color="r", lw=0.5)
     ax[0, 0].axhline(-0.3, color="r", lw=0.5)
     titles = [
