@@ -194,3 +194,26 @@ def test_collision_variants_contacts():
     assert geoms <= feet | {terrain}  # only feet ever collide in the training variant
     bodies, geoms, feet, terrain = contacts("full", 0.29, flip=False)
     assert "trunk" not in bodies and geoms & feet  # standing: feet down, trunk clear
+
+
+def test_full_collision_env_terminates_on_trunk_contact():
+    """In MJX with collision='full', a robot lying on its side (roll 85 deg: neither the tilt nor the
+    height rule fires with these bounds) is terminated by its trunk/hip contact; a standing one is not."""
+    cfg = EnvConfig(
+        terrain=TerrainConfig(kind="flat"),
+        randomization=RandomizationConfig(enabled=False),
+        noise_level="none",
+        collision="full",
+        min_base_height=0.0,
+        max_tilt_cos=0.01,
+    )
+    env = Go1Env(cfg)
+    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    s = reset(jax.random.split(jax.random.PRNGKey(0), 2))
+    half = np.deg2rad(85.0) / 2
+    quat = jnp.array([[np.cos(half), np.sin(half), 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
+    qpos = s.pipeline_state.qpos.at[:, 3:7].set(quat).at[:, :2].set(0.0).at[:, 7:].set(jnp.asarray(C.NOMINAL_Q))
+    qpos = qpos.at[:, 2].set(jnp.array([0.095, 0.29]))  # on its side, box just touching / standing
+    s = s.replace(pipeline_state=s.pipeline_state.replace(qpos=qpos, qvel=jnp.zeros_like(s.pipeline_state.qvel)))
+    out = step(s, jnp.zeros((2, 12)))
+    assert np.asarray(out.metrics["episode/fall"]).tolist() == [1.0, 0.0]
