@@ -1,7 +1,7 @@
 """Planner benchmark: latency (median, p99) and plans/s of the jitted constrained MPPI.
 
     python experiments/bench_planner.py [--batches 1 64 256 1024 4096] [--precision highest default]
-                                        [--sweep] [--repeats 30] [--out FILE]
+                                        [--sweep] [--unroll] [--repeats 30] [--out FILE]
 
 One call plans for ``batch`` robots (``jax.vmap`` of `Planner.plan`) over the NLM Dreamer with the
 paper's [512, 256, 128] networks and Table I settings, under joint-limit, roll/pitch and command
@@ -99,6 +99,7 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
         "batch": batch,
         "samples": cfg.num_samples,
         "horizon": cfg.horizon,
+        "unroll": cfg.unroll,
         "precision": precision,
         "median_ms": 1e3 * med,
         "p99_ms": 1e3 * float(np.percentile(t, 99)),
@@ -127,6 +128,7 @@ def main() -> None:
     p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 256, 1024, 4096])
     p.add_argument("--precision", nargs="+", default=["highest", "default"])
     p.add_argument("--sweep", action="store_true")
+    p.add_argument("--unroll", action="store_true", help="also time PlannerConfig(unroll=True) at batch 1 and 1024")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--out", default=None)
     args = p.parse_args()
@@ -155,6 +157,17 @@ def main() -> None:
     for prec in args.precision:
         for b in args.batches:
             add(bench(base, b, prec, args.repeats, peaks[prec]))
+    if args.unroll:
+        for b in (1, 1024):
+            add(
+                bench(
+                    dataclasses.replace(base, unroll=True),
+                    b,
+                    args.precision[-1],
+                    args.repeats,
+                    peaks[args.precision[-1]],
+                )
+            )
     if args.sweep:
         prec = args.precision[-1]
         for b in (1, 1024):

@@ -9,7 +9,7 @@ pack() { tar czf "$FINAL/results.tgz.tmp" -C "$OUT" . && mv "$FINAL/results.tgz.
 (while sleep 15; do pack; done) & PACKER=$!  # a call that runs past its limit still brings back what it has
 trap 'kill $PACKER 2>/dev/null; pack' EXIT
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
-XLA_FLAGS= python3 experiments/bench_planner.py --batches 1 64 1024 4096 --precision default highest --repeats 20 \
+XLA_FLAGS= python3 experiments/bench_planner.py --batches 1 64 1024 4096 --precision highest default --unroll --repeats 20 \
   --out "$OUT/bench_planner.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner.log"; tail -11 "$OUT/bench_planner.log"; pack
 B="python3 experiments/bench_env.py --steps 20 --repeats 3 --terrain flat --randomization on"
 $B --envs 8192 --physics-only --out "$OUT/bench_env_physics.json" 2>&1 | grep -v -i warp > "$OUT/bench_env.log"; pack

@@ -137,3 +137,12 @@ def test_on_the_nlm_dreamer_with_deployment_constraints_and_export():
 def test_bad_planner_config():
     with pytest.raises(ConfigError, match="num_elites"):
         Planner(QUAD, 2, PlannerConfig(num_samples=4, num_policy_samples=0, num_elites=10))
+
+
+def test_unrolled_horizon_gives_the_same_plan():
+    import dataclasses
+
+    cfg = PlannerConfig(horizon=4, iterations=2, num_samples=32, num_policy_samples=4, num_elites=8)
+    a = _plan(Planner(QUAD, 2, cfg, set_command=ident))
+    b = _plan(Planner(QUAD, 2, dataclasses.replace(cfg, unroll=True), set_command=ident))
+    np.testing.assert_allclose(a[0], b[0], rtol=1e-5, atol=1e-6)

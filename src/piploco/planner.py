@@ -65,6 +65,9 @@ class PlannerConfig:
     """Gaussian noise on the cloned policy's samples (the first stays noise-free)."""
     sample_output: bool = True
     """Return an action sampled from N(mu, sigma) (paper); False returns the mean."""
+    unroll: bool = False
+    """Unroll the horizon loops (lax.scan unroll=H): fewer loop iterations and more fusion for XLA,
+    at a longer compile; same numbers. For latency-bound single-robot planning on a GPU."""
 
     def validate(self) -> None:
         _check(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
@@ -199,6 +202,10 @@ class Planner:
         self.reward_weight = reward_weight
         self.action_bounds = action_bounds
 
+    @property
+    def _unroll(self) -> int:
+        return self.cfg.horizon if self.cfg.unroll else 1
+
     def init_state(self) -> PlanState:
         H, A = self.cfg.horizon, self.action_size
         return PlanState(
@@ -217,7 +224,7 @@ class Planner:
             a = self.fns.policy(params, o) + eps
             return self.fns.dynamics(params, o, a), a
 
-        _, actions = jax.lax.scan(step, obs, noise)
+        _, actions = jax.lax.scan(step, obs, noise, unroll=self._unroll)
         return actions
 
     def evaluate(self, params, obs, actions, nu):
@@ -233,7 +240,7 @@ class Planner:
             c = total_violation(self.constraints, o, a, nu)
             return (self.fns.dynamics(params, o, a), disc * cfg.gamma), (disc * r, disc * c, o)
 
-        (o_h, disc), (rs, cs, traj) = jax.lax.scan(step, (obs, jnp.ones(())), actions)
+        (o_h, disc), (rs, cs, traj) = jax.lax.scan(step, (obs, jnp.ones(())), actions, unroll=self._unroll)
         o_h = self.set_command(o_h, nu)
         violation = jnp.sum(cs)
         ret = jnp.sum(rs) + disc * self.fns.value(params, o_h) - cfg.constraint_weight * violation
