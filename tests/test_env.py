@@ -217,3 +217,22 @@ def test_full_collision_env_terminates_on_trunk_contact():
     s = s.replace(pipeline_state=s.pipeline_state.replace(qpos=qpos, qvel=jnp.zeros_like(s.pipeline_state.qvel)))
     out = step(s, jnp.zeros((2, 12)))
     assert np.asarray(out.metrics["episode/fall"]).tolist() == [1.0, 0.0]
+
+
+@pytest.mark.parametrize("suffix", [".mp4", ".gif"])
+def test_render_two_robots_headless(tmp_path, suffix):
+    from piploco.go1.model import go1_model
+    from piploco.render import RenderError, render_frames, render_rollout
+
+    m = go1_model("feet")
+    q = np.zeros((6, 2, m.nq))
+    q[..., 2], q[..., 3], q[..., 7:] = 0.3, 1.0, C.NOMINAL_Q
+    q[:, 1, 0] = np.linspace(0.0, 0.3, 6)  # the second robot walks off in x
+    frames = render_frames(m, q[:1], width=64, height=48)
+    assert frames.shape == (1, 48, 128, 3) and frames.std() > 1.0  # a picture, not a blank
+    out = render_rollout(m, q, tmp_path / f"walk{suffix}", dt=0.02, width=64, height=48)
+    assert out.stat().st_size > 500
+    with pytest.raises(RenderError, match="must end in"):
+        render_rollout(m, q, tmp_path / "walk.avi", dt=0.02)
+    with pytest.raises(RenderError, match="qpos must be"):
+        render_frames(m, q[..., :5])
