@@ -2,16 +2,9 @@
 # GPU call 2: NLM (H=5) and HIMLoco trained side by side on one GPU for the same iterations and seed,
 # then piploco.evaluate (MJX flat + sim2sim), the extreme-command experiment and the planner benchmark.
 # Usage: bash experiments/gpu_train.sh ITERATIONS
-set -uo pipefail
-python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl || exit 1
-export PYTHONPATH=/tmp/site:src PYTHONUNBUFFERED=1 XLA_FLAGS=--xla_gpu_triton_gemm_any=true
+source experiments/gpu_common.sh
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
-FINAL=${OUT:-/tmp/out}; OUT=/tmp/stage; mkdir -p "$OUT" "$FINAL"
-pack() { tar czf "$FINAL/results.tgz.tmp" -C "$OUT" . && mv "$FINAL/results.tgz.tmp" "$FINAL/results.tgz"; }
-(while sleep 15; do pack; done) & PACKER=$!  # a call that runs past its limit still brings back what it has
-trap 'kill $PACKER 2>/dev/null; pack' EXIT
 IT=${1:-250}
-nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 T="python3 -m piploco.train --preset paper --num-iterations $IT --checkpoint-every 0 --log-every 10 --no-progress --no-tensorboard"
 $T --model.variant nlm --run-dir runs/nlm > "$OUT/train_nlm.log" 2>&1 &
 $T --model.variant himloco --run-dir runs/himloco > "$OUT/train_himloco.log" 2>&1 &
