@@ -1,7 +1,8 @@
 """Planner benchmark: latency (median, p99) and plans/s of the jitted constrained MPPI.
 
-    python experiments/bench_planner.py [--batches 1 64 256 1024 4096] [--precision highest default]
-                                        [--sweep] [--unroll] [--repeats 30] [--out FILE]
+    python experiments/bench_planner.py [--batches 1 64 256 1024 4096] [--precision default highest]
+                                        [--other-batches 1 4096] [--sweep] [--unroll] [--repeats 30]
+                                        [--out FILE]
 
 One call plans for ``batch`` robots (``jax.vmap`` of `Planner.plan`) over the NLM Dreamer with the
 paper's [512, 256, 128] networks and Table I settings, under joint-limit, roll/pitch and command
@@ -9,7 +10,9 @@ constraints. Weights are random: the cost does not depend on them. Every jitted 
 up twice before timing; each timed call ends in ``block_until_ready``. The FLOPs of a plan come from
 `flops_per_plan` (multiply-adds x 2 of every network evaluation); the device's dense matmul rate
 is measured here, at the same matmul precision, on 8192^3 float32 products. ``--sweep`` adds a
-sweep over M (samples) and H (horizon) at batch 1 and 1024.
+sweep over M (samples) and H (horizon) at batch 1 and 1024. Each row also gives the time per
+dependent model step (median / (iterations x horizon)) and the number of device kernels (fusions,
+library calls, loops) in the compiled program: the profile behind the batch-1 latency.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 import time
 
 import jax
@@ -86,6 +90,14 @@ def inputs(planner: Planner, batch: int):
     return st, obs, target, keys
 
 
+KERNEL = re.compile(r"= [^=]*? (fusion|custom-call|while|conditional|sort)\(")
+
+
+def kernel_count(plan, *args) -> int:
+    """Kernel-launching instructions (fusions, library calls, loops, sorts) in the compiled HLO."""
+    return len(KERNEL.findall(plan.lower(*args).compile().as_text()))
+
+
 def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: float) -> dict:
     planner, params, flops = make(cfg)
     plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))
@@ -93,6 +105,7 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
     warm: list = []
     with jax.default_matmul_precision(precision):
         t = timed(plan, params, *args, repeats=repeats, warm=warm)
+        kernels = kernel_count(plan, params, *args)
     med = float(np.median(t))
     rate = flops * batch / med
     return {
@@ -107,6 +120,8 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
         "gflop_per_plan": flops / 1e9,
         "tflop_per_s": rate / 1e12,
         "fraction_of_matmul_peak": rate / peak,
+        "us_per_model_step": 1e6 * med / (cfg.iterations * cfg.horizon),
+        "hlo_kernels": kernels,
         "warmup_s": warm[0],
     }
 
@@ -126,7 +141,8 @@ def precision_error(cfg: PlannerConfig, precision: str, batch: int = 64) -> floa
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 256, 1024, 4096])
-    p.add_argument("--precision", nargs="+", default=["highest", "default"])
+    p.add_argument("--precision", nargs="+", default=["default", "highest"])
+    p.add_argument("--other-batches", type=int, nargs="+", default=None, help="batches for the 2nd+ precision")
     p.add_argument("--sweep", action="store_true")
     p.add_argument("--unroll", action="store_true", help="also time PlannerConfig(unroll=True) at batch 1 and 1024")
     p.add_argument("--repeats", type=int, default=30)
@@ -154,8 +170,8 @@ def main() -> None:
         print(json.dumps(row), flush=True)
         save()
 
-    for prec in args.precision:
-        for b in args.batches:
+    for i, prec in enumerate(args.precision):
+        for b in args.batches if i == 0 or args.other_batches is None else args.other_batches:
             add(bench(base, b, prec, args.repeats, peaks[prec]))
     if args.unroll:
         for b in (1, 1024):
@@ -163,26 +179,26 @@ def main() -> None:
                 bench(
                     dataclasses.replace(base, unroll=True),
                     b,
-                    args.precision[-1],
+                    args.precision[0],
                     args.repeats,
-                    peaks[args.precision[-1]],
+                    peaks[args.precision[0]],
                 )
             )
     if args.sweep:
-        prec = args.precision[-1]
+        prec = args.precision[0]
         for b in (1, 1024):
             for m in (100, 250, 1000):
                 add(bench(dataclasses.replace(base, num_samples=m), b, prec, args.repeats, peaks[prec]))
             for h in (5, 20):
                 add(bench(dataclasses.replace(base, horizon=h), b, prec, args.repeats, peaks[prec]))
     head = f"{'batch':>6} {'M':>5} {'H':>3} {'precision':>9} {'median ms':>10} {'p99 ms':>8} "
-    head += f"{'plans/s':>10} {'TFLOP/s':>8} {'peak %':>7}"
+    head += f"{'plans/s':>10} {'TFLOP/s':>8} {'peak %':>7} {'us/step':>8} {'kernels':>7}"
     print("\n" + head)
     for r in rows:
         print(
             f"{r['batch']:>6} {r['samples']:>5} {r['horizon']:>3} {r['precision']:>9} {r['median_ms']:>10.3f} "
             f"{r['p99_ms']:>8.3f} {r['plans_per_s']:>10,.0f} {r['tflop_per_s']:>8.2f} "
-            f"{100 * r['fraction_of_matmul_peak']:>6.1f}%"
+            f"{100 * r['fraction_of_matmul_peak']:>6.1f}% {r['us_per_model_step']:>8.1f} {r['hlo_kernels']:>7}"
         )
 
 

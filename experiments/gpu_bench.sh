@@ -1,16 +1,25 @@
 #!/usr/bin/env bash
-# GPU call 1: env sweep, where the env's time goes, training throughput vs brax.
-# Usage (device machine): bash experiments/gpu_bench.sh
-source experiments/gpu_common.sh
-B="python3 experiments/bench_env.py --steps 20 --repeats 3"
-for args in "--envs 1024 4096 8192 32768 --terrain flat mixed --randomization on --out $OUT/bench_env_on.json" \
-            "--envs 8192 32768 --terrain flat mixed --randomization off --out $OUT/bench_env_off.json" \
-            "--envs 8192 --terrain flat --randomization on --physics-only --out $OUT/bench_env_physics.json"; do
-  $B $args 2>&1 | grep -v -i warp >> "$OUT/bench_env.log"; pack
-done
-grep -E "^ +[0-9]|^device|only|step," "$OUT/bench_env.log"
-pack
-timeout 250 python3 experiments/bench_train.py --envs 4096 --steps 24 --iterations 10 --variants none nlm \
-  --out "$OUT/bench_train.json" 2>&1 | grep -v -i warp > "$OUT/bench_train.log"
-tail -5 "$OUT/bench_train.log"
-pack
+# GPU benchmarks, by stage: planner (bench_planner), env (bench_env sweep and the physics-only
+# split), train (bench_train: piploco none/nlm against brax ppo.train).
+# Usage (device machine): bash experiments/gpu_bench.sh [planner] [env] [train]
+TAG=bench_${1:-all}; source experiments/gpu_common.sh
+for stage in "$@"; do case $stage in
+planner)
+  timeout 200 python3 experiments/bench_planner.py --batches 1 64 256 1024 4096 --precision default highest \
+    --other-batches 1 4096 --repeats 20 --out "$OUT/bench_planner.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner.log"
+  tail -10 "$OUT/bench_planner.log"; pack ;;
+env)
+  B="timeout 120 python3 experiments/bench_env.py --steps 20 --repeats 3"
+  for args in "--envs 8192 --terrain flat mixed --randomization on --out $OUT/bench_env_8k.json" \
+              "--envs 8192 --terrain flat --randomization on --physics-only --out $OUT/bench_env_physics.json" \
+              "--envs 8192 --terrain flat --randomization on --solver-iterations 2 --out $OUT/bench_env_solver2.json" \
+              "--envs 1024 4096 32768 --terrain flat mixed --randomization on --out $OUT/bench_env_sweep.json" \
+              "--envs 8192 32768 --terrain flat mixed --randomization off --out $OUT/bench_env_off.json"; do
+    $B $args 2>&1 | grep -v -i warp >> "$OUT/bench_env.log"; pack
+  done
+  grep -E "^ +[0-9]|only|step," "$OUT/bench_env.log" ;;
+train)
+  timeout 250 python3 experiments/bench_train.py --envs 4096 --steps 24 --iterations 10 --variants none nlm \
+    --out "$OUT/bench_train.json" 2>&1 | grep -v -i warp > "$OUT/bench_train.log"
+  tail -6 "$OUT/bench_train.log"; pack ;;
+esac; done
