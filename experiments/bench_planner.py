@@ -144,7 +144,9 @@ def main() -> None:
     p.add_argument("--precision", nargs="+", default=["default", "highest"])
     p.add_argument("--other-batches", type=int, nargs="+", default=None, help="batches for the 2nd+ precision")
     p.add_argument("--sweep", action="store_true")
-    p.add_argument("--unroll", action="store_true", help="also time PlannerConfig(unroll=True) at batch 1 and 1024")
+    p.add_argument("--unroll", action="store_true", help="also time PlannerConfig(unroll=True)")
+    p.add_argument("--unroll-batches", type=int, nargs="+", default=[1, 1024])
+    p.add_argument("--no-precision-error", action="store_true")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--out", default=None)
     args = p.parse_args()
@@ -153,7 +155,9 @@ def main() -> None:
     base = PlannerConfig()
     peaks = {prec: matmul_rate(prec, 8192 if jax.default_backend() == "gpu" else 2048) for prec in args.precision}
     print("measured matmul TFLOP/s: " + ", ".join(f"{k} {v / 1e12:.1f}" for k, v in peaks.items()), flush=True)
-    errors = {prec: precision_error(base, prec) for prec in args.precision if prec != "highest"}
+    errors = {}
+    if not args.no_precision_error:
+        errors = {prec: precision_error(base, prec) for prec in args.precision if prec != "highest"}
     if errors:
         print("max |first action - float32 plan|: " + ", ".join(f"{k} {v:.2e}" for k, v in errors.items()))
     rows = []
@@ -174,7 +178,7 @@ def main() -> None:
         for b in args.batches if i == 0 or args.other_batches is None else args.other_batches:
             add(bench(base, b, prec, args.repeats, peaks[prec]))
     if args.unroll:
-        for b in (1, 1024):
+        for b in args.unroll_batches:
             add(
                 bench(
                     dataclasses.replace(base, unroll=True),

@@ -66,8 +66,9 @@ class PlannerConfig:
     sample_output: bool = True
     """Return an action sampled from N(mu, sigma) (paper); False returns the mean."""
     unroll: bool = False
-    """Unroll the horizon loops (lax.scan unroll=H): fewer loop iterations and more fusion for XLA,
-    at a longer compile; same numbers. For latency-bound single-robot planning on a GPU."""
+    """Unroll the horizon and iteration loops (lax.scan unroll=H and N): one straight-line program
+    with no device loop (a GPU while loop reads its condition back to the host every trip) and more
+    fusion for XLA, at a longer compile; same numbers. For latency-bound single-robot planning."""
 
     def validate(self) -> None:
         _check(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
@@ -302,7 +303,10 @@ class Planner:
 
         key, k_iter, k_out = jax.random.split(key, 3)
         (mean, std, cmd_mean, cmd_std), stats = jax.lax.scan(
-            iteration, (mean, std, cmd_mean, cmd_std), jax.random.split(k_iter, cfg.iterations)
+            iteration,
+            (mean, std, cmd_mean, cmd_std),
+            jax.random.split(k_iter, cfg.iterations),
+            unroll=cfg.iterations if cfg.unroll else 1,
         )
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]
         action = jnp.clip(first, lo, hi)
