@@ -146,3 +146,27 @@ def test_unrolled_horizon_gives_the_same_plan():
     a = _plan(Planner(QUAD, 2, cfg, set_command=ident))
     b = _plan(Planner(QUAD, 2, dataclasses.replace(cfg, unroll=True), set_command=ident))
     np.testing.assert_allclose(a[0], b[0], rtol=1e-5, atol=1e-6)
+
+
+def test_batched_dream_equals_per_candidate_evaluation():
+    """One scan over M given + P policy candidates = `evaluate` on each, with the policy rolled out."""
+    im = InternalModel(ModelConfig(variant="nlm", hidden=(32, 32)), 45, 12)
+    params = im.init(jax.random.PRNGKey(0))
+    layout = ObsLayout()
+    cons = [joint_position_limits(layout), roll_pitch_bounds(layout)]
+    cfg = PlannerConfig(horizon=4, num_samples=6, num_policy_samples=3, num_elites=4)
+    pl = Planner(ModelFns(im.dynamics, im.reward, im.value, im.policy), 12, cfg, cons, layout.set_command)
+    ks = jax.random.split(jax.random.PRNGKey(3), 5)
+    obs = 0.3 * jax.random.normal(ks[0], (45,))
+    acts = 0.5 * jax.random.normal(ks[1], (6, 4, 12))
+    cmds, p_cmds = jax.random.normal(ks[2], (6, 3)), jax.random.normal(ks[3], (3, 3))
+    noise = 0.1 * jax.random.normal(ks[4], (3, 4, 12))
+    ret, viol, all_acts = jax.jit(pl.evaluate_batch)(params, obs, acts, cmds, p_cmds, noise)
+    p_acts = jax.vmap(pl.policy_rollout, in_axes=(None, None, 0, 0))(params, obs, p_cmds, noise)
+    np.testing.assert_allclose(all_acts[6:], p_acts, rtol=1e-5, atol=1e-5)  # bounds (+-10) not reached
+    ref = jax.vmap(pl.evaluate, in_axes=(None, None, 0, 0))(
+        params, obs, jnp.concatenate([acts, p_acts]), jnp.concatenate([cmds, p_cmds])
+    )
+    np.testing.assert_allclose(ret, ref[0], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(viol, ref[1], rtol=1e-4, atol=1e-5)
+    assert float(jnp.max(viol)) > 0  # the comparison covers constraint values, not only zeros

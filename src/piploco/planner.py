@@ -247,6 +247,46 @@ class Planner:
         ret = jnp.sum(rs) + disc * self.fns.value(params, o_h) - cfg.constraint_weight * violation
         return ret, violation, jnp.concatenate([traj, o_h[None]])
 
+    def evaluate_batch(self, params, obs, acts, cmds, p_cmds, noise):
+        """(returns [M+P], violations [M+P], actions [M+P, H, A]) of M given candidates ``acts``
+        [M, H, A] under ``cmds`` [M, 3] and P cloned-policy candidates (commands ``p_cmds`` [P, 3],
+        action noise [P, H, A]), dreamed together in one scan over the horizon.
+
+        Each step runs the cloned policy on the P policy rows, then dynamics, reward and constraints
+        on all M + P rows at once: H dependent model steps per iteration instead of 2H for rolling
+        the policy out first and evaluating after. Policy actions are clipped to the action bounds
+        before the dynamics sees them, as every candidate's are. Equal to `evaluate` on each row.
+        """
+        cfg = self.cfg
+        lo, hi = self.action_bounds
+        M, P = acts.shape[0], p_cmds.shape[0]
+        nus = jnp.concatenate([cmds, p_cmds])
+        set_cmd = jax.vmap(self.set_command)
+        policy = jax.vmap(self.fns.policy, in_axes=(None, 0))
+        dynamics = jax.vmap(self.fns.dynamics, in_axes=(None, 0, 0))
+        reward = jax.vmap(self.fns.reward, in_axes=(None, 0, 0))
+        violation = jax.vmap(lambda o, a, nu: total_violation(self.constraints, o, a, nu))
+
+        def step(carry, xs):
+            o, disc = carry
+            a_given, eps = xs
+            o = set_cmd(o, nus)
+            a_pol = jnp.clip(policy(params, o[M:]) + eps, lo, hi)
+            a = jnp.concatenate([a_given, a_pol])
+            r = self.reward_weight * reward(params, o, a)
+            if self.extra_reward is not None:
+                r = r + jax.vmap(self.extra_reward)(o, a, nus)
+            c = violation(o, a, nus)
+            return (dynamics(params, o, a), disc * cfg.gamma), (disc * r, disc * c, a_pol)
+
+        o0 = jnp.broadcast_to(obs, (M + P, obs.shape[-1]))
+        xs = (jnp.swapaxes(acts, 0, 1), jnp.swapaxes(noise, 0, 1))
+        (o_h, disc), (rs, cs, a_pol) = jax.lax.scan(step, (o0, jnp.ones(())), xs, unroll=self._unroll)
+        viol = jnp.sum(cs, axis=0)
+        ret = jnp.sum(rs, axis=0) + disc * jax.vmap(self.fns.value, in_axes=(None, 0))(params, set_cmd(o_h, nus))
+        ret = ret - cfg.constraint_weight * viol
+        return ret, viol, jnp.concatenate([acts, jnp.swapaxes(a_pol, 0, 1)])
+
     def _warm_start(self, params, state: PlanState, obs, target) -> PlanState:
         H = self.cfg.horizon
         cold = PlanState(
@@ -265,22 +305,16 @@ class Planner:
         lo, hi = self.action_bounds
         state = self._warm_start(params, state, obs, target_command)
         mean, std, cmd_mean, cmd_std = state.mean, state.std, state.cmd_mean, state.cmd_std
-        evaluate = jax.vmap(self.evaluate, in_axes=(None, None, 0, 0))
 
         def iteration(carry, k):
             mean, std, cmd_mean, cmd_std = carry
             k_a, k_c, k_p, k_pc = jax.random.split(k, 4)
             acts = jnp.clip(mean + std * jax.random.normal(k_a, (M, H, A)), lo, hi)
             cmds = cmd_mean + cmd_std * jax.random.normal(k_c, (M, 3))
-            if P > 0:
-                p_cmds = cmd_mean + cmd_std * jax.random.normal(k_pc, (P, 3))
-                p_cmds = p_cmds.at[0].set(cmd_mean)
-                noise = cfg.policy_noise * jax.random.normal(k_p, (P, H, A))
-                noise = noise.at[0].set(0.0)
-                p_acts = jax.vmap(self.policy_rollout, in_axes=(None, None, 0, 0))(params, obs, p_cmds, noise)
-                acts = jnp.concatenate([acts, jnp.clip(p_acts, lo, hi)])
-                cmds = jnp.concatenate([cmds, p_cmds])
-            ret, viol, _ = evaluate(params, obs, acts, cmds)
+            p_cmds = (cmd_mean + cmd_std * jax.random.normal(k_pc, (P, 3))).at[0].set(cmd_mean)
+            noise = (cfg.policy_noise * jax.random.normal(k_p, (P, H, A))).at[0].set(0.0)
+            ret, viol, acts = self.evaluate_batch(params, obs, acts, cmds, p_cmds, noise)
+            cmds = jnp.concatenate([cmds, p_cmds])
             ret = jnp.where(jnp.isfinite(ret), ret, -1e30)
             viol = jnp.where(jnp.isfinite(viol), viol, 1e30)
             feasible = viol <= cfg.constraint_budget
