@@ -366,7 +366,8 @@ def flops_per_plan(cfg: PlannerConfig, layer_sizes: dict[str, Sequence[int]]) ->
 
     dyn, rew, val, pol = (mlp(layer_sizes[k]) for k in ("dynamics", "reward", "value", "policy"))
     n_eval = cfg.num_samples + cfg.num_policy_samples
-    per_iter = n_eval * (cfg.horizon * (dyn + rew) + val) + cfg.num_policy_samples * cfg.horizon * (pol + dyn)
+    # `evaluate_batch`: dynamics + reward on every candidate, the policy on the policy candidates.
+    per_iter = n_eval * (cfg.horizon * (dyn + rew) + val) + cfg.num_policy_samples * cfg.horizon * pol
     warm = cfg.horizon * (pol + dyn)
     final = cfg.horizon * (dyn + rew) + val
     return float(cfg.iterations * per_iter + warm + final)
