@@ -5,11 +5,12 @@
 TAG=bench_${1:-all}; source experiments/gpu_common.sh
 for stage in "$@"; do case $stage in
 planner)
-  timeout 240 python3 experiments/bench_planner.py --batches 1 64 256 1024 4096 --precision default highest \
-    --other-batches 1 4096 --unroll --repeats 20 --out "$OUT/bench_planner.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner.log"
+  # PLANNER_ARGS / PLANNER_T shorten the run for a call that also trains.
+  timeout ${PLANNER_T:-240} python3 experiments/bench_planner.py ${PLANNER_ARGS:---batches 1 64 256 1024 4096 \
+    --precision default highest --other-batches 1 4096 --unroll} --repeats 20 --out "$OUT/bench_planner.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner.log"
   tail -12 "$OUT/bench_planner.log"; pack
   # Batch-1 latency with XLA's CUDA-graph command buffers extended to loops.
-  XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL timeout 90 python3 experiments/bench_planner.py \
+  [ "${CMDBUF:-1}" = 1 ] && XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL timeout 90 python3 experiments/bench_planner.py \
     --batches 1 --precision default --unroll --unroll-batches 1 --no-precision-error --repeats 20 \
     --out "$OUT/bench_planner_cmdbuf.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner_cmdbuf.log"
   tail -4 "$OUT/bench_planner_cmdbuf.log"; pack ;;
