@@ -208,3 +208,31 @@ def test_every_variant_trains_under_vmapped_seeds(variant, tmp_path):
     assert jax.tree.leaves(ts.params["ac"])[0].shape[0] == 3
     if variant != "none":
         assert metrics["model/velocity_rmse"].shape == (3, 2)
+
+
+def test_a_copied_out_policy_loads_and_reports_the_logged_level(trained, tmp_path):
+    """What gpu_train.sh brings back (config, summary, latest policy only) is enough to evaluate."""
+    import shutil
+
+    from piploco.checkpoint import read_config
+    from piploco.config import TerrainConfig
+    from piploco.evaluate import training_terrain_level
+
+    run_dir, _ = trained
+    last = max(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
+    copy = tmp_path / "copy"
+    (copy / "checkpoints" / str(last)).mkdir(parents=True)
+    for name in ("config.json", "summary.json"):
+        shutil.copy(run_dir / name, copy / name)
+    src = run_dir / "checkpoints" / str(last)
+    shutil.copy(src / "_CHECKPOINT_METADATA", copy / "checkpoints" / str(last))
+    shutil.copytree(src / "policy", copy / "checkpoints" / str(last) / "policy")
+    _, policy = load_policy(copy)
+    _, ref = load_policy(run_dir)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(policy), jax.tree.leaves(ref)))
+    cfg = read_config(copy)
+    mixed = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, terrain=TerrainConfig(kind="mixed")))
+    summary = json.loads((copy / "summary.json").read_text())
+    summary["final"]["terrain_level"] = 3.25
+    (copy / "summary.json").write_text(json.dumps(summary))
+    assert training_terrain_level(str(copy), mixed) == 3.25
