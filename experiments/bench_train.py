@@ -187,16 +187,16 @@ def main() -> None:
                     {"device": dev.device_kind, "jax": jax.__version__, "envs": args.envs, "rows": rows}, f, indent=2
                 )
 
-    for v in args.variants:
-        rows.append(bench_piploco(args.envs, args.steps, args.iterations, v, args.repeats))
-        print(json.dumps(rows[-1]), flush=True)
-        save()
-    if not args.no_brax:
+    if not args.no_brax:  # brax first: a run cut short still has the baseline every ratio needs
         try:
             rows.append(bench_brax(args.envs, args.steps, args.iterations))
         except Exception as e:  # report, keep piploco's figures
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             rows.append({"trainer": "brax ppo.train", "variant": "none", "steps_per_s": float("nan"), "error": msg})
+        print(json.dumps(rows[-1]), flush=True)
+        save()
+    for v in args.variants:
+        rows.append(bench_piploco(args.envs, args.steps, args.iterations, v, args.repeats))
         print(json.dumps(rows[-1]), flush=True)
         save()
     brax_sps = next((r["steps_per_s"] for r in rows if r["trainer"].startswith("brax")), float("nan"))

@@ -15,17 +15,19 @@ planner)
     --out "$OUT/bench_planner_cmdbuf.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner_cmdbuf.log"
   tail -4 "$OUT/bench_planner_cmdbuf.log"; pack ;;
 env)
-  B="timeout 120 python3 experiments/bench_env.py --steps 20 --repeats 3"
+  # ENV_N runs only the first N configurations (a short call).
+  B="timeout 120 python3 experiments/bench_env.py --steps 20 --repeats 3"; i=0
   for args in "--envs 8192 --terrain flat mixed --randomization on --out $OUT/bench_env_8k.json" \
               "--envs 8192 --terrain flat --randomization on --physics-only --out $OUT/bench_env_physics.json" \
               "--envs 8192 --terrain flat --randomization on --solver-iterations 2 --out $OUT/bench_env_solver2.json" \
               "--envs 1024 4096 32768 --terrain flat mixed --randomization on --out $OUT/bench_env_sweep.json" \
               "--envs 8192 32768 --terrain flat mixed --randomization off --out $OUT/bench_env_off.json"; do
+    i=$((i + 1)); [ "$i" -gt "${ENV_N:-9}" ] && break
     $B $args 2>&1 | grep -v -i warp >> "$OUT/bench_env.log"; pack
   done
   grep -E "^ +[0-9]|only|step," "$OUT/bench_env.log" ;;
 train)
-  timeout 250 python3 experiments/bench_train.py --envs 4096 --steps 24 --iterations 10 --variants none nlm \
+  timeout ${TRAIN_T:-250} python3 experiments/bench_train.py --envs 4096 --steps 24 ${TRAIN_ARGS:---iterations 10 --variants none nlm} \
     --out "$OUT/bench_train.json" 2>&1 | grep -v -i warp > "$OUT/bench_train.log"
   tail -6 "$OUT/bench_train.log"; pack ;;
 esac; done
