@@ -3,6 +3,7 @@
     python experiments/bench_env.py [--envs 1024 4096 8192 32768] [--terrain flat mixed]
                                     [--randomization on off] [--steps 20] [--repeats 5] [--out FILE]
                                     [--solver-iterations 4] [--physics-only]
+                                    [--no-frictionloss] [--no-joint-limits]
 
 Random actions in U(-1, 1); each timed call is one jitted ``lax.scan`` of ``--steps`` policy steps
 (4 physics substeps each) of every robot. Warm-up runs twice before timing; medians are reported.
@@ -30,11 +31,15 @@ def bench(
     repeats: int,
     solver_iterations: int = 4,
     physics_only: bool = False,
+    frictionloss: bool = True,
+    joint_limits: bool = True,
 ) -> dict:
     cfg = EnvConfig(
         terrain=TerrainConfig(kind=terrain),
         randomization=RandomizationConfig(enabled=randomization),
         solver_iterations=solver_iterations,
+        joint_frictionloss=frictionloss,
+        joint_limits=joint_limits,
     )
     env = Go1Env(cfg)
     reset = jax.jit(jax.vmap(env.reset))
@@ -77,6 +82,9 @@ def bench(
         "terrain": terrain,
         "solver_iterations": solver_iterations,
         "physics_only": physics_only,
+        "joint_frictionloss": frictionloss,
+        "joint_limits": joint_limits,
+        "constraint_rows": int(env._data0._impl.efc_J.shape[0]) if hasattr(env._data0, "_impl") else None,
         "randomization": randomization,
         "steps_per_s": num_envs * steps / med,
         "median_call_s": med,
@@ -95,6 +103,8 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--solver-iterations", type=int, default=4)
     p.add_argument("--physics-only", action="store_true", help="time PD + mjx.step alone (where the time goes)")
+    p.add_argument("--no-frictionloss", action="store_true", help="drop the joints' dry friction rows")
+    p.add_argument("--no-joint-limits", action="store_true", help="drop the joints' hard limit rows")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")
@@ -102,12 +112,18 @@ def main() -> None:
     for terrain in args.terrain:
         for rand in args.randomization:
             for n in args.envs:
-                r = bench(n, terrain, rand == "on", args.steps, args.repeats, args.solver_iterations, args.physics_only)
+                r = bench(
+                    n, terrain, rand == "on", args.steps, args.repeats, args.solver_iterations, args.physics_only,
+                    not args.no_frictionloss, not args.no_joint_limits,
+                )  # fmt: skip
                 rows.append(r)
                 print(json.dumps(r), flush=True)
                 save(args.out, rows)  # after every row: a run cut short keeps what it measured
     mode = "physics only" if args.physics_only else "full env step"
-    print(f"\n{mode}, solver iterations {args.solver_iterations}")
+    print(
+        f"\n{mode}, solver iterations {args.solver_iterations}, frictionloss {not args.no_frictionloss}, "
+        f"joint limits {not args.no_joint_limits}"
+    )
     print(f"{'envs':>7} {'terrain':>7} {'rand':>5} {'steps/s':>12} {'peak GiB':>9} {'warmup s':>9}")
     for r in rows:
         print(

@@ -196,6 +196,27 @@ def test_collision_variants_contacts():
     assert "trunk" not in bodies and geoms & feet  # standing: feet down, trunk clear
 
 
+def test_joint_friction_and_limit_switches_drop_their_constraint_rows():
+    """The speed switches remove exactly their constraint rows: 12 dry-friction rows, and the limit row
+    of a joint pushed past its range (C engine, so no compile)."""
+    from piploco.go1.model import go1_model
+
+    def rows(**kw):
+        m = go1_model("feet", **kw)
+        d = mujoco.MjData(m)
+        d.qpos[2], d.qpos[3], d.qpos[7:] = 0.5, 1.0, C.NOMINAL_Q
+        d.qpos[9] = C.JOINT_RANGE[2, 0] - 0.1  # FR calf past its lower limit
+        mujoco.mj_forward(m, d)
+        kinds = d.efc_type[: d.nefc]
+        return int(np.sum(kinds == mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)), int(
+            np.sum(kinds == mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT)
+        )
+
+    assert rows() == (12, 1)
+    assert rows(frictionloss=False) == (0, 1)
+    assert rows(joint_limits=False) == (12, 0)
+
+
 def test_full_collision_env_terminates_on_trunk_contact():
     """In MJX with collision='full', a robot lying on its side (roll 85 deg: neither the tilt nor the
     height rule fires with these bounds) is terminated by its trunk/hip contact; a standing one is not."""

@@ -204,6 +204,11 @@ class EnvConfig:
     """Newton iterations."""
     ls_iterations: int = 5
     """Line-search iterations."""
+    joint_frictionloss: bool = True
+    """Model the joints' dry friction (go1_facts); each joint adds a constraint row to every solve."""
+    joint_limits: bool = True
+    """Hard joint range limits in the physics (one constraint row per joint); the rewards and planner
+    constraints use the ranges either way."""
     min_base_height: float = 0.15
     """Terminate when the trunk is lower than this above the terrain (m)."""
     max_tilt_cos: float = 0.5

@@ -162,6 +162,8 @@ class Go1Env:
             timestep=config.physics_dt,
             solver_iterations=config.solver_iterations,
             ls_iterations=config.ls_iterations,
+            frictionloss=config.joint_frictionloss,
+            joint_limits=config.joint_limits,
         )
         self.mjx_model = mjx.put_model(self.mj_model)
         self._data0 = mjx.make_data(self.mjx_model)

@@ -58,7 +58,9 @@ def _trunk_box(variant: str) -> str:
     )
 
 
-def _body_xml(name: str, children: dict[str, list[str]], variant: str, indent: int) -> str:
+def _body_xml(
+    name: str, children: dict[str, list[str]], variant: str, indent: int, frictionloss: bool, joint_limits: bool
+) -> str:
     facts = {b["name"]: b for b in FACTS["bodies"]}
     b = facts[name]
     pad = " " * indent
@@ -76,7 +78,7 @@ def _body_xml(name: str, children: dict[str, list[str]], variant: str, indent: i
             lines.append(
                 f'{pad}  <joint name="{j["name"]}" type="hinge" axis="{_fmt(j["axis"])}" '
                 f'range="{_fmt(j["range"])}" armature="{j["armature"]}" damping="{j["damping"]}" '
-                f'frictionloss="{j["frictionloss"]}" limited="true"/>'
+                f'frictionloss="{j["frictionloss"] if frictionloss else 0}" limited="{str(joint_limits).lower()}"/>'
             )
     if name == "trunk":
         lines.append(f"{pad}  {_trunk_box(variant)}")
@@ -86,7 +88,7 @@ def _body_xml(name: str, children: dict[str, list[str]], variant: str, indent: i
         if g["body"] == name:
             lines.append(f"{pad}  {_collision_geom_xml(g, variant)}")
     for child in children.get(name, []):
-        lines.append(_body_xml(child, children, variant, indent + 2))
+        lines.append(_body_xml(child, children, variant, indent + 2, frictionloss, joint_limits))
     lines.append(f"{pad}</body>")
     return "\n".join(lines)
 
@@ -114,14 +116,20 @@ def go1_xml(
     timestep: float = 0.005,
     solver_iterations: int = 4,
     ls_iterations: int = 5,
+    frictionloss: bool = True,
+    joint_limits: bool = True,
 ) -> str:
-    """The Go1 on a plane or a heightfield, as an MJCF string."""
+    """The Go1 on a plane or a heightfield, as an MJCF string.
+
+    ``frictionloss`` keeps the joints' dry friction and ``joint_limits`` their hard range limits; each
+    adds one constraint row per joint to every solve, so turning them off trades fidelity for speed.
+    """
     if collision not in COLLISIONS:
         raise ValueError(f"collision must be one of {COLLISIONS}, got {collision!r}")
     children: dict[str, list[str]] = {}
     for b in FACTS["bodies"]:
         children.setdefault(b["parent"], []).append(b["name"])
-    robot = _body_xml("trunk", children, collision, 4)
+    robot = _body_xml("trunk", children, collision, 4, frictionloss, joint_limits)
     actuators = "\n".join(
         f'    <motor name="{n.replace("_joint", "")}" joint="{n}" ctrlrange="{-lim:.7g} {lim:.7g}" ctrllimited="true"/>'
         for n, lim in zip(JOINT_NAMES, TORQUE_LIMIT)
