@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 from pathlib import Path
 
 import jax
@@ -103,6 +104,8 @@ def test_policy_loader_and_checkpoint_errors(trained, tmp_path):
     with pytest.raises(CheckpointError) as err:
         load_policy(other)
     assert "\n" not in str(err.value)
+    # Loading and refusing leave no orbax worker threads behind (they would race the CLI's parsing).
+    assert not [t.name for t in threading.enumerate() if t.name.startswith("metadata_store")]
     assert main(["--preset", "cpu", "--ppo.num-envs", "-3"]) == 2
 
 

@@ -98,10 +98,29 @@ class Checkpointer:
 
     def __init__(self, run_dir: str | Path, max_to_keep: int = 3):
         self.run_dir = Path(run_dir).absolute()
-        self.manager = ocp.CheckpointManager(
-            self.run_dir / "checkpoints",
-            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
-        )
+        self.max_to_keep = max_to_keep
+        self._manager = None
+
+    @property
+    def manager(self) -> ocp.CheckpointManager:
+        """Opened on first use; `close` joins its background threads (a later use reopens it)."""
+        if self._manager is None:
+            self._manager = ocp.CheckpointManager(
+                self.run_dir / "checkpoints",
+                options=ocp.CheckpointManagerOptions(max_to_keep=self.max_to_keep, create=True),
+            )
+        return self._manager
+
+    def close(self) -> None:
+        if self._manager is not None:
+            self._manager.close()
+            self._manager = None
+
+    def __enter__(self) -> Checkpointer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
@@ -164,7 +183,8 @@ def load_policy(run_dir: str | Path, config_overrides=None, seed_index: int = 0)
     keys, many = _seeds(config)
     init = lambda k: _policy_of(trainer.init_policy(k))  # noqa: E731
     abstract = jax.eval_shape(jax.vmap(init) if many else init, keys)
-    policy = Checkpointer(run_dir).restore_policy(abstract)
+    with Checkpointer(run_dir) as ckpt:
+        policy = ckpt.restore_policy(abstract)
     if many:
         if not 0 <= seed_index < config.num_seeds:
             raise CheckpointError(f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seeds")

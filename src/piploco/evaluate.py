@@ -230,15 +230,15 @@ def training_terrain_level(run_dir: str, config: TrainConfig) -> float | None:
     to the level its ``summary.json`` logged at the last iteration."""
     if config.env.terrain.kind == "flat" or not config.env.terrain.curriculum:
         return None
-    ckpt = Checkpointer(run_dir)
-    step = ckpt.latest_step()
-    if step is not None and not Path(run_dir, "checkpoints", str(step), "state").exists():
-        summary = Path(run_dir, "summary.json")
-        final = json.loads(summary.read_text()).get("final", {}) if summary.exists() else {}
-        return final.get("terrain_level")
-    trainer = Trainer(config)
-    abstract = _restore_abstract(trainer, config)
-    ts = ckpt.restore_state(trainer, abstract)
+    with Checkpointer(run_dir) as ckpt:
+        step = ckpt.latest_step()
+        if step is not None and not Path(run_dir, "checkpoints", str(step), "state").exists():
+            summary = Path(run_dir, "summary.json")
+            final = json.loads(summary.read_text()).get("final", {}) if summary.exists() else {}
+            return final.get("terrain_level")
+        trainer = Trainer(config)
+        abstract = _restore_abstract(trainer, config)
+        ts = ckpt.restore_state(trainer, abstract)
     return float(np.mean(np.asarray(ts.env_state.task.level)))
 
 

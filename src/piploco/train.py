@@ -84,12 +84,16 @@ def parse_args(argv: list[str]) -> TrainConfig:
     pre.add_argument("--preset", choices=sorted(PRESETS), default=None)
     known, rest = pre.parse_known_args(argv)
     preset = known.preset or default_preset()
-    return tyro.cli(
-        TrainConfig,
-        default=PRESETS[preset],
-        args=rest,
-        description=f"Train PIP-Loco (preset {preset!r}; choose with --preset {{{','.join(sorted(PRESETS))}}}).",
-    )
+    description = f"Train PIP-Loco (preset {preset!r}; choose with --preset {{{','.join(sorted(PRESETS))}}})."
+    for attempt in range(3):
+        try:
+            return tyro.cli(TrainConfig, default=PRESETS[preset], args=rest, description=description)
+        except SystemError as e:
+            # tyro reads field docs with ast.parse; CPython 3.11's AST state is shared across threads
+            # (python/cpython#106905), so a parse racing another thread's can fail spuriously. Retry.
+            if "recursion depth mismatch" not in str(e) or attempt == 2:
+                raise
+    raise AssertionError("unreachable")
 
 
 def _mean_over_seeds(metrics: dict) -> dict:
@@ -163,15 +167,18 @@ class Run:
             raise ConfigError(f"num_devices {config.num_devices} > the {len(jax.devices())} devices jax sees")
         self.config = config
         self.ckpt = Checkpointer(config.run_dir)
-        start = self.ckpt.latest_step()
-        if config.resume:
-            if start is None:
-                raise CheckpointError(f"--resume: no checkpoint in {config.run_dir}")
-            check_resumable(read_config(config.run_dir), config)
-        elif start is not None:
-            raise CheckpointError(
-                f"{config.run_dir} already holds checkpoints (latest {start}); pass --resume or another --run-dir"
-            )
+        try:
+            start = self.ckpt.latest_step()
+            if config.resume:
+                if start is None:
+                    raise CheckpointError(f"--resume: no checkpoint in {config.run_dir}")
+                check_resumable(read_config(config.run_dir), config)
+            elif start is not None:
+                raise CheckpointError(
+                    f"{config.run_dir} already holds checkpoints (latest {start}); pass --resume or another --run-dir"
+                )
+        finally:
+            self.ckpt.close()  # no orbax threads left running while nothing is saved
         self.start = start or 0
         self.trainer, self._init, self._chunk, self._shardings = programs(config)
         self._keys = _keys(config)
@@ -185,6 +192,12 @@ class Run:
         return self._init(self._keys)
 
     def __call__(self) -> dict:
+        try:
+            return self._train()
+        finally:
+            self.ckpt.close()
+
+    def _train(self) -> dict:
         cfg = self.config
         ts = self.initial_state()
         writer = self._writer()
