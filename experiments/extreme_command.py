@@ -1,14 +1,21 @@
-"""The paper's extreme-command experiment: target vx = 2, vy = 2 m/s, wz = 0.5 rad/s for 10 s.
+"""The paper's closed-loop experiments: planner vs cloned policy vs expert actor.
 
-    python experiments/extreme_command.py RUN_DIR [--robots 16] [--seconds 10] [--out DIR]
-                                          [--samples 500 --iterations 6 --horizon 10]
+    python experiments/extreme_command.py RUN_DIR [--target 2 2 0.5] [--terrain flat|step_down]
+        [--robots 16] [--seconds 10] [--out DIR] [--samples 500 --iterations 6 --horizon 10]
 
-Runs a trained NLM run's robots in closed loop on flat ground (nominal dynamics, the run's noise)
-under three controllers: the constrained MPPI planner (Table I settings; joint limits with a
-0.1 rad margin, |roll|, |pitch| <= 0.3 rad, |vx|, |vy| <= 2, |wz| <= 1), the Dreamer's cloned
-policy alone, and the PPO expert actor. Writes ``extreme_command.json`` (per controller: achieved
-velocities over the last half, optimized commands, roll/pitch extremes, joint-limit violations,
-falls) and ``extreme_command.png`` (roll/pitch, commands, and the joint closest to its limit).
+* extreme command (default): target vx = 2, vy = 2 m/s, wz = 0.5 rad/s for 10 s on flat ground;
+* nominal command: ``--target 1 0 0``;
+* step-down (the paper's Fig. 5, in simulation): ``--terrain step_down --target 1 0 0 --seconds 6``,
+  a 0.45 m drop 1 m ahead of every robot (all face +x).
+
+Runs a trained NLM run's robots in closed loop (nominal dynamics, the run's noise) under the
+constrained MPPI planner (Table I sizes; joint limits with a 0.1 rad margin and |roll|, |pitch|
+<= 0.3 rad as constraints; command samples clipped to +-2.5, +-2.5, +-1.5, strictly around the
+target), the Dreamer's cloned policy alone, and the PPO expert actor. Writes ``<tag>.json`` (per
+controller: achieved velocities over the last half, optimized commands, roll/pitch extremes,
+steps near a joint limit, falls, survival for the step-down, the planner's diagnostics, and the
+commands the model was trained on) and ``<tag>.png``. A bad run directory or checkpoint gives one
+line and exit code 2.
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -23,8 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from piploco.checkpoint import load_policy
-from piploco.config import RandomizationConfig, TerrainConfig
+from piploco.checkpoint import CheckpointError, load_policy, read_config
+from piploco.config import ConfigError, RandomizationConfig, TerrainConfig
 from piploco.deploy import (
     cloned_policy_controller,
     closed_loop,
@@ -36,7 +44,7 @@ from piploco.deploy import (
 )
 from piploco.env import Go1Env
 from piploco.go1.constants import JOINT_RANGE
-from piploco.planner import PlannerConfig, command_bounds, joint_position_limits, roll_pitch_bounds
+from piploco.planner import PlannerConfig, joint_position_limits, roll_pitch_bounds
 
 TARGET = (2.0, 2.0, 0.5)
 
@@ -65,7 +73,7 @@ def summarize(rec: dict, dt: float) -> dict:
     }
 
 
-def plot(records: dict, dt: float, path: Path) -> None:
+def plot(records: dict, dt: float, path: Path, target=TARGET) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -74,8 +82,8 @@ def plot(records: dict, dt: float, path: Path) -> None:
     fig, ax = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
     for name, rec in records.items():
         t = np.arange(rec["roll"].shape[0]) * dt
-        ax[0, 0].plot(t, np.asarray(rec["roll"])[:, 0], label=f"{name} roll")
-        ax[0, 0].plot(t, np.asarray(rec["pitch"])[:, 0], "--", label=f"{name} pitch")
+        ax[0, 0].plot(t, np.abs(np.asarray(rec["roll"])).max(1), label=f"{name} max |roll|")
+        ax[0, 0].plot(t, np.abs(np.asarray(rec["pitch"])).max(1), "--", label=f"{name} max |pitch|")
         ax[0, 1].plot(t, np.asarray(rec["velocity"])[:, 0, 0], label=f"{name} vx")
         ax[0, 1].plot(t, np.asarray(rec["velocity"])[:, 0, 1], "--", label=f"{name} vy")
         if name == "planner":
@@ -85,14 +93,14 @@ def plot(records: dict, dt: float, path: Path) -> None:
         margin = np.minimum(q - JOINT_RANGE[:, 0], JOINT_RANGE[:, 1] - q)
         j = int(np.argmin(margin.min(0)))
         ax[1, 1].plot(t, q[:, j], label=f"{name} joint {j}")
-    for v in TARGET:
+    for v in target:
         ax[1, 0].axhline(v, color="k", lw=0.5, ls=":")
     for limit in JOINT_RANGE[j]:  # the limits of the last controller's nearest joint
         ax[1, 1].axhline(limit, color="r", lw=0.5)
     ax[0, 0].axhline(0.3, color="r", lw=0.5)
     ax[0, 0].axhline(-0.3, color="r", lw=0.5)
     titles = [
-        "roll / pitch (rad), bound 0.3",
+        "max over robots of |roll| / |pitch| (rad), bound 0.3",
         "base velocity (m/s), robot 0",
         "planner's commands",
         "joint nearest a limit",
@@ -106,9 +114,33 @@ def plot(records: dict, dt: float, path: Path) -> None:
     fig.savefig(path, dpi=90)
 
 
+def trained_commands(run_dir: str, cfg) -> dict:
+    """What the model was trained on: the command ranges and the curriculum's final vx bound."""
+    out = {k: list(getattr(cfg.env.commands, k)) for k in ("vx_range", "vy_range", "wz_range")}
+    out["curriculum"] = cfg.env.commands.curriculum
+    summary = Path(run_dir, "summary.json")
+    if summary.is_file():
+        final = json.loads(summary.read_text()).get("final", {})
+        if "command_vx_max" in final:
+            out["final_command_vx_max"] = final["command_vx_max"]
+    return out
+
+
+def diagnostics(rec: dict) -> dict:
+    """The planner's per-call diagnostics averaged over robots and steps."""
+    out = {}
+    for k, v in rec.items():
+        if k.startswith("plan/"):
+            out[k[5:] + "_mean"] = float(np.mean(np.asarray(v, np.float32)))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run_dir")
+    ap.add_argument("--target", type=float, nargs=3, default=list(TARGET), metavar=("VX", "VY", "WZ"))
+    ap.add_argument("--terrain", choices=["flat", "step_down"], default="flat")
+    ap.add_argument("--step-height", type=float, default=0.45)
     ap.add_argument("--robots", type=int, default=16)
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--samples", type=int, default=500)
@@ -116,15 +148,55 @@ def main() -> None:
     ap.add_argument("--elites", type=int, default=60)
     ap.add_argument("--iterations", type=int, default=6)
     ap.add_argument("--horizon", type=int, default=10)
+    ap.add_argument("--fallback-margin", type=float, default=0.0)
+    ap.add_argument("--command-weight", type=float, default=1.0)
+    ap.add_argument("--warm-start", choices=["policy", "shift"], default="policy")
+    ap.add_argument("--init-std", type=float, default=PlannerConfig.init_std)
+    ap.add_argument("--max-roll-pitch", type=float, default=0.3, help="the roll / pitch constraint bound (rad)")
+    ap.add_argument("--controllers", nargs="+", default=["planner", "cloned_policy", "expert"])
+    ap.add_argument("--tag", default="", help="output name (default: extreme_command / nominal_command / step_down)")
     ap.add_argument("--out", default=".")
     args = ap.parse_args()
+    try:
+        run(args)
+    except (CheckpointError, ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def run(args) -> None:
+    target = tuple(args.target)
+    tag = args.tag or (
+        "step_down" if args.terrain == "step_down" else "extreme_command" if target == TARGET else "nominal_command"
+    )
+    unknown = set(args.controllers) - {"planner", "cloned_policy", "expert"}
+    if unknown:
+        raise ConfigError(f"unknown controllers {sorted(unknown)}")
+    pcfg = PlannerConfig(
+        horizon=args.horizon,
+        iterations=args.iterations,
+        num_samples=args.samples,
+        num_policy_samples=args.policy_samples,
+        num_elites=args.elites,
+        fallback_margin=args.fallback_margin,
+        command_weight=args.command_weight,
+        warm_start=args.warm_start,
+        init_std=args.init_std,
+        command_low=(-2.5, -2.5, -1.5),
+        command_high=(2.5, 2.5, 1.5),
+    )
+    pcfg.validate()
+    pcfg.check_target(target)  # before anything compiles
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
     def deploy(cfg):
-        env = dataclasses.replace(
-            cfg.env, terrain=TerrainConfig(kind="flat"), randomization=RandomizationConfig(enabled=False)
-        )
+        if args.terrain == "step_down":
+            terrain = TerrainConfig(kind="step_down", step_height=args.step_height, curriculum=False)
+            env = dataclasses.replace(cfg.env, terrain=terrain, reset_yaw=0.0, reset_xy=0.3, reset_base_vel=0.1)
+        else:
+            env = dataclasses.replace(cfg.env, terrain=TerrainConfig(kind="flat"))
+        env = dataclasses.replace(env, randomization=RandomizationConfig(enabled=False))
         return dataclasses.replace(cfg, env=deployment_config(env))
 
     trainer, policy = load_policy(args.run_dir, deploy)
@@ -132,48 +204,52 @@ def main() -> None:
     layout = layout_of(trainer)
     cons = {
         "joint_limits": joint_position_limits(layout, margin=0.1),
-        "roll_pitch": roll_pitch_bounds(layout, 0.3, 0.3),
-        "command": command_bounds([-2.0, -2.0, -1.0], [2.0, 2.0, 1.0]),
+        "roll_pitch": roll_pitch_bounds(layout, args.max_roll_pitch, args.max_roll_pitch),
     }
-    pcfg = PlannerConfig(
-        horizon=args.horizon,
-        iterations=args.iterations,
-        num_samples=args.samples,
-        num_policy_samples=args.policy_samples,
-        num_elites=args.elites,
-    )
     planner = make_planner(trainer, pcfg, list(cons.values()))
     im = policy["params"]["im"]
-    controllers = {
-        "planner": planner_controller(planner, im),
-        "cloned_policy": cloned_policy_controller(trainer, im),
-        "expert": expert_controller(trainer, policy),
+    builders = {
+        "planner": lambda: planner_controller(planner, im),
+        "cloned_policy": lambda: cloned_policy_controller(trainer, im),
+        "expert": lambda: expert_controller(trainer, policy),
     }
+    controllers = {name: builders[name]() for name in args.controllers}
     steps = int(round(args.seconds / env.dt))
-    records, result = {}, {"target": TARGET, "robots": args.robots, "seconds": args.seconds}
+    records = {}
+    result = {"target": target, "robots": args.robots, "seconds": args.seconds, "terrain": args.terrain}
+    if args.terrain == "step_down":
+        result["step_height"] = args.step_height
     result["device"] = jax.devices()[0].device_kind
     result["planner"] = dataclasses.asdict(pcfg)
+    result["trained_commands"] = trained_commands(args.run_dir, read_config(args.run_dir))
+    result["command"] = " ".join(["python", *sys.argv])
     for name, ctrl in controllers.items():
-        run = jax.jit(lambda key, c=ctrl: closed_loop(env, c, jnp.asarray(TARGET), key, steps, args.robots, cons))
+        fn = jax.jit(lambda key, c=ctrl: closed_loop(env, c, jnp.asarray(target), key, steps, args.robots, cons))
         t0 = time.perf_counter()
-        rec = jax.block_until_ready(run(jax.random.PRNGKey(0)))
+        rec = jax.block_until_ready(fn(jax.random.PRNGKey(0)))
         wall = time.perf_counter() - t0
         records[name] = {k: v for k, v in rec.items() if k not in ("qpos", "dream", "obs", "next_obs")}
-        result[name] = summarize(rec, env.dt) | {"wall_s_incl_compile": wall}
+        result[name] = summarize(rec, env.dt) | diagnostics(rec) | {"wall_s_incl_compile": wall}
+        if args.terrain == "step_down":
+            result[name]["survival"] = float(np.mean(np.asarray(rec["fall"]).sum(0) == 0))
         print(name, json.dumps(result[name]), flush=True)
-    (out / "extreme_command.json").write_text(json.dumps(result, indent=2))
-    plot(records, env.dt, out / "extreme_command.png")
+    (out / f"{tag}.json").write_text(json.dumps(result, indent=2))
+    plot(records, env.dt, out / f"{tag}.png", target)
     print(
         f"\n{'controller':>14} {'vx':>6} {'vy':>6} {'wz':>6} {'max|roll|':>9} {'max|pitch|':>10} "
-        f"{'min margin':>10} {'falls':>5}"
+        f"{'near limit':>10} {'falls':>5} {'feasible':>8} {'pi elites':>9} {'|a-pi|':>7} {'plan used':>9} {'adv':>7}"
     )
     for name in controllers:
         r = result[name]
         v = r["vx_vy_wz_last_half"]
         print(
             f"{name:>14} {v[0]:>6.2f} {v[1]:>6.2f} {v[2]:>6.2f} {r['max_abs_roll']:>9.3f} "
-            f"{r['max_abs_pitch']:>10.3f} {r['min_joint_margin_rad']:>10.3f} {r['falls']:>5}"
+            f"{r['max_abs_pitch']:>10.3f} {r['steps_within_0.1rad_of_a_limit']:>10.3f} {r['falls']:>5} "
+            f"{r.get('n_feasible_mean', float('nan')):>8.1f} {r.get('elite_policy_share_mean', float('nan')):>9.2f} "
+            f"{r.get('policy_gap_mean', float('nan')):>7.3f} {r.get('used_plan_mean', float('nan')):>9.2f} "
+            f"{r.get('advantage_mean', float('nan')):>7.3f}"
         )
+    print(f"trained on: {json.dumps(result['trained_commands'])}")
 
 
 if __name__ == "__main__":

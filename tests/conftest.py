@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import tarfile
+from pathlib import Path
+
 import jax
 import pytest
 
@@ -53,3 +57,18 @@ def small_mixed_env():
     """A small mixed-terrain map (3 levels x 5 types of 4 m tiles); nothing jitted."""
     tc = TerrainConfig(kind="mixed", num_rows=3, num_cols=5, tile_size=4.0, border=1.0, max_init_level=1)
     return Go1Env(EnvConfig(terrain=tc))
+
+
+SHARED = Path(os.environ.get("PIPLOCO_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+SHARED_POLICY = SHARED / "policies" / "nlm_paper_840it.tgz"
+
+
+@pytest.fixture(scope="session")
+def shared_run(tmp_path_factory):
+    """The shared run directory trained on a GPU (paper preset, 840 iterations), unpacked."""
+    if not SHARED_POLICY.is_file():
+        pytest.skip(f"no shared checkpoint at {SHARED_POLICY}")
+    root = tmp_path_factory.mktemp("shared")
+    with tarfile.open(SHARED_POLICY) as tar:
+        tar.extractall(root, filter="data")
+    return root / "nlm"

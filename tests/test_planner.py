@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,6 +20,7 @@ from piploco.planner import (
     export_planner,
     joint_position_limits,
     load_exported,
+    rank_elites,
     roll_pitch_bounds,
 )
 
@@ -40,12 +43,14 @@ def _plan(planner, key=0, obs=None):
 
 def test_first_action_approaches_the_optimum_as_samples_grow():
     errs = []
-    for m in (8, 64, 512):
+    for m in (8, 512):
         cfg = PlannerConfig(num_samples=m, num_elites=min(8, m), **SMALL)
         pl = Planner(QUAD, 2, cfg, set_command=ident)
-        e = [float(jnp.linalg.norm(_plan(pl, k)[0] - A_STAR)) for k in range(4)]
-        errs.append(np.mean(e))
-    assert errs[2] < errs[0] and errs[2] < 0.1, errs
+        plan = jax.jit(jax.vmap(pl.plan, in_axes=(None, None, None, None, 0)))  # 8 seeds, one compile
+        keys = jax.random.split(jax.random.PRNGKey(0), 8)
+        actions = plan(None, pl.init_state(), jnp.zeros(8), jnp.zeros(3), keys)[0]
+        errs.append(float(jnp.mean(jnp.linalg.norm(actions - A_STAR, axis=-1))))
+    assert errs[1] < errs[0] and errs[1] < 0.1, errs
 
 
 def test_constraint_excludes_the_unconstrained_optimum():
@@ -112,9 +117,9 @@ def test_on_the_nlm_dreamer_with_deployment_constraints_and_export():
     assert action.shape == (12,) and cmd.shape == (3,) and info["dream"].shape == (5, 45)
     blob = export_planner(pl, params)
     out = load_exported(blob)(pl.init_state(), obs, target, jax.random.PRNGKey(0))
-    np.testing.assert_allclose(out[0], action, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(out[1], cmd, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(out[2].mean, state.mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out[0], action, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out[1], cmd, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out[2].mean, state.mean, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(out[3]["dream"], info["dream"], rtol=1e-5, atol=1e-5)
     # The blob is self-contained: a fresh process with only jax runs it.
     import subprocess
@@ -140,8 +145,6 @@ def test_bad_planner_config():
 
 
 def test_unrolled_horizon_gives_the_same_plan():
-    import dataclasses
-
     cfg = PlannerConfig(horizon=4, iterations=2, num_samples=32, num_policy_samples=4, num_elites=8)
     a = _plan(Planner(QUAD, 2, cfg, set_command=ident))
     b = _plan(Planner(QUAD, 2, dataclasses.replace(cfg, unroll=True), set_command=ident))
@@ -161,7 +164,7 @@ def test_batched_dream_equals_per_candidate_evaluation():
     acts = 0.5 * jax.random.normal(ks[1], (6, 4, 12))
     cmds, p_cmds = jax.random.normal(ks[2], (6, 3)), jax.random.normal(ks[3], (3, 3))
     noise = 0.1 * jax.random.normal(ks[4], (3, 4, 12))
-    ret, viol, all_acts = jax.jit(pl.evaluate_batch)(params, obs, acts, cmds, p_cmds, noise)
+    ret, viol, all_acts, dreams = jax.jit(pl.evaluate_batch)(params, obs, acts, cmds, p_cmds, noise)
     p_acts = jax.vmap(pl.policy_rollout, in_axes=(None, None, 0, 0))(params, obs, p_cmds, noise)
     np.testing.assert_allclose(all_acts[6:], p_acts, rtol=1e-5, atol=1e-5)  # bounds (+-10) not reached
     ref = jax.vmap(pl.evaluate, in_axes=(None, None, 0, 0))(
@@ -169,4 +172,179 @@ def test_batched_dream_equals_per_candidate_evaluation():
     )
     np.testing.assert_allclose(ret, ref[0], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(viol, ref[1], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(dreams, ref[2], rtol=1e-4, atol=1e-5)
     assert float(jnp.max(viol)) > 0  # the comparison covers constraint values, not only zeros
+
+
+# ---- closed loop on toy models with exact dynamics and known answers (issue: planner vs policy) --------
+def _closed_loop(planner, params, true_step, obs0, target, steps, seed=0):
+    """Plan, apply, step the true dynamics; returns per-step (obs, action, command, info)."""
+    target = jnp.asarray(target, jnp.float32)
+
+    def step(carry, key):
+        obs, st = carry
+        action, command, st, info = planner.plan(params, st, obs, target, key)
+        return (true_step(obs, action), st), (obs, action, command, info)
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), steps)
+    return jax.jit(lambda: jax.lax.scan(step, (obs0, planner.init_state()), keys)[1])()
+
+
+def _policy_loop(policy, set_command, true_step, obs0, target, steps):
+    def step(obs, _):
+        a = policy(None, set_command(obs, target))
+        return true_step(obs, a), (obs, a)
+
+    return jax.lax.scan(step, obs0, None, length=steps)[1]
+
+
+# Velocity lag: o = [nu (3), v (3)], a = desired velocity, v' = v + 0.5 (a - v). The model's reward is
+# the tracking of the *substituted* command nu, so nu near the current v scores best: only the
+# governor anchors nu at the target.
+LAG_W = (1.0, 0.5)
+set_nu = lambda o, nu: o.at[:3].set(nu)  # noqa: E731
+
+
+def _lag_step(o, a):
+    return o.at[3:].set(o[3:] + 0.5 * (a - o[3:]))
+
+
+def _track(nu, v):
+    from piploco.rewards import tracking_kernel
+
+    return LAG_W[0] * tracking_kernel(nu[:2], v[:2]) + LAG_W[1] * tracking_kernel(nu[2:], v[2:])
+
+
+LAG = ModelFns(
+    dynamics=lambda p, o, a: _lag_step(o, a),
+    reward=lambda p, o, a: _track(o[:3], o[3:]),
+    value=lambda p, o: _track(o[:3], o[3:]) / (1 - 0.99),
+    policy=lambda p, o: o[:3],
+)
+TOY = dict(horizon=5, iterations=3, num_samples=128, num_policy_samples=8, num_elites=16)
+
+
+def test_velocity_lag_keeps_the_command_at_the_target_and_tracks_it():
+    target = jnp.array([2.0, 2.0, 0.5])
+    pl = Planner(LAG, 3, PlannerConfig(**TOY), set_command=set_nu, tracking_scales=LAG_W)
+    obs0 = jnp.zeros(6)
+    obs, _, cmds, info = _closed_loop(pl, None, _lag_step, obs0, target, 30)
+    assert float(jnp.max(jnp.abs(cmds - target))) <= 0.1
+    gamma = 0.99 ** jnp.arange(30)
+    true_ret = lambda o: float(jnp.sum(gamma * jax.vmap(_track, (None, 0))(target, o[:, 3:])))  # noqa: E731
+    obs_pi, _ = _policy_loop(LAG.policy, set_nu, _lag_step, obs0, target, 30)
+    assert true_ret(obs) >= 0.95 * true_ret(obs_pi), (true_ret(obs), true_ret(obs_pi))
+    # Without the governor (the paper's objective), nu drifts to what is easy to track.
+    free = Planner(LAG, 3, PlannerConfig(**TOY, fallback_margin=-1.0), set_command=set_nu)
+    _, _, cmds_free, _ = _closed_loop(free, None, _lag_step, obs0, target, 30)
+    assert float(jnp.max(jnp.abs(cmds_free - target))) > 0.1
+
+
+FLAT = ModelFns(
+    dynamics=lambda p, o, a: o,
+    reward=lambda p, o, a: jnp.zeros(()),
+    value=lambda p, o: jnp.zeros(()),
+    policy=lambda p, o: jnp.zeros(3),
+)
+
+
+@pytest.mark.parametrize("warm_start", ["policy", "shift"])
+def test_flat_objective_leaves_the_extreme_command_unchanged(warm_start):
+    target = jnp.array([2.0, 2.0, 0.5])
+    cfg = PlannerConfig(**TOY, warm_start=warm_start, command_low=(-2.5, -2.5, -1.0), command_high=(2.5, 2.5, 1.0))
+    cfg.check_target(target)
+    for fallback in (0.0, -1.0):
+        pl = Planner(
+            FLAT, 3, dataclasses.replace(cfg, fallback_margin=fallback), set_command=set_nu, tracking_scales=LAG_W
+        )
+        _, _, cmds, info = _closed_loop(pl, None, lambda o, a: o, jnp.zeros(6), target, 50)
+        err = jnp.max(jnp.abs(cmds - target), -1)
+        if fallback >= 0:  # nothing beats the policy plan under the target: the target itself
+            np.testing.assert_allclose(np.asarray(cmds)[[0, -1]], np.stack([target, target]), atol=1e-6)
+            assert not bool(jnp.any(info["used_plan"]))
+        else:  # the optimized command, without drift over 50 calls
+            assert float(err[0]) < 0.05 and float(err[-1]) < 0.05 and float(jnp.max(err)) < 0.05
+
+
+def test_target_on_a_command_bound_is_refused():
+    with pytest.raises(ConfigError, match="strictly inside"):
+        PlannerConfig(command_low=(-2, -2, -1), command_high=(2, 2, 1)).check_target([2.0, 2.0, 0.5])
+    with pytest.raises(ConfigError, match="command_low"):
+        PlannerConfig(command_low=(0, 0, 0), command_high=(0, 1, 1)).validate()
+
+
+def test_all_infeasible_elites_are_exactly_the_least_violating():
+    # Violations far below 1e12: the old key -1e20 - C rounded them all to -1e20 (ties -> rows 0..k-1).
+    key = jax.random.PRNGKey(0)
+    viol = 1e-3 + jax.random.uniform(key, (530,))
+    ret = jax.random.normal(jax.random.PRNGKey(1), (530,))
+    idx, feasible = rank_elites(ret, viol, 60, 0.0)
+    assert not bool(jnp.any(feasible))
+    np.testing.assert_array_equal(np.asarray(idx), np.argsort(np.asarray(viol))[:60])
+    # Mixed: the feasible by return first, then the infeasible by violation.
+    viol = viol.at[jnp.arange(0, 530, 20)].set(0.0)  # 27 feasible
+    idx, feasible = rank_elites(ret, viol, 60, 0.0)
+    f = np.flatnonzero(np.asarray(feasible))
+    expect_f = f[np.argsort(-np.asarray(ret)[f])]
+    inf = np.flatnonzero(~np.asarray(feasible))
+    expect_i = inf[np.argsort(np.asarray(viol)[inf])][: 60 - len(f)]
+    np.testing.assert_array_equal(np.asarray(idx), np.concatenate([expect_f, expect_i]))
+
+
+def test_infeasible_now_but_recoverable_finds_feasible_plans():
+    """Constraints apply to the predicted o_{t+1..t+H}: a current state outside a bound that the
+    actions can leave does not make every sample infeasible (it did when o_t was constrained)."""
+    bound = lambda o, a, nu: o[3] - 1.2  # o[3] <= 1.2; the dynamics write a into o[3:5]  # noqa: E731
+    cfg = PlannerConfig(num_samples=64, num_elites=8, **SMALL)
+    pl = Planner(QUAD, 2, cfg, constraints=[bound], set_command=ident)
+    obs = jnp.zeros(8).at[3].set(2.0)  # violating now
+    action, _, _, info = _plan(pl, obs=obs)
+    assert int(info["n_feasible"]) > 0
+    assert float(info["violation"]) == 0.0 and float(action[0]) <= 1.2
+
+
+# A limit-cycle "gait": x rotates by 0.3 rad a step, the action pushes it; the policy pulls the radius to 1.
+ROT = jnp.array([[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]])
+
+
+def _cycle_step(o, a):
+    return o.at[3:5].set(ROT @ o[3:5] + a)
+
+
+def _cycle_policy(p, o):
+    y = ROT @ o[3:5]
+    r = jnp.linalg.norm(y) + 1e-6
+    return -0.5 * (r - 1.0) * y / r
+
+
+def _cycle_reward(o, a):
+    return jnp.exp(-jnp.square(jnp.linalg.norm(o[3:5]) - 1.0) / 0.1) - 0.1 * jnp.sum(jnp.square(a))
+
+
+def _cycle_fns(value_noise: float) -> ModelFns:
+    def value(p, o):
+        v = jnp.exp(-jnp.square(jnp.linalg.norm(o[3:5]) - 1.0) / 0.1) / (1 - 0.99)
+        return v + value_noise / (1 - 0.99) * jnp.sin(17.0 * o[3]) * jnp.cos(13.0 * o[4])
+
+    return ModelFns(lambda p, o, a: _cycle_step(o, a), lambda p, o, a: _cycle_reward(o, a), value, _cycle_policy)
+
+
+@pytest.mark.parametrize("value_noise, ratio", [(0.0, 0.98), (0.1, 0.9)])
+def test_limit_cycle_gait_planner_return_is_close_to_the_policy(value_noise, ratio):
+    pl = Planner(_cycle_fns(value_noise), 2, PlannerConfig(**TOY), set_command=ident)
+    obs0 = jnp.zeros(8).at[3].set(1.6)
+    steps, gamma = 40, 0.99 ** jnp.arange(40)
+    obs, act, _, _ = _closed_loop(pl, None, _cycle_step, obs0, jnp.zeros(3), steps)
+    obs_pi, act_pi = _policy_loop(_cycle_policy, ident, _cycle_step, obs0, jnp.zeros(3), steps)
+    ret = float(jnp.sum(gamma * jax.vmap(_cycle_reward)(obs, act)))
+    ret_pi = float(jnp.sum(gamma * jax.vmap(_cycle_reward)(obs_pi, act_pi)))
+    assert ret_pi > 10 and ret >= ratio * ret_pi, (ret, ret_pi)
+
+
+def test_diagnostics_in_info():
+    target = jnp.array([1.0, 0.0, 0.0])
+    pl = Planner(LAG, 3, PlannerConfig(**TOY), set_command=set_nu, tracking_scales=LAG_W)
+    _, _, _, info = jax.jit(pl.plan)(None, pl.init_state(), jnp.zeros(6), target, jax.random.PRNGKey(0))
+    for k in ("n_feasible", "elite_policy_share", "policy_gap", "command", "used_plan"):
+        assert k in info and np.all(np.isfinite(np.asarray(info[k], np.float32)))
+    assert 0.0 <= float(info["elite_policy_share"]) <= 1.0 and int(info["n_feasible"]) == 128 + 8

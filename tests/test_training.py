@@ -19,6 +19,13 @@ from piploco.evaluate import EvalConfig, evaluate
 from piploco.train import PRESETS, Run, main, programs
 
 ITERS = 40
+SEEDS = 3  # the learning test averages vmapped seeds: one seed's gain spans the frozen policy's
+# The gain of the per-step reward, mean of iterations 31-40 minus mean of 1-10, averaged over SEEDS
+# seeds must exceed this. `python experiments/learning_test_spread.py` measured, over 8 seeds on a
+# 2-core Intel Xeon (experiments/results/learning_test_spread_cpu2.json), single-seed gains of
+# 0.0038..0.0101 learning and -0.0004..0.0033 with the learning rate frozen at 0; averaged over
+# 3 seeds, 0.0052..0.0091 learning and 0.0003..0.0029 frozen.
+MIN_GAIN = 0.004
 
 
 def tiny(run_dir, **kw):
@@ -32,6 +39,7 @@ def tiny(run_dir, **kw):
         log_every=10,
         checkpoint_every=20,
         run_dir=str(run_dir),
+        num_seeds=SEEDS,
         progress=False,
         tensorboard=False,
     )
@@ -55,9 +63,10 @@ def test_tiny_go1_run_improves_without_recompiling(trained):
     run_dir, summary = trained
     history = json.loads((run_dir / "history.json").read_text())
     assert [h["iteration"] for h in history] == [10, 20, 30, 40]
+    # Chunk means over 10 iterations, averaged over the seeds (see MIN_GAIN for the measured spread).
     first, last = history[0]["reward/total"], history[-1]["reward/total"]
-    # Per-step reward rises as the policy learns to stay up and move smoothly (measured: ~-0.030 -> ~-0.010).
-    assert last > first + 0.005, (first, last)
+    assert last - first > MIN_GAIN, (first, last, history[0]["per_seed"]["reward/total"])
+    assert len(history[-1]["per_seed"]["reward/total"]) == SEEDS
     assert history[-1]["train/action_std"] < history[0]["train/action_std"]
     _, _, chunk, _ = programs(tiny(run_dir))
     assert chunk._cache_size() == 1  # one program for all four chunks
@@ -65,19 +74,46 @@ def test_tiny_go1_run_improves_without_recompiling(trained):
 
 
 def test_kill_and_resume_reproduces_the_uninterrupted_run_exactly(trained, tmp_path):
+    import shutil
+
     run_a, _ = trained
     run_b = tmp_path / "b"
-    Run(tiny(run_b, num_iterations=20))()  # "killed" after its checkpoint at 20
+    # A run "killed" after its checkpoint at 20: run_a's directory as it stood then...
+    (run_b / "checkpoints").mkdir(parents=True)
+    shutil.copy(run_a / "config.json", run_b / "config.json")
+    shutil.copytree(run_a / "checkpoints" / "20", run_b / "checkpoints" / "20")
+    ha = json.loads((run_a / "history.json").read_text())
+    logged = ha[:2]
+    stale = dict(logged[-1], iteration=30)  # ...having logged iteration 30, whose checkpoint never came
+    (run_b / "history.json").write_text(json.dumps(logged + [stale]))
     Run(tiny(run_b, resume=True))()
+    _, _, chunk, _ = programs(tiny(run_b))
+    assert chunk._cache_size() == 1  # a restored state runs the fresh run's program, no recompile
     a = _final_state(run_a, tiny(run_a))
     b = _final_state(run_b, tiny(run_b))
     leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
     assert len(leaves_a) == len(leaves_b)
     for x, y in zip(leaves_a, leaves_b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    ha = json.loads((run_a / "history.json").read_text())[-1]
-    hb = json.loads((run_b / "history.json").read_text())[-1]
-    assert ha["reward/total"] == hb["reward/total"] and ha["train/kl"] == hb["train/kl"]
+    hb = json.loads((run_b / "history.json").read_text())
+    assert [h["iteration"] for h in hb] == [10, 20, 30, 40]  # the curve before the kill is kept
+    assert hb[:2] == logged and hb[2]["reward/total"] == ha[2]["reward/total"]  # 30 recomputed
+    assert ha[-1]["reward/total"] == hb[-1]["reward/total"] and ha[-1]["train/kl"] == hb[-1]["train/kl"]
+
+
+def test_a_run_directory_in_use_is_refused(trained):
+    from piploco.train import RunLock
+
+    run_dir, _ = trained
+    holder = RunLock(run_dir).acquire()  # another trainer holds the directory
+    try:
+        with pytest.raises(CheckpointError, match=r"in use by pid \d+ on host"):
+            Run(tiny(run_dir, resume=True))
+    finally:
+        holder.release()
+    # A lock file left by a process that died is not held: the directory is usable again.
+    assert (run_dir / ".lock").is_file()
+    RunLock(run_dir).acquire().release()
 
 
 def test_policy_loader_and_checkpoint_errors(trained, tmp_path):
@@ -111,12 +147,12 @@ def test_policy_loader_and_checkpoint_errors(trained, tmp_path):
 
 def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(trained, tmp_path, capsys):
     run_b = tmp_path / "nan"
-    run = Run(tiny(run_b, num_iterations=30))
+    run = Run(tiny(run_b, num_iterations=20, checkpoint_every=10))
     chunk = run._chunk
 
     def poisoned(ts, n):
         ts, metrics = chunk(ts, n)
-        if int(ts.iteration) > 20:
+        if int(np.max(ts.iteration)) > 10:
             metrics = dict(metrics, **{"train/policy_loss": metrics["train/policy_loss"] * np.nan})
         return ts, metrics
 
@@ -124,7 +160,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(trained, tmp_path, 
     with pytest.raises(SystemExit):
         run()
     assert "non-finite" in capsys.readouterr().err
-    assert run.ckpt.latest_step() == 20
+    assert run.ckpt.latest_step() == 10
 
 
 def test_evaluate_mjx_sim2sim_and_video(trained, tmp_path):

@@ -89,8 +89,17 @@ def _unpack(abstract, packed: dict):
     return jax.tree.unflatten(treedef, out)
 
 
-def _abstract_packed(abstract) -> dict:
-    return _pack(abstract)
+def _restore_target(abstract) -> dict:
+    """The packed restore target, each leaf placed on this machine's first device.
+
+    Without a sharding orbax takes the one saved in the checkpoint, and a checkpoint written on a
+    GPU then fails to restore on a CPU ("topology mismatch"): training and deployment hosts differ.
+    """
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    return {
+        k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None) or device)
+        for k, x in _pack(abstract).items()
+    }
 
 
 class Checkpointer:
@@ -144,7 +153,7 @@ class Checkpointer:
         if step is None:
             raise CheckpointError(f"no checkpoint in {self.run_dir / 'checkpoints'}")
         try:
-            target = ocp.args.StandardRestore(_abstract_packed(abstract))
+            target = ocp.args.StandardRestore(_restore_target(abstract))
             out = self.manager.restore(step, args=ocp.args.Composite(**{item: target}))
             return _unpack(abstract, out[item])
         except Exception as e:  # orbax raises many types; report one line

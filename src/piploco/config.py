@@ -70,7 +70,8 @@ class TerrainConfig:
     """The terrain map and its curriculum."""
 
     kind: str = "mixed"
-    """'flat' (a plane) or 'mixed' (the HIMLoco heightfield curriculum)."""
+    """'flat' (a plane), 'mixed' (the HIMLoco heightfield curriculum) or 'step_down' (one platform
+    of ``step_height`` that ends ``step_distance`` ahead (+x) of the spawn point: the paper's Fig. 5)."""
     num_rows: int = 10
     """Difficulty levels (rows)."""
     num_cols: int = 20
@@ -89,9 +90,17 @@ class TerrainConfig:
     """Promote after walking > tile/2, demote below half the commanded distance."""
     seed: int = 0
     """Seed of the terrain generator."""
+    step_height: float = 0.45
+    """'step_down': height of the drop (m)."""
+    step_distance: float = 1.0
+    """'step_down': distance from the spawn point to the edge (m, along +x)."""
 
     def validate(self) -> None:
-        _check(self.kind in ("flat", "mixed"), f"terrain.kind must be 'flat' or 'mixed', got {self.kind!r}")
+        _check(
+            self.kind in ("flat", "mixed", "step_down"),
+            f"terrain.kind must be 'flat', 'mixed' or 'step_down', got {self.kind!r}",
+        )
+        _check(self.step_height > 0 and self.step_distance > 0, "terrain.step_height and step_distance must be > 0")
         _check(self.num_rows >= 1 and self.num_cols >= 1, "terrain.num_rows and num_cols must be >= 1")
         _check(self.tile_size > 3.5, f"terrain.tile_size must exceed the 3 m platform, got {self.tile_size}")
         _check(0.02 <= self.horizontal_scale <= 0.5, "terrain.horizontal_scale must be in [0.02, 0.5] m")
@@ -221,6 +230,8 @@ class EnvConfig:
     """Reset base velocities U(-v, v)."""
     reset_xy: float = 1.0
     """Reset base xy offset U(-d, d) from the tile origin (m)."""
+    reset_yaw: float = 3.141592653589793
+    """Reset heading U(-y, y) (rad); 0 faces every robot along +x."""
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
     commands: CommandConfig = field(default_factory=CommandConfig)
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
@@ -253,6 +264,7 @@ class EnvConfig:
         _check(self.solver_iterations >= 1 and self.ls_iterations >= 1, "env solver iterations must be >= 1")
         _check(0 < self.max_tilt_cos <= 1, "env.max_tilt_cos must be in (0, 1]")
         _check_range("env.reset_joint_scale", self.reset_joint_scale)
+        _check(self.reset_xy >= 0 and self.reset_yaw >= 0, "env.reset_xy and reset_yaw must be >= 0")
         self.terrain.validate()
         self.commands.validate()
         self.randomization.validate()

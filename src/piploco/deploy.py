@@ -7,7 +7,9 @@ value of every named deployment constraint on the *real* next observation, roll 
 positions, falls, and ``qpos`` for a video. One jitted ``lax.scan``; ``num_envs`` robots at once.
 
 Controllers share one signature, ``act(carry, obs_dict, target [n, 3], key) -> (action, command,
-carry, dream)``:
+carry, extras)``, ``extras`` a dict with at least ``dream`` [n, H+1, obs]; the planner's also holds
+its per-call diagnostics (feasible samples, share of cloned-policy elites, ||a - pi(o; nu)||, whether
+the plan or the policy fallback acted), recorded as ``plan/<name>``:
 
 * `planner_controller`: constrained MPPI over the NLM Dreamer (the same functions training uses);
 * `cloned_policy_controller`: the Dreamer's cloned policy pi_theta alone (the planner's warm start);
@@ -25,7 +27,7 @@ import jax.numpy as jnp
 
 from piploco.config import EnvConfig
 from piploco.env import Go1Env
-from piploco.planner import Constraint, ModelFns, ObsLayout, Planner, PlannerConfig
+from piploco.planner import Constraint, ModelFns, ObsLayout, Planner, PlannerConfig, roll_pitch
 from piploco.trainer import Trainer
 
 
@@ -54,11 +56,18 @@ def dreamer_fns(trainer: Trainer) -> ModelFns:
     return ModelFns(im.dynamics, im.reward, im.value, im.policy)
 
 
+def tracking_scales(trainer: Trainer) -> tuple[float, float]:
+    """The run's per-step tracking-reward weights (scale * dt), the units of the model's reward."""
+    r, dt = trainer.config.env.rewards, trainer.env.dt
+    return (r.tracking_lin_vel * dt, r.tracking_ang_vel * dt)
+
+
 def make_planner(trainer: Trainer, config: PlannerConfig | None = None, constraints=(), **kw) -> Planner:
+    """The planner over a run's NLM Dreamer, with the run's observation layout and tracking scales."""
     layout = layout_of(trainer)
-    return Planner(
-        dreamer_fns(trainer), trainer.action_size, config, constraints=constraints, set_command=layout.set_command, **kw
-    )
+    kw = {"set_command": layout.set_command, "set_last_action": layout.set_last_action} | kw
+    kw.setdefault("tracking_scales", tracking_scales(trainer))
+    return Planner(dreamer_fns(trainer), trainer.action_size, config, constraints=constraints, **kw)
 
 
 def planner_controller(planner: Planner, params_im) -> Controller:
@@ -70,7 +79,8 @@ def planner_controller(planner: Planner, params_im) -> Controller:
     def act(carry, obs, target, key):
         keys = jax.random.split(key, target.shape[0])
         action, command, carry, info = plan(params_im, carry, obs["state"], target, keys)
-        return action, command, carry, info["dream"]
+        keep = ("dream", "n_feasible", "elite_policy_share", "policy_gap", "used_plan", "advantage", "violation")
+        return action, command, carry, {k: info[k] for k in keep}
 
     return Controller(init, act)
 
@@ -81,7 +91,7 @@ def cloned_policy_controller(trainer: Trainer, params_im) -> Controller:
     def act(carry, obs, target, key):
         o = jax.vmap(layout.set_command)(obs["state"], target)
         action = jax.vmap(fns.policy, in_axes=(None, 0))(params_im, o)
-        return action, target, carry, o[:, None]
+        return action, target, carry, {"dream": o[:, None]}
 
     return Controller(lambda n: jnp.zeros(()), act)
 
@@ -91,7 +101,7 @@ def expert_controller(trainer: Trainer, policy: dict) -> Controller:
 
     def act(carry, obs, target, key):
         obs = dict(obs, state=jax.vmap(layout.set_command)(obs["state"], target))
-        return actor(obs, key), target, carry, obs["state"][:, None]
+        return actor(obs, key), target, carry, {"dream": obs["state"][:, None]}
 
     return Controller(lambda n: jnp.zeros(()), act)
 
@@ -116,25 +126,26 @@ def closed_loop(
 
     def step(carry, k):
         state, c = carry
-        action, command, c, dream = controller.act(c, state.obs, target, k)
+        action, command, c, extras = controller.act(c, state.obs, target, k)
         nxt = hold(jax.vmap(env.step)(state, action))
         o_next = nxt.obs["privileged_state"][:, : env.config.obs_size]  # the noise-free o_{t+1}
-        g = o_next[:, layout.gravity]
+        roll, pitch = roll_pitch(o_next[:, layout.gravity])
         rec = {
             "obs": state.obs["state"],
             "next_obs": o_next,
             "action": action,
             "command": command,
-            "dream": dream,
+            "dream": extras["dream"],
             "velocity": nxt.obs["velocity"],
             "yaw_rate": nxt.pipeline_state.qvel[:, 5],
-            "roll": jnp.arctan2(g[:, 1], -g[:, 2]),
-            "pitch": jnp.arctan2(g[:, 0], -g[:, 2]),
+            "roll": roll,
+            "pitch": pitch,
             "q": nxt.pipeline_state.qpos[:, 7:],
             "qpos": nxt.pipeline_state.qpos,
             "fall": nxt.metrics["episode/fall"],
             "reward": nxt.reward,
         }
+        rec.update({f"plan/{k}": v for k, v in extras.items() if k != "dream"})
         for name, con in constraints.items():
             rec[f"constraint/{name}"] = jax.vmap(lambda o, a, nu, con=con: jnp.max(con(o, a, nu)))(
                 o_next, action, command

@@ -145,9 +145,12 @@ class Go1Env:
             self.terrain = terrain_lib.flat_terrain()
             heights = None
         else:
-            heights, origins, types = terrain_lib.generate(
-                tc.num_rows, tc.num_cols, tc.tile_size, tc.horizontal_scale, tc.border, tc.proportions, tc.seed
-            )
+            if tc.kind == "step_down":
+                heights, origins, types = terrain_lib.step_down(tc.step_height, tc.step_distance, tc.horizontal_scale)
+            else:
+                heights, origins, types = terrain_lib.generate(
+                    tc.num_rows, tc.num_cols, tc.tile_size, tc.horizontal_scale, tc.border, tc.proportions, tc.seed
+                )
             self.terrain = terrain_lib.Terrain(
                 heights=jnp.asarray(heights),
                 origins=jnp.asarray(origins),
@@ -212,7 +215,7 @@ class Go1Env:
         """A fresh robot: random tile (level <= max_init_level), pose, velocities, command and domain."""
         k_level, k_col, k_spawn = jax.random.split(key, 3)
         tc = self.config.terrain
-        if self.terrain.flat:
+        if self.terrain.flat or tc.kind == "step_down":
             level = col = jnp.zeros((), jnp.int32)
         else:
             level = jax.random.randint(k_level, (), 0, tc.max_init_level + 1)
@@ -269,7 +272,7 @@ class Go1Env:
         origin = self.terrain.origins[level, col]
         xy = origin[:2] + jax.random.uniform(k_xy, (2,), minval=-cfg.reset_xy, maxval=cfg.reset_xy)
         z = terrain_lib.height_at(self.terrain, xy) + C.START_HEIGHT
-        yaw = jax.random.uniform(k_yaw, minval=-jnp.pi, maxval=jnp.pi)
+        yaw = jax.random.uniform(k_yaw, minval=-cfg.reset_yaw, maxval=cfg.reset_yaw)
         quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
         lo, hi = cfg.reset_joint_scale
         q = C.NOMINAL_Q * jax.random.uniform(k_q, (C.NUM_JOINTS,), minval=lo, maxval=hi)
@@ -450,7 +453,7 @@ class Go1Env:
         """Replace finished robots with freshly drawn ones, moving them on the terrain curriculum."""
         tc = self.config.terrain
         level = task.level
-        if not self.terrain.flat and tc.curriculum:
+        if tc.kind == "mixed" and tc.curriculum:
             dist = jnp.linalg.norm(base_pos[:2] - task.origin[:2])
             promote = dist > tc.tile_size / 2
             demote = (dist < jnp.linalg.norm(task.command[:2]) * self.config.episode_length_s * 0.5) & ~promote

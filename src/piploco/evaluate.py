@@ -94,7 +94,9 @@ def eval_train_config(config: TrainConfig, ev: EvalConfig) -> TrainConfig:
         env = dataclasses.replace(env, randomization=RandomizationConfig(enabled=False))
     commands = dataclasses.replace(env.commands, curriculum=False)
     env = dataclasses.replace(env, commands=commands, auto_reset=True)
-    return dataclasses.replace(config, env=env, ppo=dataclasses.replace(config.ppo, num_envs=ev.num_envs))
+    # One minibatch: evaluation never updates, and any robot count must pass the PPO config's checks.
+    ppo = dataclasses.replace(config.ppo, num_envs=ev.num_envs, num_minibatches=1)
+    return dataclasses.replace(config, env=env, ppo=ppo)
 
 
 def make_rollout(trainer: Trainer, policy: dict, steps: int, settle_steps: int, record: int = 0):

@@ -79,7 +79,9 @@ class RunningStats:
 
     @classmethod
     def create(cls, size: int) -> RunningStats:
-        return cls(jnp.zeros(size), jnp.ones(size), jnp.full((), 1e-4))
+        # count is a strong float32: a weak-typed one would not match a restored checkpoint's, and the
+        # training program would compile again on resume.
+        return cls(jnp.zeros(size), jnp.ones(size), jnp.full((), 1e-4, jnp.float32))
 
     def update(self, batch: jax.Array) -> RunningStats:
         """Fold in ``batch`` [..., size]."""

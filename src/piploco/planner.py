@@ -24,6 +24,7 @@ from flax import struct
 
 from piploco.config import ConfigError, _check
 from piploco.go1.constants import JOINT_RANGE, NOMINAL_Q
+from piploco.rewards import tracking_kernel
 
 Constraint = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 """c(o, a, nu) -> g [...]: satisfied where g <= 0; the violation is max(g, 0) summed."""
@@ -31,7 +32,8 @@ Constraint = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """Algorithm 1's settings; defaults are the paper's Table I."""
+    """Algorithm 1's settings. The sizes, discount, lambda and beta are the paper's Table I; the
+    fields after ``constraint_budget`` make it work in closed loop (docs/planner.md, deviations)."""
 
     horizon: int = 10
     """Planning horizon H."""
@@ -50,21 +52,41 @@ class PlannerConfig:
     momentum: float = 0.95
     """beta: weight of the new elite fit."""
     temperature: float = 0.5
-    """Elite weights softmax(temperature * (R - R_max))."""
+    """T: elite weights softmax((R - R_max) / (T * std of the elite returns)), so the weighting does
+    not depend on the scale of the returns (the paper's softmax(T (R - R_max)) on dt-scaled
+    returns weights the elites uniformly)."""
     constraint_budget: float = 0.0
     """b: samples with C <= b are feasible."""
-    init_std: float = 0.5
-    """Action std at t = 0."""
+    init_std: float = 0.3
+    """Action std of the Gaussian at the start of each call (policy warm start) or at t = 0."""
     min_std: float = 0.05
     """Lower clip of the action and command std."""
     max_std: float = 2.0
     """Upper clip of the action and command std."""
     command_std: float = 0.3
-    """Initial std of the command samples around the target command."""
+    """Std of the command samples around the target command at the start of each call."""
     policy_noise: float = 0.1
     """Gaussian noise on the cloned policy's samples (the first stays noise-free)."""
-    sample_output: bool = True
-    """Return an action sampled from N(mu, sigma) (paper); False returns the mean."""
+    warm_start: str = "policy"
+    """'policy': every call centres the Gaussian on the noise-free cloned-policy dream under the
+    target command and the command samples on the target; 'shift': the paper's previous mean
+    shifted by one step and the previous command distribution (the policy dream only at t = 0)."""
+    command_weight: float = 1.0
+    """Reference governor: weight of sum_k gamma^k r_track(nu, nu_tgt) over the infinite horizon,
+    r_track being the env's tracking rewards (scales from the run) of nu as if tracked exactly. It
+    anchors nu at the target, which the model's own reward (tracking of nu) does not."""
+    trust_region: float = 0.0
+    """If > 0: a constraint |nu - nu_tgt| <= trust_region per axis; 0 turns it off."""
+    command_low: tuple[float, float, float] = (-2.5, -2.5, -1.5)
+    """Lower bounds of the command samples (vx, vy, wz); the target must lie strictly inside."""
+    command_high: tuple[float, float, float] = (2.5, 2.5, 1.5)
+    """Upper bounds of the command samples."""
+    fallback_margin: float = 0.0
+    """Apply the plan only if its objective R - lambda C beats the noise-free cloned-policy plan's
+    (under the target) by more than this and it violates the constraints no more than that plan
+    (or the budget); otherwise apply the policy's action and the target. Negative turns it off."""
+    sample_output: bool = False
+    """Return an action sampled from N(mu, sigma) (the paper); False (default) returns the mean."""
     unroll: bool = False
     """Unroll the horizon and iteration loops (lax.scan unroll=H and N): one straight-line program
     with no device loop (a GPU while loop reads its condition back to the host every trip) and more
@@ -81,6 +103,28 @@ class PlannerConfig:
         _check(self.temperature > 0 and self.constraint_weight >= 0, "planner.temperature > 0, constraint_weight >= 0")
         _check(0 < self.min_std <= self.max_std, "planner.min_std must be in (0, max_std]")
         _check(self.init_std > 0 and self.command_std >= 0 and self.policy_noise >= 0, "planner stds must be >= 0")
+        _check(
+            self.warm_start in ("policy", "shift"), f"planner.warm_start: 'policy' or 'shift', not {self.warm_start!r}"
+        )
+        _check(self.command_weight >= 0 and self.trust_region >= 0, "planner.command_weight, trust_region >= 0")
+        _check(
+            len(self.command_low) == 3 and len(self.command_high) == 3,
+            "planner.command_low / command_high need 3 values (vx, vy, wz)",
+        )
+        _check(
+            all(lo < hi for lo, hi in zip(self.command_low, self.command_high)),
+            f"planner.command_low {self.command_low} must be below command_high {self.command_high}",
+        )
+
+    def check_target(self, target: Sequence[float]) -> None:
+        """A target command must sit strictly inside the command bounds (a clipped bound biases nu)."""
+        t = np.asarray(target, np.float64).reshape(-1)
+        lo, hi = np.asarray(self.command_low), np.asarray(self.command_high)
+        _check(
+            t.shape == (3,) and bool(np.all((t > lo) & (t < hi))),
+            f"target command {t.tolist()} must lie strictly inside the planner's command bounds "
+            f"{list(self.command_low)} .. {list(self.command_high)}",
+        )
 
 
 class ModelFns(NamedTuple):
@@ -127,8 +171,15 @@ class ObsLayout:
     def dof_vel(self) -> slice:
         return slice(18 + self._o, 30 + self._o)
 
+    @property
+    def last_action(self) -> slice:
+        return slice(30 + self._o, 42 + self._o)
+
     def set_command(self, obs: jax.Array, nu: jax.Array) -> jax.Array:
         return obs.at[:3].set(nu * jnp.asarray(self.cmd_scale))
+
+    def set_last_action(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        return obs.at[self.last_action].set(action)
 
 
 # ---- constraints (compose freely; chosen at deployment) -------------------------------------------
@@ -150,13 +201,17 @@ def joint_velocity_limits(layout: ObsLayout, max_qd: float = 20.0) -> Constraint
     return c
 
 
+def roll_pitch(gravity: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(roll, pitch) in rad from the projected gravity [..., 3] (base frame)."""
+    g = gravity
+    return jnp.arctan2(g[..., 1], -g[..., 2]), jnp.arctan2(g[..., 0], -g[..., 2])
+
+
 def roll_pitch_bounds(layout: ObsLayout, max_roll: float = 0.3, max_pitch: float = 0.3) -> Constraint:
     """|roll| <= max_roll and |pitch| <= max_pitch (rad), from the projected gravity."""
 
     def c(o, a, nu):
-        g = o[layout.gravity]
-        roll = jnp.arctan2(g[1], -g[2])
-        pitch = jnp.arctan2(g[0], -g[2])
+        roll, pitch = roll_pitch(o[layout.gravity])
         return jnp.stack([jnp.abs(roll) - max_roll, jnp.abs(pitch) - max_pitch])
 
     return c
@@ -178,8 +233,27 @@ def total_violation(constraints: Sequence[Constraint], o, a, nu) -> jax.Array:
 
 
 # ---- the planner ----------------------------------------------------------------------------------
+def rank_elites(ret: jax.Array, viol: jax.Array, num_elites: int, budget: float) -> tuple[jax.Array, jax.Array]:
+    """(indices of the ``num_elites`` best samples, feasible mask): the feasible (C <= b) by
+    return, best first, then the infeasible by violation, least first.
+
+    An exact lexicographic sort: an offset such as ``-1e20 - C`` loses C to float32 rounding, which
+    made every infeasible sample tie.
+    """
+    feasible = viol <= budget
+    secondary = jnp.where(feasible, -ret, viol)
+    order = jnp.lexsort((secondary, jnp.logical_not(feasible)))
+    return order[:num_elites], feasible
+
+
 class Planner:
-    """Algorithm 1 for one robot; ``jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0))`` for a fleet."""
+    """Algorithm 1 for one robot; ``jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0))`` for a fleet.
+
+    ``set_command(o, nu)`` writes a command into an observation and ``set_last_action(o, a)`` the
+    action taken into a dreamed next observation (`ObsLayout` has both; None leaves o as it is).
+    ``tracking_scales`` (lin, ang) are the per-step weights of the env's two tracking rewards, in
+    the model's reward units (the run's reward scales times dt); the command governor uses them.
+    """
 
     def __init__(
         self,
@@ -191,17 +265,21 @@ class Planner:
         extra_reward: Callable[[jax.Array, jax.Array, jax.Array], jax.Array] | None = None,
         reward_weight: float = 1.0,
         action_bounds: tuple[float, float] = (-10.0, 10.0),
+        set_last_action: Callable[[jax.Array, jax.Array], jax.Array] | None = None,
+        tracking_scales: tuple[float, float] = (0.0, 0.0),
     ):
         config = config or PlannerConfig()
         config.validate()
-        if not np.isfinite(reward_weight):
-            raise ConfigError("planner reward_weight must be finite")
+        if not np.isfinite(reward_weight) or not np.all(np.isfinite(tracking_scales)):
+            raise ConfigError("planner reward_weight and tracking_scales must be finite")
         self.fns, self.cfg, self.action_size = fns, config, action_size
         self.constraints = tuple(constraints)
         self.set_command = set_command or ObsLayout().set_command
+        self.set_last_action = set_last_action or (lambda o, a: o)
         self.extra_reward = extra_reward
         self.reward_weight = reward_weight
         self.action_bounds = action_bounds
+        self.tracking_scales = tuple(float(x) for x in tracking_scales)
 
     @property
     def _unroll(self) -> int:
@@ -219,47 +297,50 @@ class Planner:
 
     def policy_rollout(self, params, obs, nu, noise):
         """Actions [H, A] of the cloned policy dreamed through the dynamics from ``obs`` under ``nu``."""
+        lo, hi = self.action_bounds
 
         def step(o, eps):
             o = self.set_command(o, nu)
-            a = self.fns.policy(params, o) + eps
-            return self.fns.dynamics(params, o, a), a
+            a = jnp.clip(self.fns.policy(params, o) + eps, lo, hi)
+            return self.set_last_action(self.fns.dynamics(params, o, a), a), a
 
         _, actions = jax.lax.scan(step, obs, noise, unroll=self._unroll)
         return actions
 
-    def evaluate(self, params, obs, actions, nu):
-        """(return R, violation C, dreamed observations [H+1, obs]) of one candidate."""
+    def governor(self, nu: jax.Array, target: jax.Array) -> jax.Array:
+        """sum_k gamma^k r_track(nu vs target): the reward of tracking nu_tgt if nu were tracked
+        exactly, over the infinite horizon (nu is held), in the model's reward units."""
         cfg = self.cfg
+        if cfg.command_weight == 0 or self.tracking_scales == (0.0, 0.0):
+            return jnp.zeros(nu.shape[:-1])
+        w_lin, w_ang = self.tracking_scales
+        per_step = w_lin * tracking_kernel(nu[..., :2], target[:2]) + w_ang * tracking_kernel(nu[..., 2:], target[2:])
+        tail = 1.0 / (1.0 - cfg.gamma) if cfg.gamma < 1 else float(cfg.horizon)
+        return cfg.command_weight * tail * per_step
 
-        def step(carry, a):
-            o, disc = carry
-            o = self.set_command(o, nu)
-            r = self.reward_weight * self.fns.reward(params, o, a)
-            if self.extra_reward is not None:
-                r = r + self.extra_reward(o, a, nu)
-            c = total_violation(self.constraints, o, a, nu)
-            return (self.fns.dynamics(params, o, a), disc * cfg.gamma), (disc * r, disc * c, o)
+    def command_violation(self, nu: jax.Array, target: jax.Array) -> jax.Array:
+        """The trust region's violation sum(max(|nu - nu_tgt| - delta, 0)) (0 when it is off)."""
+        if self.cfg.trust_region <= 0:
+            return jnp.zeros(nu.shape[:-1])
+        return jnp.sum(jnp.maximum(jnp.abs(nu - target) - self.cfg.trust_region, 0.0), -1)
 
-        (o_h, disc), (rs, cs, traj) = jax.lax.scan(step, (obs, jnp.ones(())), actions, unroll=self._unroll)
-        o_h = self.set_command(o_h, nu)
-        violation = jnp.sum(cs)
-        ret = jnp.sum(rs) + disc * self.fns.value(params, o_h) - cfg.constraint_weight * violation
-        return ret, violation, jnp.concatenate([traj, o_h[None]])
-
-    def evaluate_batch(self, params, obs, acts, cmds, p_cmds, noise):
-        """(returns [M+P], violations [M+P], actions [M+P, H, A]) of M given candidates ``acts``
-        [M, H, A] under ``cmds`` [M, 3] and P cloned-policy candidates (commands ``p_cmds`` [P, 3],
-        action noise [P, H, A]), dreamed together in one scan over the horizon.
+    def evaluate_batch(self, params, obs, acts, cmds, p_cmds, noise, target=None):
+        """(returns [M+P], violations [M+P], actions [M+P, H, A], dreams [M+P, H+1, obs]) of M given
+        candidates ``acts`` [M, H, A] under ``cmds`` [M, 3] and P cloned-policy candidates (commands
+        ``p_cmds`` [P, 3], action noise [P, H, A]), dreamed together in one scan over the horizon.
 
         Each step runs the cloned policy on the P policy rows, then dynamics, reward and constraints
         on all M + P rows at once: H dependent model steps per iteration instead of 2H for rolling
         the policy out first and evaluating after. Policy actions are clipped to the action bounds
-        before the dynamics sees them, as every candidate's are. Equal to `evaluate` on each row.
+        before the dynamics sees them, as every candidate's are. Constraints are evaluated on the
+        predicted observations o_{t+1..t+H} (the current one is the same for every candidate), the
+        dream's previous-action slot holds the action taken, and with a ``target`` the return
+        includes the command governor and the violation the trust region. Equal to `evaluate` on
+        each row.
         """
         cfg = self.cfg
         lo, hi = self.action_bounds
-        M, P = acts.shape[0], p_cmds.shape[0]
+        M = acts.shape[0]
         nus = jnp.concatenate([cmds, p_cmds])
         set_cmd = jax.vmap(self.set_command)
         policy = jax.vmap(self.fns.policy, in_axes=(None, 0))
@@ -276,53 +357,74 @@ class Planner:
             r = self.reward_weight * reward(params, o, a)
             if self.extra_reward is not None:
                 r = r + jax.vmap(self.extra_reward)(o, a, nus)
-            c = violation(o, a, nus)
-            return (dynamics(params, o, a), disc * cfg.gamma), (disc * r, disc * c, a_pol)
+            o_next = set_cmd(jax.vmap(self.set_last_action)(dynamics(params, o, a), a), nus)
+            c = violation(o_next, a, nus)
+            return (o_next, disc * cfg.gamma), (disc * r, disc * c, a_pol, o)
 
-        o0 = jnp.broadcast_to(obs, (M + P, obs.shape[-1]))
+        o0 = jnp.broadcast_to(obs, (M + p_cmds.shape[0], obs.shape[-1]))
         xs = (jnp.swapaxes(acts, 0, 1), jnp.swapaxes(noise, 0, 1))
-        (o_h, disc), (rs, cs, a_pol) = jax.lax.scan(step, (o0, jnp.ones(())), xs, unroll=self._unroll)
+        (o_h, disc), (rs, cs, a_pol, traj) = jax.lax.scan(step, (o0, jnp.ones(())), xs, unroll=self._unroll)
         viol = jnp.sum(cs, axis=0)
-        ret = jnp.sum(rs, axis=0) + disc * jax.vmap(self.fns.value, in_axes=(None, 0))(params, set_cmd(o_h, nus))
+        ret = jnp.sum(rs, axis=0) + disc * jax.vmap(self.fns.value, in_axes=(None, 0))(params, o_h)
+        if target is not None:
+            viol = viol + self.command_violation(nus, target)
+            ret = ret + self.governor(nus, target)
         ret = ret - cfg.constraint_weight * viol
-        return ret, viol, jnp.concatenate([acts, jnp.swapaxes(a_pol, 0, 1)])
+        dreams = jnp.concatenate([jnp.swapaxes(traj, 0, 1), o_h[:, None]], 1)
+        return ret, viol, jnp.concatenate([acts, jnp.swapaxes(a_pol, 0, 1)]), dreams
 
-    def _warm_start(self, params, state: PlanState, obs, target) -> PlanState:
-        H = self.cfg.horizon
-        cold = PlanState(
-            mean=self.policy_rollout(params, obs, target, jnp.zeros((H, self.action_size))),
-            std=jnp.full((H, self.action_size), self.cfg.init_std, jnp.float32),
+    def evaluate(self, params, obs, actions, nu, target=None):
+        """(return R, violation C, dreamed observations [H+1, obs]) of one candidate."""
+        no_policy = (jnp.zeros((0, 3)), jnp.zeros((0,) + actions.shape))
+        ret, viol, _, dreams = self.evaluate_batch(params, obs, actions[None], nu[None], *no_policy, target)
+        return ret[0], viol[0], dreams[0]
+
+    def _warm_start(self, params, state: PlanState, obs, target, anchor) -> PlanState:
+        cfg = self.cfg
+        fresh = PlanState(
+            mean=anchor,
+            std=jnp.full(anchor.shape, cfg.init_std, jnp.float32),
             cmd_mean=target,
-            cmd_std=jnp.full(3, self.cfg.command_std, jnp.float32),
+            cmd_std=jnp.full(3, cfg.command_std, jnp.float32),
             started=jnp.ones((), bool),
         )
-        return jax.tree.map(lambda a, b: jnp.where(state.started, a, b), state, cold)
+        if cfg.warm_start == "policy":
+            return fresh
+        return jax.tree.map(lambda a, b: jnp.where(state.started, a, b), state, fresh)
 
     def plan(self, params, state: PlanState, obs: jax.Array, target_command: jax.Array, key: jax.Array):
-        """One planning step for one robot: obs [obs], target_command [3]."""
+        """One planning step for one robot: obs [obs], target_command [3].
+
+        Returns (action [A], command [3], next plan state, info). ``info``: ``dream`` [H+1, obs] of
+        the applied plan, ``return`` and ``violation`` of it, ``n_feasible`` (last iteration),
+        ``elite_policy_share`` (share of cloned-policy samples among the last elites),
+        ``policy_gap`` (||action - pi(o; command)||), ``used_plan`` (False: the policy fallback),
+        ``advantage`` (the plan's R - lambda C minus the noise-free policy plan's),
+        ``command`` and ``mean`` (the optimized action sequence).
+        """
         cfg = self.cfg
         H, A, M, P = cfg.horizon, self.action_size, cfg.num_samples, cfg.num_policy_samples
         lo, hi = self.action_bounds
-        state = self._warm_start(params, state, obs, target_command)
-        mean, std, cmd_mean, cmd_std = state.mean, state.std, state.cmd_mean, state.cmd_std
+        c_lo, c_hi = jnp.asarray(cfg.command_low, jnp.float32), jnp.asarray(cfg.command_high, jnp.float32)
+        target = jnp.asarray(target_command, jnp.float32)
+        anchor = self.policy_rollout(params, obs, target, jnp.zeros((H, A)))
+        state = self._warm_start(params, state, obs, target, anchor)
 
         def iteration(carry, k):
             mean, std, cmd_mean, cmd_std = carry
             k_a, k_c, k_p, k_pc = jax.random.split(k, 4)
             acts = jnp.clip(mean + std * jax.random.normal(k_a, (M, H, A)), lo, hi)
-            cmds = cmd_mean + cmd_std * jax.random.normal(k_c, (M, 3))
-            p_cmds = (cmd_mean + cmd_std * jax.random.normal(k_pc, (P, 3))).at[0].set(cmd_mean)
+            cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_c, (M, 3)), c_lo, c_hi)
+            p_cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_pc, (P, 3)), c_lo, c_hi).at[0].set(cmd_mean)
             noise = (cfg.policy_noise * jax.random.normal(k_p, (P, H, A))).at[0].set(0.0)
-            ret, viol, acts = self.evaluate_batch(params, obs, acts, cmds, p_cmds, noise)
+            ret, viol, acts, _ = self.evaluate_batch(params, obs, acts, cmds, p_cmds, noise, target)
             cmds = jnp.concatenate([cmds, p_cmds])
             ret = jnp.where(jnp.isfinite(ret), ret, -1e30)
             viol = jnp.where(jnp.isfinite(viol), viol, 1e30)
-            feasible = viol <= cfg.constraint_budget
-            # Feasible samples rank by return above every infeasible one; those rank by least violation.
-            rank_key = jnp.where(feasible, ret, -1e20 - viol)
-            _, idx = jax.lax.top_k(rank_key, cfg.num_elites)
+            idx, feasible = rank_elites(ret, viol, cfg.num_elites, cfg.constraint_budget)
             e_ret, e_acts, e_cmds = ret[idx], acts[idx], cmds[idx]
-            w = jax.nn.softmax(cfg.temperature * (e_ret - jnp.max(e_ret)))
+            scale = cfg.temperature * (jnp.std(e_ret) + 1e-6 * (1.0 + jnp.abs(e_ret[0])))
+            w = jax.nn.softmax((e_ret - jnp.max(e_ret)) / scale)
             mu = jnp.einsum("e,eha->ha", w, e_acts)
             sig = jnp.sqrt(jnp.einsum("e,eha->ha", w, jnp.square(e_acts - mu)))
             c_mu = w @ e_cmds
@@ -330,32 +432,50 @@ class Planner:
             b = cfg.momentum
             mean = b * mu + (1 - b) * mean
             std = jnp.clip(b * sig + (1 - b) * std, cfg.min_std, cfg.max_std)
-            cmd_mean = b * c_mu + (1 - b) * cmd_mean
+            cmd_mean = jnp.clip(b * c_mu + (1 - b) * cmd_mean, c_lo, c_hi)
             cmd_std = jnp.clip(b * c_sig + (1 - b) * cmd_std, cfg.min_std, cfg.max_std)
-            stats = {"n_feasible": jnp.sum(feasible), "best_return": e_ret[0], "best_violation": viol[idx[0]]}
+            stats = {"n_feasible": jnp.sum(feasible), "elite_policy_share": jnp.mean(idx >= M)}
             return (mean, std, cmd_mean, cmd_std), stats
 
         key, k_iter, k_out = jax.random.split(key, 3)
         (mean, std, cmd_mean, cmd_std), stats = jax.lax.scan(
             iteration,
-            (mean, std, cmd_mean, cmd_std),
+            (state.mean, state.std, state.cmd_mean, state.cmd_std),
             jax.random.split(k_iter, cfg.iterations),
             unroll=cfg.iterations if cfg.unroll else 1,
         )
+        # The optimized plan against the noise-free policy plan under the target, in one dream.
+        ret, viol, _, dreams = self.evaluate_batch(
+            params, obs, jnp.stack([mean, anchor]), jnp.stack([cmd_mean, target]), *self._no_policy(), target
+        )
+        use_plan = jnp.ones((), bool)
+        if cfg.fallback_margin >= 0:  # beat the policy on R - lambda C, and violate no more than it
+            no_worse = viol[0] <= jnp.maximum(viol[1], cfg.constraint_budget)
+            use_plan = no_worse & (ret[0] > ret[1] + cfg.fallback_margin)
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]
-        action = jnp.clip(first, lo, hi)
-        ret, viol, traj = self.evaluate(params, obs, mean, cmd_mean)
+        action = jnp.where(use_plan, jnp.clip(first, lo, hi), anchor[0])
+        command = jnp.where(use_plan, cmd_mean, target)
+        pick = lambda x: jnp.where(use_plan, x[0], x[1])  # noqa: E731
+        pi_action = jnp.clip(self.fns.policy(params, self.set_command(obs, command)), lo, hi)
         info = {
-            "dream": traj,  # [H+1, obs] of the final mean plan
-            "return": ret,
-            "violation": viol,
+            "dream": pick(dreams),  # [H+1, obs] of the applied plan
+            "return": pick(ret),
+            "violation": pick(viol),
             "n_feasible": stats["n_feasible"][-1],
+            "elite_policy_share": stats["elite_policy_share"][-1],
+            "policy_gap": jnp.linalg.norm(action - pi_action),
+            "used_plan": use_plan,
+            "advantage": ret[0] - ret[1],  # the plan's model objective over the policy plan's
+            "command": command,
             "mean": mean,
         }
-        # Warm start for the next call: shift one step, repeat the last.
+        # Warm start for the next call ('shift'): shift one step, repeat the last.
         shift = lambda x: jnp.concatenate([x[1:], x[-1:]])  # noqa: E731
         new_state = PlanState(shift(mean), shift(std), cmd_mean, cmd_std, jnp.ones((), bool))
-        return action, cmd_mean, new_state, info
+        return action, command, new_state, info
+
+    def _no_policy(self):
+        return jnp.zeros((0, 3)), jnp.zeros((0, self.cfg.horizon, self.action_size))
 
 
 def flops_per_plan(cfg: PlannerConfig, layer_sizes: dict[str, Sequence[int]]) -> float:

@@ -42,12 +42,23 @@ class StepQuantities:
     dt: float = struct.field(pytree_node=False, default=0.02)
 
 
+TRACKING_SIGMA = 0.25
+
+
+def tracking_kernel(command: jax.Array, velocity: jax.Array) -> jax.Array:
+    """HIMLoco's tracking kernel exp(-|command - velocity|^2 / sigma) over the last axis.
+
+    The env's two tracking rewards and the planner's command governor both use it.
+    """
+    return jnp.exp(-jnp.sum(jnp.square(command - velocity), -1) / TRACKING_SIGMA)
+
+
 def _reward_tracking_lin_vel(s: StepQuantities) -> jax.Array:
-    return jnp.exp(-jnp.sum(jnp.square(s.command[:2] - s.lin_vel[:2])) / 0.25)
+    return tracking_kernel(s.command[:2], s.lin_vel[:2])
 
 
 def _reward_tracking_ang_vel(s: StepQuantities) -> jax.Array:
-    return jnp.exp(-jnp.square(s.command[2] - s.ang_vel[2]) / 0.25)
+    return tracking_kernel(s.command[2:], s.ang_vel[2:])
 
 
 def _reward_lin_vel_z(s: StepQuantities) -> jax.Array:

@@ -130,6 +130,17 @@ def generate(
     return heights, origins, types
 
 
+def step_down(height: float, distance: float, horizontal_scale: float, length: float = 14.0, width: float = 6.0):
+    """(heights [ny, nx], origins [1, 1, 3], column types [1]) of a platform ``height`` m high that
+    ends ``distance`` m ahead (+x) of the spawn point, with flat ground ``length`` m long below it."""
+    hs = horizontal_scale
+    nx, ny = int(round(length / hs)) + 1, int(round(width / hs)) + 1
+    spawn = np.array([2.0, width / 2, height], np.float32)
+    heights = np.zeros((ny, nx), np.float32)
+    heights[:, np.arange(nx) * hs < spawn[0] + distance] = height
+    return heights, spawn.reshape(1, 1, 3), np.full(1, -1)
+
+
 def flat_terrain() -> Terrain:
     return Terrain(
         heights=jnp.zeros((2, 2)),

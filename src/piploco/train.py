@@ -9,13 +9,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
 import functools
 import json
+import os
+import socket
 import sys
 import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
@@ -96,11 +100,26 @@ def parse_args(argv: list[str]) -> TrainConfig:
     raise AssertionError("unreachable")
 
 
-def _mean_over_seeds(metrics: dict) -> dict:
-    return {
-        k: np.asarray(v).reshape(np.asarray(v).shape[0], -1).mean(-1) if np.ndim(v) > 1 else np.asarray(v)
-        for k, v in metrics.items()
-    }
+def chunk_summary(metrics: dict, num_seeds: int) -> dict:
+    """One history entry from a chunk's metrics ([iterations], or [seeds, iterations]): each metric
+    averaged over the chunk's iterations and over seeds; with several seeds also the std over seeds
+    (``<metric>/seed_std``) and every seed's chunk mean (``per_seed``)."""
+    entry, per_seed = {}, {}
+    for k, v in metrics.items():
+        v = np.asarray(v, np.float64).reshape(num_seeds, -1) if num_seeds > 1 else np.asarray(v, np.float64)
+        if num_seeds > 1:
+            seed_means = v.mean(-1)
+            entry[f"{k}/seed_std"] = float(seed_means.std())
+            per_seed[k] = seed_means.tolist()
+        entry[k] = float(v.mean())
+    if per_seed:
+        entry["per_seed"] = per_seed
+    return entry
+
+
+def _per_iteration(metrics: dict, num_seeds: int) -> dict:
+    """Each metric per iteration of the chunk, averaged over seeds (for TensorBoard)."""
+    return {k: np.asarray(v).mean(0) if num_seeds > 1 else np.asarray(v) for k, v in metrics.items()}
 
 
 _HOST_ONLY = {
@@ -156,6 +175,38 @@ def _distributed_started() -> bool:
     return started
 
 
+class RunLock:
+    """An exclusive lock on a run directory (``.lock``, holding host and pid), so that a second
+    process cannot train into it at the same time. It is an ``flock``: the OS releases it when the
+    holder exits, crashed or not, so a lock file left behind by a dead process is never in force."""
+
+    def __init__(self, run_dir: str | Path):
+        self.path = Path(run_dir) / ".lock"
+        self._fd: int | None = None
+
+    def acquire(self) -> RunLock:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = self.path.read_text().strip() or "another process"
+            os.close(fd)
+            raise CheckpointError(
+                f"{self.path.parent} is in use by {holder}; wait for it or pick another --run-dir"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"pid {os.getpid()} on host {socket.gethostname()}".encode())
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
 class Run:
     """The host loop: jitted chunks, progress bar, TensorBoard, checkpoints, resume."""
 
@@ -166,6 +217,8 @@ class Run:
         if config.num_devices > len(jax.devices()):
             raise ConfigError(f"num_devices {config.num_devices} > the {len(jax.devices())} devices jax sees")
         self.config = config
+        self.lock = RunLock(config.run_dir)
+        self.lock.acquire().release()  # refuse a directory in use before anything compiles
         self.ckpt = Checkpointer(config.run_dir)
         try:
             start = self.ckpt.latest_step()
@@ -187,15 +240,29 @@ class Run:
         if self.config.resume:
             abstract = jax.eval_shape(self._init, self._keys)
             ts = self.ckpt.restore_state(self.trainer, abstract, self.start)
-            return ts if self._shardings is None else jax.device_put(ts, self._shardings)
+            if self._shardings is not None:
+                return jax.device_put(ts, self._shardings)
+            # Restored arrays come committed to a device and fresh ones do not, which would compile
+            # the chunk program a second time; hand it uncommitted arrays, like a fresh run's.
+            return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), ts)
         self.ckpt.write_config(self.config.resolved())
         return self._init(self._keys)
 
     def __call__(self) -> dict:
+        self.lock.acquire()
         try:
             return self._train()
         finally:
             self.ckpt.close()
+            self.lock.release()
+
+    def _prior_history(self) -> list[dict]:
+        """A resumed run's history up to the checkpoint it resumes from (later entries are dropped:
+        the resumed run recomputes them)."""
+        path = Path(self.config.run_dir, "history.json")
+        if not self.config.resume or not path.is_file():
+            return []
+        return [h for h in json.loads(path.read_text()) if h.get("iteration", 0) <= self.start]
 
     def _train(self) -> dict:
         cfg = self.config
@@ -203,7 +270,8 @@ class Run:
         writer = self._writer()
         bar = self._bar()
         steps_per_it = cfg.ppo.num_envs * cfg.ppo.num_steps * cfg.num_seeds
-        it, history, last = self.start, [], {}
+        it, history, last = self.start, self._prior_history(), {}
+        history_path = Path(cfg.run_dir, "history.json")
         t_start = time.time()
         while it < cfg.num_iterations:
             # Chunks stay aligned to multiples of log_every, so a resumed run replays the same programs.
@@ -221,11 +289,12 @@ class Run:
                 )
                 raise SystemExit(1)
             ts, it = ts_new, it + n
-            metrics = _mean_over_seeds(metrics) if cfg.num_seeds > 1 else metrics
-            last = {k: float(np.asarray(v)[-1]) for k, v in metrics.items()}
+            last = chunk_summary(metrics, cfg.num_seeds)
+            metrics = _per_iteration(metrics, cfg.num_seeds)
             last["perf/steps_per_second"] = steps_per_it * n / dt
             last["iteration"] = it
             history.append(last)
+            history_path.write_text(json.dumps(history))  # each chunk: a killed run keeps its curve
             self._log(writer, metrics, it - n, last)
             if bar is not None:
                 bar.update(n)
@@ -250,7 +319,7 @@ class Run:
                 np.median([h["perf/steps_per_second"] for h in history[1:] or history])
             )
         Path(cfg.run_dir, "summary.json").write_text(json.dumps(summary, indent=2))
-        Path(cfg.run_dir, "history.json").write_text(json.dumps(history))
+        history_path.write_text(json.dumps(history))
         return summary
 
     def _writer(self):

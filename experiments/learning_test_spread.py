@@ -1,0 +1,98 @@
+"""The spread behind the CPU learning test's threshold (tests/test_training.py).
+
+    python experiments/learning_test_spread.py [--seeds 8] [--iterations 40] [--window 10] [--out FILE]
+
+Trains the test's tiny config (tests/test_training.py::tiny) for several seeds at once (one
+vmapped program) and, as the control that must fail the test, the same seeds with the learning
+rate held at 0 (nothing learns). For each seed it prints the gain of the per-step reward
+("reward/total") between the mean of the first and the last ``window`` iterations, and the range
+of that gain averaged over every ``group`` of seeds: the test trains ``group`` vmapped seeds and
+checks their mean gain. A different CPU changes the floating point and so the trajectory, much as a
+different seed does; so the test's threshold is set from this across-seed spread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from test_training import tiny  # noqa: E402  the test's own config, so the two cannot drift
+
+from piploco.trainer import Trainer  # noqa: E402
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def gains(trainer: Trainer, keys, iterations: int, window: int, frozen: bool) -> np.ndarray:
+    fixed = dataclasses.replace(trainer.config.ppo, schedule="fixed")
+    if frozen:
+        trainer = Trainer(dataclasses.replace(trainer.config, ppo=fixed))
+
+    def run(key):
+        ts = trainer.init(key)
+        if frozen:
+            ts = ts.replace(lr=jnp.zeros_like(ts.lr))
+        return trainer.run_chunk(ts, iterations)[1]["reward/total"]
+
+    r = np.asarray(jax.jit(jax.vmap(run))(keys))  # [seeds, iterations]
+    return r[:, -window:].mean(1) - r[:, :window].mean(1), r
+
+
+def group_range(g: np.ndarray, k: int) -> list[float]:
+    """(min, max) of the mean gain over every choice of ``k`` of the seeds: the test averages k."""
+    means = [float(np.mean(c)) for c in itertools.combinations(g.tolist(), k)]
+    return [min(means), max(means)]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seeds", type=int, default=8)
+    ap.add_argument("--iterations", type=int, default=40)
+    ap.add_argument("--window", type=int, default=10)
+    ap.add_argument("--group", type=int, default=3, help="seeds per test run (TrainConfig.num_seeds of the test)")
+    ap.add_argument("--out", default="")
+    args = ap.parse_args()
+    cfg = tiny("/tmp/unused", num_iterations=args.iterations)
+    trainer = Trainer(cfg)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(args.seeds))
+    out = {"cpu": cpu_name(), "jax": jax.__version__, "seeds": args.seeds, "iterations": args.iterations}
+    out["window"] = args.window
+    for name, frozen in (("learning", False), ("frozen_lr0", True)):
+        t0 = time.perf_counter()
+        g, curves = gains(trainer, keys, args.iterations, args.window, frozen)
+        out[name] = {
+            "gain_per_seed": g.round(5).tolist(),
+            "gain_min": float(g.min()),
+            "gain_mean": float(g.mean()),
+            "gain_max": float(g.max()),
+            f"gain_of_{args.group}_seed_means_min_max": group_range(g, args.group),
+            "first_window_mean": curves[:, : args.window].mean(1).round(5).tolist(),
+            "last_window_mean": curves[:, -args.window :].mean(1).round(5).tolist(),
+            "wall_s": time.perf_counter() - t0,
+        }
+        print(name, json.dumps(out[name]), flush=True)
+    if args.out:
+        Path(args.out).write_text(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

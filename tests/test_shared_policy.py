@@ -1,0 +1,51 @@
+"""The GPU-trained shared checkpoint (../shared/policies) on this CPU: load, evaluate, plan in closed loop."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from piploco.checkpoint import load_policy
+from piploco.evaluate import EvalConfig, evaluate
+
+SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "extreme_command.py"
+
+
+def test_gpu_checkpoint_loads_and_evaluates_on_the_cpu(shared_run):
+    trainer, policy = load_policy(shared_run)  # saved on a GPU: restored onto this machine's device
+    leaves = jax.tree.leaves(policy)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
+    assert {x.devices().pop().platform for x in leaves} == {jax.devices()[0].platform}
+    assert policy["params"]["im"]["dyn"]["params"]["Dense_0"]["kernel"].shape[-1] == 512
+    out = evaluate(EvalConfig(run_dir=str(shared_run), num_envs=2, seconds=0.4, settle_s=0.0))
+    assert np.isfinite(out["mjx"]["lin_rmse"]) and out["mjx"]["robots"] == 2
+
+
+def test_extreme_command_script_runs_the_planner_on_one_robot(shared_run, tmp_path):
+    small = ["--samples", "16", "--policy-samples", "4", "--elites", "4", "--iterations", "1", "--horizon", "2"]
+    cmd = [sys.executable, str(SCRIPT), str(shared_run), "--robots", "1", "--seconds", "0.1", *small]
+    res = subprocess.run(
+        [*cmd, "--controllers", "planner", "--out", str(tmp_path)], capture_output=True, text=True, timeout=900
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads((tmp_path / "extreme_command.json").read_text())
+    p = out["planner"]
+    assert p["falls"] == 0 and 0 <= p["used_plan_mean"] <= 1 and p["n_feasible_mean"] >= 0
+    assert {"elite_policy_share_mean", "policy_gap_mean", "advantage_mean"} <= set(p)
+    assert out["trained_commands"]["vx_range"] == [-1.0, 1.0]
+    assert "plan used" in res.stdout and "trained on" in res.stdout
+
+
+def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path):
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "config.json").write_text((shared_run / "config.json").read_text())  # no checkpoints
+    for args in ([str(broken)], [str(shared_run), "--target", "2.5", "0", "0"], [str(tmp_path / "missing")]):
+        res = subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=300)
+        lines = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]
+        assert res.returncode == 2 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr[-1500:]
