@@ -152,6 +152,7 @@ def main() -> None:
     ap.add_argument("--command-weight", type=float, default=1.0)
     ap.add_argument("--warm-start", choices=["policy", "shift"], default="policy")
     ap.add_argument("--init-std", type=float, default=PlannerConfig.init_std)
+    ap.add_argument("--action-prior", type=float, default=PlannerConfig.action_prior)
     ap.add_argument("--max-roll-pitch", type=float, default=0.3, help="the roll / pitch constraint bound (rad)")
     ap.add_argument("--controllers", nargs="+", default=["planner", "cloned_policy", "expert"])
     ap.add_argument("--tag", default="", help="output name (default: extreme_command / nominal_command / step_down)")
@@ -182,6 +183,7 @@ def run(args) -> None:
         command_weight=args.command_weight,
         warm_start=args.warm_start,
         init_std=args.init_std,
+        action_prior=args.action_prior,
         command_low=(-2.5, -2.5, -1.5),
         command_high=(2.5, 2.5, 1.5),
     )

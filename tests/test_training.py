@@ -24,7 +24,7 @@ SEEDS = 3  # the learning test averages vmapped seeds: one seed's gain spans the
 # seeds must exceed this. `python experiments/learning_test_spread.py` measured, over 8 seeds on a
 # 2-core Intel Xeon (experiments/results/learning_test_spread_cpu2.json), single-seed gains of
 # 0.0038..0.0101 learning and -0.0004..0.0033 with the learning rate frozen at 0; averaged over
-# 3 seeds, 0.0052..0.0091 learning and 0.0003..0.0029 frozen.
+# 3 seeds (every choice of 3 of the 8), 0.0052..0.0092 learning and 0.0003..0.0029 frozen.
 MIN_GAIN = 0.004
 
 

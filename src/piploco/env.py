@@ -18,18 +18,35 @@ Observations are a dict:
 
 from __future__ import annotations
 
+import contextlib
+import io
+import sys
+
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from piploco import terrain as terrain_lib
 from piploco.config import NOISE_LEVELS, EnvConfig
 from piploco.go1 import constants as C
 from piploco.go1.model import go1_model
 from piploco.rewards import StepQuantities, compute_rewards
+
+# MJX prints "Failed to import warp: ..." and "Failed to import mujoco_warp: ..." on stdout when the
+# optional Warp backend is not installed. Piploco uses MJX's JAX backend only, so exactly those two
+# lines are dropped; anything else printed on import is passed on.
+with contextlib.redirect_stdout(io.StringIO()) as _import_output:
+    from mujoco import mjx
+sys.stdout.write(
+    "".join(
+        line
+        for line in _import_output.getvalue().splitlines(keepends=True)
+        if not line.startswith(("Failed to import warp:", "Failed to import mujoco_warp:"))
+    )
+)
+
 
 # Uniform noise half-widths in scaled units (HIMLoco, noise level 1.0).
 _NOISE_ANG_VEL, _NOISE_GRAVITY, _NOISE_Q, _NOISE_QD = 0.05, 0.05, 0.01, 0.075

@@ -75,6 +75,10 @@ class PlannerConfig:
     """Reference governor: weight of sum_k gamma^k r_track(nu, nu_tgt) over the infinite horizon,
     r_track being the env's tracking rewards (scales from the run) of nu as if tracked exactly. It
     anchors nu at the target, which the model's own reward (tracking of nu) does not."""
+    action_prior: float = 0.0
+    """Weight of the penalty sum_k gamma^k ||a_k - a_pi_k||^2 on each candidate's distance from the
+    noise-free cloned-policy plan a_pi (a trust region around the policy the model was trained on,
+    against plans that exploit model error); 0 turns it off."""
     trust_region: float = 0.0
     """If > 0: a constraint |nu - nu_tgt| <= trust_region per axis; 0 turns it off."""
     command_low: tuple[float, float, float] = (-2.5, -2.5, -1.5)
@@ -106,7 +110,10 @@ class PlannerConfig:
         _check(
             self.warm_start in ("policy", "shift"), f"planner.warm_start: 'policy' or 'shift', not {self.warm_start!r}"
         )
-        _check(self.command_weight >= 0 and self.trust_region >= 0, "planner.command_weight, trust_region >= 0")
+        _check(
+            self.command_weight >= 0 and self.trust_region >= 0 and self.action_prior >= 0,
+            "planner.command_weight, action_prior and trust_region must be >= 0",
+        )
         _check(
             len(self.command_low) == 3 and len(self.command_high) == 3,
             "planner.command_low / command_high need 3 values (vx, vy, wz)",
@@ -324,7 +331,7 @@ class Planner:
             return jnp.zeros(nu.shape[:-1])
         return jnp.sum(jnp.maximum(jnp.abs(nu - target) - self.cfg.trust_region, 0.0), -1)
 
-    def evaluate_batch(self, params, obs, acts, cmds, p_cmds, noise, target=None):
+    def evaluate_batch(self, params, obs, acts, cmds, p_cmds, noise, target=None, prior=None):
         """(returns [M+P], violations [M+P], actions [M+P, H, A], dreams [M+P, H+1, obs]) of M given
         candidates ``acts`` [M, H, A] under ``cmds`` [M, 3] and P cloned-policy candidates (commands
         ``p_cmds`` [P, 3], action noise [P, H, A]), dreamed together in one scan over the horizon.
@@ -334,9 +341,10 @@ class Planner:
         the policy out first and evaluating after. Policy actions are clipped to the action bounds
         before the dynamics sees them, as every candidate's are. Constraints are evaluated on the
         predicted observations o_{t+1..t+H} (the current one is the same for every candidate), the
-        dream's previous-action slot holds the action taken, and with a ``target`` the return
-        includes the command governor and the violation the trust region. Equal to `evaluate` on
-        each row.
+        dream's previous-action slot holds the action taken, with a ``target`` the return includes
+        the command governor and the violation the trust region, and with a ``prior`` [H, A] (the
+        policy plan) the return pays ``action_prior`` for the distance from it. Equal to `evaluate`
+        on each row.
         """
         cfg = self.cfg
         lo, hi = self.action_bounds
@@ -366,12 +374,16 @@ class Planner:
         (o_h, disc), (rs, cs, a_pol, traj) = jax.lax.scan(step, (o0, jnp.ones(())), xs, unroll=self._unroll)
         viol = jnp.sum(cs, axis=0)
         ret = jnp.sum(rs, axis=0) + disc * jax.vmap(self.fns.value, in_axes=(None, 0))(params, o_h)
+        all_acts = jnp.concatenate([acts, jnp.swapaxes(a_pol, 0, 1)])
         if target is not None:
             viol = viol + self.command_violation(nus, target)
             ret = ret + self.governor(nus, target)
+        if prior is not None and cfg.action_prior > 0:
+            disc_h = cfg.gamma ** jnp.arange(acts.shape[1])
+            ret = ret - cfg.action_prior * jnp.einsum("h,nh->n", disc_h, jnp.sum(jnp.square(all_acts - prior), -1))
         ret = ret - cfg.constraint_weight * viol
         dreams = jnp.concatenate([jnp.swapaxes(traj, 0, 1), o_h[:, None]], 1)
-        return ret, viol, jnp.concatenate([acts, jnp.swapaxes(a_pol, 0, 1)]), dreams
+        return ret, viol, all_acts, dreams
 
     def evaluate(self, params, obs, actions, nu, target=None):
         """(return R, violation C, dreamed observations [H+1, obs]) of one candidate."""
@@ -417,7 +429,7 @@ class Planner:
             cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_c, (M, 3)), c_lo, c_hi)
             p_cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_pc, (P, 3)), c_lo, c_hi).at[0].set(cmd_mean)
             noise = (cfg.policy_noise * jax.random.normal(k_p, (P, H, A))).at[0].set(0.0)
-            ret, viol, acts, _ = self.evaluate_batch(params, obs, acts, cmds, p_cmds, noise, target)
+            ret, viol, acts, _ = self.evaluate_batch(params, obs, acts, cmds, p_cmds, noise, target, anchor)
             cmds = jnp.concatenate([cmds, p_cmds])
             ret = jnp.where(jnp.isfinite(ret), ret, -1e30)
             viol = jnp.where(jnp.isfinite(viol), viol, 1e30)
@@ -446,7 +458,7 @@ class Planner:
         )
         # The optimized plan against the noise-free policy plan under the target, in one dream.
         ret, viol, _, dreams = self.evaluate_batch(
-            params, obs, jnp.stack([mean, anchor]), jnp.stack([cmd_mean, target]), *self._no_policy(), target
+            params, obs, jnp.stack([mean, anchor]), jnp.stack([cmd_mean, target]), *self._no_policy(), target, anchor
         )
         use_plan = jnp.ones((), bool)
         if cfg.fallback_margin >= 0:  # beat the policy on R - lambda C, and violate no more than it
@@ -488,9 +500,9 @@ def flops_per_plan(cfg: PlannerConfig, layer_sizes: dict[str, Sequence[int]]) ->
     n_eval = cfg.num_samples + cfg.num_policy_samples
     # `evaluate_batch`: dynamics + reward on every candidate, the policy on the policy candidates.
     per_iter = n_eval * (cfg.horizon * (dyn + rew) + val) + cfg.num_policy_samples * cfg.horizon * pol
-    warm = cfg.horizon * (pol + dyn)
-    final = cfg.horizon * (dyn + rew) + val
-    return float(cfg.iterations * per_iter + warm + final)
+    anchor = cfg.horizon * (pol + dyn)  # the noise-free policy plan, every call
+    final = 2 * (cfg.horizon * (dyn + rew) + val) + pol  # plan vs policy plan, and pi(o; nu)
+    return float(cfg.iterations * per_iter + anchor + final)
 
 
 def export_planner(planner: Planner, params, batch: int | None = None, obs_size: int = 45) -> bytes:
