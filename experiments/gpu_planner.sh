@@ -37,11 +37,11 @@ run
 run --target 1 0 0
 run --terrain step_down --target 1 0 0 --seconds 6
 if [ "${VARIANTS:-1}" = 1 ]; then
-  run --controllers planner --action-prior 0.05 --tag extreme_prior_0.05
+  run --controllers planner --action-prior 0.05 --max-roll-pitch 0.2 --tag extreme_prior_0.05_rp_0.2
+  run --controllers planner --action-prior 0 --tag extreme_prior_0
+  run --controllers planner --action-prior 0.2 --max-roll-pitch 0.2 --tag extreme_prior_0.2_rp_0.2
   run --controllers planner --action-prior 0.2 --tag extreme_prior_0.2
-  run --controllers planner --init-std 0.1 --tag extreme_init_std_0.1
-  run --controllers planner --init-std 0.1 --action-prior 0.05 --tag extreme_init_std_0.1_prior_0.05
-  run --controllers planner --fallback-margin 0.2 --tag extreme_margin_0.2
+  run --controllers planner --fallback-margin 0.1 --tag extreme_margin_0.1
   run --controllers planner --warm-start shift --tag extreme_shift
 fi
 [ -n "${TPID:-}" ] && wait "$TPID"

@@ -32,7 +32,8 @@ QUAD = ModelFns(
     value=lambda p, o: jnp.zeros(()),
     policy=lambda p, o: jnp.zeros(2),
 )
-SMALL = dict(horizon=3, iterations=4, num_policy_samples=4, init_std=1.0, sample_output=False)
+# The optimizer on its own: no pull towards the (zero) policy plan.
+SMALL = dict(horizon=3, iterations=4, num_policy_samples=4, init_std=1.0, sample_output=False, action_prior=0.0)
 ident = lambda o, nu: o  # noqa: E731
 
 

@@ -75,7 +75,7 @@ class PlannerConfig:
     """Reference governor: weight of sum_k gamma^k r_track(nu, nu_tgt) over the infinite horizon,
     r_track being the env's tracking rewards (scales from the run) of nu as if tracked exactly. It
     anchors nu at the target, which the model's own reward (tracking of nu) does not."""
-    action_prior: float = 0.0
+    action_prior: float = 0.05
     """Weight of the penalty sum_k gamma^k ||a_k - a_pi_k||^2 on each candidate's distance from the
     noise-free cloned-policy plan a_pi (a trust region around the policy the model was trained on,
     against plans that exploit model error); 0 turns it off."""
