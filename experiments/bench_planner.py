@@ -22,6 +22,7 @@ import dataclasses
 import json
 import re
 import time
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -35,12 +36,26 @@ from piploco.planner import (
     Planner,
     PlannerConfig,
     command_bounds,
-    flops_per_plan,
     joint_position_limits,
     roll_pitch_bounds,
 )
 
 OBS, ACT = 45, 12
+
+
+def flops_per_plan(cfg: PlannerConfig, layer_sizes: dict[str, Sequence[int]]) -> float:
+    """Multiply-adds x 2 of one plan, from each network's layer widths (input first, output last)."""
+
+    def mlp(sizes):
+        return 2 * sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+    dyn, rew, val, pol = (mlp(layer_sizes[k]) for k in ("dynamics", "reward", "value", "policy"))
+    n_eval = cfg.num_samples + cfg.num_policy_samples
+    # `evaluate_batch`: dynamics + reward on every candidate, the policy on the policy candidates.
+    per_iter = n_eval * (cfg.horizon * (dyn + rew) + val) + cfg.num_policy_samples * cfg.horizon * pol
+    anchor = cfg.horizon * (pol + dyn)  # the noise-free policy plan, every call
+    final = 2 * (cfg.horizon * (dyn + rew) + val) + pol  # plan vs policy plan, and pi(o; nu)
+    return float(cfg.iterations * per_iter + anchor + final)
 
 
 def timed(fn, *args, repeats: int, warm: list | None = None) -> np.ndarray:

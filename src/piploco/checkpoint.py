@@ -160,8 +160,7 @@ class Checkpointer:
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise CheckpointError(f"checkpoint {step} in {self.run_dir} {what}: {msg}") from None
 
-    def restore_state(self, trainer: Trainer, abstract_state, step: int | None = None):
-        del trainer
+    def restore_state(self, abstract_state, step: int | None = None):
         return self._restore("state", abstract_state, step, "does not match this config")
 
     def restore_policy(self, abstract_policy, step: int | None = None):
@@ -173,7 +172,7 @@ def _seeds(config: TrainConfig):
     return (jax.random.split(jax.random.PRNGKey(0), n), True) if n > 1 else (jax.random.PRNGKey(0), False)
 
 
-def _restore_abstract(trainer: Trainer, config: TrainConfig | None = None):
+def restore_abstract(trainer: Trainer, config: TrainConfig | None = None):
     """The abstract `TrainState` of a run (stacked over seeds when it trains several)."""
     keys, many = _seeds(config or trainer.config)
     return jax.eval_shape(jax.vmap(trainer.init) if many else trainer.init, keys)

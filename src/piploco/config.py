@@ -11,21 +11,22 @@ import math
 from dataclasses import dataclass, field
 
 NOISE_LEVELS = {"none": 0.0, "low": 0.5, "medium": 1.0, "high": 2.0}
-"""Observation-noise levels as multiples of HIMLoco's noise (REFERENCE.md); the paper gives none."""
+"""Observation-noise levels as multiples of HIMLoco's noise (its config's noise scales); the paper gives none."""
 
 
 class ConfigError(ValueError):
     """A config value is invalid. The message is one line naming the field."""
 
 
-def _check(cond: bool, msg: str) -> None:
+def require(cond: bool, msg: str) -> None:
+    """The config checks' one helper: raise `ConfigError` with the one-line ``msg`` unless ``cond``."""
     if not cond:
         raise ConfigError(msg)
 
 
-def _check_range(name: str, lo_hi: tuple[float, float]) -> None:
+def require_range(name: str, lo_hi: tuple[float, float]) -> None:
     lo, hi = lo_hi
-    _check(math.isfinite(lo) and math.isfinite(hi) and lo <= hi, f"{name}: need a finite range lo <= hi, got {lo_hi}")
+    require(math.isfinite(lo) and math.isfinite(hi) and lo <= hi, f"{name}: need a finite range lo <= hi, got {lo_hi}")
 
 
 @dataclass(frozen=True)
@@ -96,20 +97,20 @@ class TerrainConfig:
     """'step_down': distance from the spawn point to the edge (m, along +x)."""
 
     def validate(self) -> None:
-        _check(
+        require(
             self.kind in ("flat", "mixed", "step_down"),
             f"terrain.kind must be 'flat', 'mixed' or 'step_down', got {self.kind!r}",
         )
-        _check(self.step_height > 0 and self.step_distance > 0, "terrain.step_height and step_distance must be > 0")
-        _check(self.num_rows >= 1 and self.num_cols >= 1, "terrain.num_rows and num_cols must be >= 1")
-        _check(self.tile_size > 3.5, f"terrain.tile_size must exceed the 3 m platform, got {self.tile_size}")
-        _check(0.02 <= self.horizontal_scale <= 0.5, "terrain.horizontal_scale must be in [0.02, 0.5] m")
-        _check(self.border >= 0, "terrain.border must be >= 0")
-        _check(
+        require(self.step_height > 0 and self.step_distance > 0, "terrain.step_height and step_distance must be > 0")
+        require(self.num_rows >= 1 and self.num_cols >= 1, "terrain.num_rows and num_cols must be >= 1")
+        require(self.tile_size > 3.5, f"terrain.tile_size must exceed the 3 m platform, got {self.tile_size}")
+        require(0.02 <= self.horizontal_scale <= 0.5, "terrain.horizontal_scale must be in [0.02, 0.5] m")
+        require(self.border >= 0, "terrain.border must be >= 0")
+        require(
             len(self.proportions) == 5 and all(p >= 0 for p in self.proportions) and sum(self.proportions) > 0,
             f"terrain.proportions must be 5 non-negative shares with a positive sum, got {self.proportions}",
         )
-        _check(0 <= self.max_init_level < self.num_rows, "terrain.max_init_level must be in [0, num_rows)")
+        require(0 <= self.max_init_level < self.num_rows, "terrain.max_init_level must be in [0, num_rows)")
 
 
 @dataclass(frozen=True)
@@ -135,10 +136,10 @@ class CommandConfig:
 
     def validate(self) -> None:
         for name in ("vx_range", "vy_range", "wz_range"):
-            _check_range(f"commands.{name}", getattr(self, name))
-        _check(self.resample_time > 0, "commands.resample_time must be > 0")
-        _check(self.zero_below >= 0, "commands.zero_below must be >= 0")
-        _check(self.max_vx >= max(abs(v) for v in self.vx_range), "commands.max_vx must cover vx_range")
+            require_range(f"commands.{name}", getattr(self, name))
+        require(self.resample_time > 0, "commands.resample_time must be > 0")
+        require(self.zero_below >= 0, "commands.zero_below must be >= 0")
+        require(self.max_vx >= max(abs(v) for v in self.vx_range), "commands.max_vx must cover vx_range")
 
 
 @dataclass(frozen=True)
@@ -172,12 +173,12 @@ class RandomizationConfig:
 
     def validate(self) -> None:
         for name in ("friction", "payload", "com_shift", "kp_factor", "kd_factor", "motor_strength"):
-            _check_range(f"randomization.{name}", getattr(self, name))
-        _check(self.friction[0] > 0, "randomization.friction must be > 0")
-        _check(0 <= self.max_delay_substeps <= 3, "randomization.max_delay_substeps must be in 0..3")
-        _check(self.base_force >= 0 and self.push_vel >= 0, "randomization forces must be >= 0")
-        _check(self.force_interval >= 1, "randomization.force_interval must be >= 1")
-        _check(self.push_interval_s > 0, "randomization.push_interval_s must be > 0")
+            require_range(f"randomization.{name}", getattr(self, name))
+        require(self.friction[0] > 0, "randomization.friction must be > 0")
+        require(0 <= self.max_delay_substeps <= 3, "randomization.max_delay_substeps must be in 0..3")
+        require(self.base_force >= 0 and self.push_vel >= 0, "randomization forces must be >= 0")
+        require(self.force_interval >= 1, "randomization.force_interval must be >= 1")
+        require(self.push_interval_s > 0, "randomization.push_interval_s must be > 0")
 
 
 @dataclass(frozen=True)
@@ -250,21 +251,21 @@ class EnvConfig:
         return 45 if self.use_ang_vel else 42
 
     def validate(self) -> None:
-        _check(self.collision in ("feet", "full"), f"env.collision must be 'feet' or 'full', got {self.collision!r}")
-        _check(
+        require(self.collision in ("feet", "full"), f"env.collision must be 'feet' or 'full', got {self.collision!r}")
+        require(
             self.noise_level in NOISE_LEVELS,
             f"env.noise_level must be one of {tuple(NOISE_LEVELS)}, got {self.noise_level!r}",
         )
-        _check(0 < self.physics_dt <= 0.02, f"env.physics_dt must be in (0, 0.02], got {self.physics_dt}")
-        _check(self.substeps >= 1, f"env.substeps must be >= 1, got {self.substeps}")
-        _check(self.episode_length_s > self.dt, "env.episode_length_s must exceed one policy step")
-        _check(self.kp > 0 and self.kd >= 0, "env.kp must be > 0 and env.kd >= 0")
-        _check(self.action_scale > 0 and self.clip_actions > 0, "env.action_scale and clip_actions must be > 0")
-        _check(1 <= self.history_len <= 64, f"env.history_len must be in 1..64, got {self.history_len}")
-        _check(self.solver_iterations >= 1 and self.ls_iterations >= 1, "env solver iterations must be >= 1")
-        _check(0 < self.max_tilt_cos <= 1, "env.max_tilt_cos must be in (0, 1]")
-        _check_range("env.reset_joint_scale", self.reset_joint_scale)
-        _check(self.reset_xy >= 0 and self.reset_yaw >= 0, "env.reset_xy and reset_yaw must be >= 0")
+        require(0 < self.physics_dt <= 0.02, f"env.physics_dt must be in (0, 0.02], got {self.physics_dt}")
+        require(self.substeps >= 1, f"env.substeps must be >= 1, got {self.substeps}")
+        require(self.episode_length_s > self.dt, "env.episode_length_s must exceed one policy step")
+        require(self.kp > 0 and self.kd >= 0, "env.kp must be > 0 and env.kd >= 0")
+        require(self.action_scale > 0 and self.clip_actions > 0, "env.action_scale and clip_actions must be > 0")
+        require(1 <= self.history_len <= 64, f"env.history_len must be in 1..64, got {self.history_len}")
+        require(self.solver_iterations >= 1 and self.ls_iterations >= 1, "env solver iterations must be >= 1")
+        require(0 < self.max_tilt_cos <= 1, "env.max_tilt_cos must be in (0, 1]")
+        require_range("env.reset_joint_scale", self.reset_joint_scale)
+        require(self.reset_xy >= 0 and self.reset_yaw >= 0, "env.reset_xy and reset_yaw must be >= 0")
         self.terrain.validate()
         self.commands.validate()
         self.randomization.validate()
@@ -319,21 +320,23 @@ class PPOConfig:
     """Running mean/std normalization of actor and critic observations (saved with the policy)."""
 
     def validate(self) -> None:
-        _check(self.num_envs >= 1 and self.num_steps >= 1, "ppo.num_envs and ppo.num_steps must be >= 1")
-        _check(self.num_epochs >= 1 and self.num_minibatches >= 1, "ppo.num_epochs and num_minibatches must be >= 1")
-        _check(
+        require(self.num_envs >= 1 and self.num_steps >= 1, "ppo.num_envs and ppo.num_steps must be >= 1")
+        require(self.num_epochs >= 1 and self.num_minibatches >= 1, "ppo.num_epochs and num_minibatches must be >= 1")
+        require(
             self.num_envs % self.num_minibatches == 0,
             f"ppo.num_envs ({self.num_envs}) must be divisible by ppo.num_minibatches ({self.num_minibatches})",
         )
-        _check(0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1, "ppo.gamma must be in (0, 1], gae_lambda in [0, 1]")
-        _check(self.clip > 0 and self.value_clip > 0, "ppo.clip and ppo.value_clip must be > 0")
-        _check(self.learning_rate > 0, f"ppo.learning_rate must be > 0, got {self.learning_rate}")
-        _check(
+        require(0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1, "ppo.gamma must be in (0, 1], gae_lambda in [0, 1]")
+        require(self.clip > 0 and self.value_clip > 0, "ppo.clip and ppo.value_clip must be > 0")
+        require(self.learning_rate > 0, f"ppo.learning_rate must be > 0, got {self.learning_rate}")
+        require(
             self.schedule in ("adaptive", "fixed"), f"ppo.schedule must be 'adaptive' or 'fixed', got {self.schedule!r}"
         )
-        _check(0 < self.min_lr <= self.max_lr, "ppo.min_lr must be in (0, max_lr]")
-        _check(self.desired_kl > 0 and self.max_grad_norm > 0 and self.init_std > 0, "ppo kl/grad-norm/std must be > 0")
-        _check(all(h >= 1 for h in self.actor_hidden + self.critic_hidden), "ppo hidden widths must be >= 1")
+        require(0 < self.min_lr <= self.max_lr, "ppo.min_lr must be in (0, max_lr]")
+        require(
+            self.desired_kl > 0 and self.max_grad_norm > 0 and self.init_std > 0, "ppo kl/grad-norm/std must be > 0"
+        )
+        require(all(h >= 1 for h in self.actor_hidden + self.critic_hidden), "ppo hidden widths must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -361,16 +364,16 @@ class ModelConfig:
     sinkhorn_iters: int = 3
     """Sinkhorn iterations."""
     swav_temperature: float = 3.0
-    """Temperature of the swapped prediction's softmax (REFERENCE.md)."""
+    """Temperature of the swapped prediction's softmax (HIMLoco's estimator)."""
 
     @property
     def history_len(self) -> int:
         return self.horizon if self.variant == "flm" else self.history
 
     def validate(self) -> None:
-        _check(self.variant in VARIANTS, f"model.variant must be one of {VARIANTS}, got {self.variant!r}")
-        _check(1 <= self.horizon <= 32, f"model.horizon must be in 1..32, got {self.horizon}")
-        _check(1 <= self.history <= 64, f"model.history must be in 1..64, got {self.history}")
-        _check(self.latent_dim >= 1 and self.num_prototypes >= 2, "model.latent_dim >= 1 and num_prototypes >= 2")
-        _check(self.sinkhorn_eps > 0 and self.sinkhorn_iters >= 1, "model sinkhorn eps > 0 and iters >= 1")
-        _check(self.max_grad_norm > 0 and self.swav_temperature > 0, "model grad norm and temperature must be > 0")
+        require(self.variant in VARIANTS, f"model.variant must be one of {VARIANTS}, got {self.variant!r}")
+        require(1 <= self.horizon <= 32, f"model.horizon must be in 1..32, got {self.horizon}")
+        require(1 <= self.history <= 64, f"model.history must be in 1..64, got {self.history}")
+        require(self.latent_dim >= 1 and self.num_prototypes >= 2, "model.latent_dim >= 1 and num_prototypes >= 2")
+        require(self.sinkhorn_eps > 0 and self.sinkhorn_iters >= 1, "model sinkhorn eps > 0 and iters >= 1")
+        require(self.max_grad_norm > 0 and self.swav_temperature > 0, "model grad norm and temperature must be > 0")

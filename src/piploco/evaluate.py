@@ -29,8 +29,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from piploco.checkpoint import Checkpointer, CheckpointError, _restore_abstract, load_policy, read_config
-from piploco.config import ConfigError, RandomizationConfig, TerrainConfig
+from piploco.checkpoint import Checkpointer, CheckpointError, load_policy, read_config, restore_abstract
+from piploco.config import ConfigError, RandomizationConfig, TerrainConfig, require
 from piploco.env import Go1Env, proprio_obs, quat_to_mat, wrap_to_pi, yaw_of
 from piploco.go1 import constants as C
 from piploco.trainer import TrainConfig, Trainer
@@ -68,21 +68,17 @@ class EvalConfig:
     """Write the figures to this JSON file too."""
 
     def validate(self) -> None:
-        _check = _require
-        _check(self.num_envs >= 1, f"num_envs must be >= 1, got {self.num_envs}")
-        _check(self.seconds > 0 and self.video_seconds > 0, "seconds and video_seconds must be > 0")
-        _check(self.settle_s >= 0, f"settle_s must be >= 0, got {self.settle_s}")
-        _check(1 <= self.video_robots <= self.num_envs, "video_robots must be in 1..num_envs")
-        _check(self.sim2sim_episodes >= 1, "sim2sim_episodes must be >= 1")
+        require(self.num_envs >= 1, f"num_envs must be >= 1, got {self.num_envs}")
+        require(self.seconds > 0 and self.video_seconds > 0, "seconds and video_seconds must be > 0")
+        require(self.settle_s >= 0, f"settle_s must be >= 0, got {self.settle_s}")
+        require(1 <= self.video_robots <= self.num_envs, "video_robots must be in 1..num_envs")
+        require(self.sim2sim_episodes >= 1, "sim2sim_episodes must be >= 1")
         if self.video:
-            _check(Path(self.video).suffix.lower() in (".mp4", ".gif"), f"video must end in .mp4 or .gif: {self.video}")
-            _check(Path(self.video).absolute().parent.is_dir(), f"folder of {self.video} does not exist")
-        _check(Path(self.run_dir).is_dir(), f"run directory {self.run_dir} does not exist")
-
-
-def _require(ok: bool, msg: str) -> None:
-    if not ok:
-        raise ConfigError(msg)
+            require(
+                Path(self.video).suffix.lower() in (".mp4", ".gif"), f"video must end in .mp4 or .gif: {self.video}"
+            )
+            require(Path(self.video).absolute().parent.is_dir(), f"folder of {self.video} does not exist")
+        require(Path(self.run_dir).is_dir(), f"run directory {self.run_dir} does not exist")
 
 
 def eval_train_config(config: TrainConfig, ev: EvalConfig) -> TrainConfig:
@@ -239,8 +235,8 @@ def training_terrain_level(run_dir: str, config: TrainConfig) -> float | None:
             final = json.loads(summary.read_text()).get("final", {}) if summary.exists() else {}
             return final.get("terrain_level")
         trainer = Trainer(config)
-        abstract = _restore_abstract(trainer, config)
-        ts = ckpt.restore_state(trainer, abstract)
+        abstract = restore_abstract(trainer, config)
+        ts = ckpt.restore_state(abstract)
     return float(np.mean(np.asarray(ts.env_state.task.level)))
 
 

@@ -64,15 +64,6 @@ class ModelBatch(NamedTuple):
     critic_value: jax.Array  # [T, B]  current privileged critic (value target)
 
 
-class DreamerFns(NamedTuple):
-    """Pure NLM Dreamer functions over observations, as the planner uses them."""
-
-    dynamics: callable  # (o [obs], a [A]) -> o' [obs]
-    reward: callable  # (o, a) -> []
-    value: callable  # (o) -> []
-    policy: callable  # (o) -> a
-
-
 class InternalModel:
     """Builds and applies one internal-model variant for observations of ``obs_size``."""
 
@@ -153,17 +144,6 @@ class InternalModel:
 
     def policy(self, params, feat) -> jax.Array:
         return self._apply(params, "pi", feat)
-
-    def nlm_fns(self, params) -> DreamerFns:
-        """The NLM Dreamer as plain functions of observations (for the planner)."""
-        if self.cfg.variant != "nlm":
-            raise ValueError(f"the planner uses the NLM Dreamer; this model is {self.cfg.variant!r}")
-        return DreamerFns(
-            dynamics=lambda o, a: self.dynamics(params, o, a),
-            reward=lambda o, a: self.reward(params, o, a),
-            value=lambda o: self.value(params, o),
-            policy=lambda o: self.policy(params, o),
-        )
 
     @staticmethod
     def push(window: jax.Array, obs: jax.Array) -> jax.Array:

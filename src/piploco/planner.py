@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piploco.config import ConfigError, _check
+from piploco.config import ConfigError, require
 from piploco.go1.constants import JOINT_RANGE, NOMINAL_Q
 from piploco.rewards import tracking_kernel
 
@@ -97,28 +97,28 @@ class PlannerConfig:
     fusion for XLA, at a longer compile; same numbers. For latency-bound single-robot planning."""
 
     def validate(self) -> None:
-        _check(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
-        _check(self.num_samples >= 1 and self.num_policy_samples >= 0, "planner sample counts must be >= 1 / >= 0")
-        _check(
+        require(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
+        require(self.num_samples >= 1 and self.num_policy_samples >= 0, "planner sample counts must be >= 1 / >= 0")
+        require(
             1 <= self.num_elites <= self.num_samples + self.num_policy_samples,
             f"planner.num_elites must be in 1..{self.num_samples + self.num_policy_samples}, got {self.num_elites}",
         )
-        _check(0 < self.gamma <= 1 and 0 <= self.momentum <= 1, "planner.gamma in (0, 1], momentum in [0, 1]")
-        _check(self.temperature > 0 and self.constraint_weight >= 0, "planner.temperature > 0, constraint_weight >= 0")
-        _check(0 < self.min_std <= self.max_std, "planner.min_std must be in (0, max_std]")
-        _check(self.init_std > 0 and self.command_std >= 0 and self.policy_noise >= 0, "planner stds must be >= 0")
-        _check(
+        require(0 < self.gamma <= 1 and 0 <= self.momentum <= 1, "planner.gamma in (0, 1], momentum in [0, 1]")
+        require(self.temperature > 0 and self.constraint_weight >= 0, "planner.temperature > 0, constraint_weight >= 0")
+        require(0 < self.min_std <= self.max_std, "planner.min_std must be in (0, max_std]")
+        require(self.init_std > 0 and self.command_std >= 0 and self.policy_noise >= 0, "planner stds must be >= 0")
+        require(
             self.warm_start in ("policy", "shift"), f"planner.warm_start: 'policy' or 'shift', not {self.warm_start!r}"
         )
-        _check(
+        require(
             self.command_weight >= 0 and self.trust_region >= 0 and self.action_prior >= 0,
             "planner.command_weight, action_prior and trust_region must be >= 0",
         )
-        _check(
+        require(
             len(self.command_low) == 3 and len(self.command_high) == 3,
             "planner.command_low / command_high need 3 values (vx, vy, wz)",
         )
-        _check(
+        require(
             all(lo < hi for lo, hi in zip(self.command_low, self.command_high)),
             f"planner.command_low {self.command_low} must be below command_high {self.command_high}",
         )
@@ -127,7 +127,7 @@ class PlannerConfig:
         """A target command must sit strictly inside the command bounds (a clipped bound biases nu)."""
         t = np.asarray(target, np.float64).reshape(-1)
         lo, hi = np.asarray(self.command_low), np.asarray(self.command_high)
-        _check(
+        require(
             t.shape == (3,) and bool(np.all((t > lo) & (t < hi))),
             f"target command {t.tolist()} must lie strictly inside the planner's command bounds "
             f"{list(self.command_low)} .. {list(self.command_high)}",
@@ -488,21 +488,6 @@ class Planner:
 
     def _no_policy(self):
         return jnp.zeros((0, 3)), jnp.zeros((0, self.cfg.horizon, self.action_size))
-
-
-def flops_per_plan(cfg: PlannerConfig, layer_sizes: dict[str, Sequence[int]]) -> float:
-    """Multiply-adds x 2 of one plan, from each network's layer widths (input first, output last)."""
-
-    def mlp(sizes):
-        return 2 * sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
-
-    dyn, rew, val, pol = (mlp(layer_sizes[k]) for k in ("dynamics", "reward", "value", "policy"))
-    n_eval = cfg.num_samples + cfg.num_policy_samples
-    # `evaluate_batch`: dynamics + reward on every candidate, the policy on the policy candidates.
-    per_iter = n_eval * (cfg.horizon * (dyn + rew) + val) + cfg.num_policy_samples * cfg.horizon * pol
-    anchor = cfg.horizon * (pol + dyn)  # the noise-free policy plan, every call
-    final = 2 * (cfg.horizon * (dyn + rew) + val) + pol  # plan vs policy plan, and pi(o; nu)
-    return float(cfg.iterations * per_iter + anchor + final)
 
 
 def export_planner(planner: Planner, params, batch: int | None = None, obs_size: int = 45) -> bytes:

@@ -19,7 +19,7 @@ import numpy as np
 from flax import struct
 
 TERRAIN_TYPES = ("smooth_slope", "rough_slope", "stairs_up", "stairs_down", "discrete")
-# HIMLoco's mix (REFERENCE.md), in TERRAIN_TYPES order.
+# HIMLoco's mix (its legged_gym terrain config, terrain_proportions), in TERRAIN_TYPES order.
 HIMLOCO_PROPORTIONS = (0.1, 0.2, 0.3, 0.3, 0.1)
 PLATFORM_SIZE = 3.0
 STAIR_WIDTH = 0.30

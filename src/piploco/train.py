@@ -239,7 +239,7 @@ class Run:
     def initial_state(self):
         if self.config.resume:
             abstract = jax.eval_shape(self._init, self._keys)
-            ts = self.ckpt.restore_state(self.trainer, abstract, self.start)
+            ts = self.ckpt.restore_state(abstract, self.start)
             if self._shardings is not None:
                 return jax.device_put(ts, self._shardings)
             # Restored arrays come committed to a device and fresh ones do not, which would compile

@@ -1,4 +1,4 @@
-"""``make_train(config)``: asymmetric actor-critic PPO co-training the internal model, one jitted program.
+"""``Trainer(config)``: asymmetric actor-critic PPO co-training the internal model, one jitted program.
 
 Data flows env -> ``rollout`` -> ``compute_gae`` -> ``update_minibatch`` (PPO loss + internal-model
 loss, two optimizers, one jitted step). ``Trainer.train(key)`` is a pure function of a key built
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from piploco.config import ConfigError, EnvConfig, ModelConfig, PPOConfig, _check
+from piploco.config import ConfigError, EnvConfig, ModelConfig, PPOConfig, require
 from piploco.env import Go1Env, command_curriculum
 from piploco.internal_model import InternalModel, ModelBatch
 from piploco.networks import ActorCritic, RunningStats, gaussian_log_prob
@@ -60,15 +60,15 @@ class TrainConfig:
         self.env.validate()
         self.ppo.validate()
         self.model.validate()
-        _check(self.num_iterations >= 1, f"num_iterations must be >= 1, got {self.num_iterations}")
-        _check(self.num_seeds >= 1, f"num_seeds must be >= 1, got {self.num_seeds}")
-        _check(self.log_every >= 1, f"log_every must be >= 1, got {self.log_every}")
-        _check(self.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
-        _check(bool(self.run_dir), "run_dir must be a path")
-        _check(self.num_devices >= 0, f"num_devices must be >= 0, got {self.num_devices}")
+        require(self.num_iterations >= 1, f"num_iterations must be >= 1, got {self.num_iterations}")
+        require(self.num_seeds >= 1, f"num_seeds must be >= 1, got {self.num_seeds}")
+        require(self.log_every >= 1, f"log_every must be >= 1, got {self.log_every}")
+        require(self.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
+        require(bool(self.run_dir), "run_dir must be a path")
+        require(self.num_devices >= 0, f"num_devices must be >= 0, got {self.num_devices}")
         if self.num_devices > 1:
             per_mb = self.ppo.num_envs // self.ppo.num_minibatches
-            _check(
+            require(
                 self.ppo.num_envs % self.num_devices == 0 and per_mb % self.num_devices == 0,
                 f"ppo.num_envs ({self.ppo.num_envs}) and its minibatches ({per_mb}) must divide over "
                 f"num_devices ({self.num_devices})",
@@ -376,7 +376,3 @@ class Trainer:
     def train(self, key: jax.Array) -> tuple[TrainState, dict]:
         """The whole run as one pure function of a key (vmap it over keys for several seeds)."""
         return self.run_chunk(self.init(key), self.config.num_iterations)
-
-
-def make_train(config: TrainConfig, env=None) -> Trainer:
-    return Trainer(config, env)

@@ -1,7 +1,7 @@
 """Go1 constants: joint order, nominal pose, limits and control gains.
 
 Numbers come from `go1_facts.json` (Unitree's published model data) and HIMLoco's simulation
-defaults (REFERENCE.md). Joint order everywhere in piploco is the MJCF order: FR, FL, RR, RL legs,
+defaults (its Go1 config). Joint order everywhere in piploco is the MJCF order: FR, FL, RR, RL legs,
 each (hip, thigh, calf).
 """
 

@@ -8,7 +8,7 @@ Two collision variants:
   and a collision penalty. MJX collides heightfields with spheres, capsules and boxes only, so the
   trunk's two cylinders become one covering box and each hip cylinder a sphere of its radius.
 
-Solver settings are chosen for MJX speed (REFERENCE.md): Newton with few iterations, pyramidal
+Solver settings are chosen for MJX speed (MuJoCo's MJX performance notes): Newton with few iterations, pyramidal
 cone, Euler integration with ``eulerdamp`` disabled (joint damping is small and explicit at 200 Hz).
 """
 
