@@ -8,9 +8,9 @@ import numpy as np
 import optax
 import pytest
 
-from piploco.config import EnvConfig, ModelConfig, PPOConfig, TerrainConfig
+from piploco.config import EnvConfig, ModelConfig, PPOConfig, TerrainConfig, TrainConfig
 from piploco.internal_model import InternalModel, ModelBatch, sinkhorn
-from piploco.trainer import TrainConfig, Trainer
+from piploco.trainer import Trainer
 
 OBS, A, T, B, M = 45, 12, 8, 4, 6
 

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from flax import struct
 
-from piploco.config import ConfigError, ModelConfig, PPOConfig
+from piploco.config import ConfigError, ModelConfig, PPOConfig, TrainConfig
 from piploco.networks import RunningStats, gaussian_log_prob
 from piploco.ppo import PPOBatch, adapt_learning_rate, compute_gae, ppo_loss
-from piploco.trainer import TrainConfig, Trainer
+from piploco.trainer import Trainer
 
 
 def test_gae_matches_a_plain_loop():

@@ -16,25 +16,12 @@ import jax
 import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
-from piploco.trainer import TrainConfig, Trainer
+from piploco.config import TrainConfig, resumable_names
+from piploco.trainer import Trainer
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint or run directory cannot be used; the message is one line."""
-
-
-# Fields that may differ between a run and its resumption.
-_RESUMABLE = {
-    "num_devices",
-    "distributed",
-    "num_iterations",
-    "resume",
-    "progress",
-    "tensorboard",
-    "run_dir",
-    "checkpoint_every",
-    "time_limit_s",
-}
 
 
 def config_to_dict(cfg) -> dict:
@@ -73,7 +60,8 @@ def read_config(run_dir: str | Path) -> TrainConfig:
 
 def check_resumable(saved: TrainConfig, current: TrainConfig) -> None:
     a, b = config_to_dict(saved), config_to_dict(current)
-    diff = [k for k in a if k not in _RESUMABLE and a[k] != b.get(k)]
+    resumable = resumable_names(TrainConfig)
+    diff = [k for k in a if k not in resumable and a[k] != b.get(k)]
     if diff:
         raise CheckpointError(f"cannot resume: config differs from the checkpoint's in {diff}")
 

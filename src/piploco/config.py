@@ -8,7 +8,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
 
 NOISE_LEVELS = {"none": 0.0, "low": 0.5, "medium": 1.0, "high": 2.0}
 """Observation-noise levels as multiples of HIMLoco's noise (its config's noise scales); the paper gives none."""
@@ -22,6 +27,27 @@ def require(cond: bool, msg: str) -> None:
     """The config checks' one helper: raise `ConfigError` with the one-line ``msg`` unless ``cond``."""
     if not cond:
         raise ConfigError(msg)
+
+
+def host_field(default, *, resumable: bool = True):
+    """A field of the host loop (run control): it does not shape a compiled program, so configs that
+    differ only in such fields share their programs; ``resumable`` ones may also change on --resume."""
+    return field(default=default, metadata={"host": True, "resumable": resumable})
+
+
+def resumable_field(default):
+    """A field that shapes the program but may change when a run resumes (e.g. the device count)."""
+    return field(default=default, metadata={"resumable": True})
+
+
+def host_defaults(cls) -> dict:
+    """{name: default} of a config dataclass's `host_field`s."""
+    return {f.name: f.default for f in dataclasses.fields(cls) if f.metadata.get("host")}
+
+
+def resumable_names(cls) -> frozenset[str]:
+    """Names of the fields that may differ between a run and its resumption."""
+    return frozenset(f.name for f in dataclasses.fields(cls) if f.metadata.get("resumable"))
 
 
 def require_range(name: str, lo_hi: tuple[float, float]) -> None:
@@ -377,3 +403,210 @@ class ModelConfig:
         require(self.latent_dim >= 1 and self.num_prototypes >= 2, "model.latent_dim >= 1 and num_prototypes >= 2")
         require(self.sinkhorn_eps > 0 and self.sinkhorn_iters >= 1, "model sinkhorn eps > 0 and iters >= 1")
         require(self.max_grad_norm > 0 and self.swav_temperature > 0, "model grad norm and temperature must be > 0")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A training run. Fields made with `host_field` steer the host loop only (they never shape a
+    compiled program, so runs that differ only in them share programs); those and the
+    `resumable_field`s may change when a run resumes."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    num_iterations: int = host_field(2000)
+    """PPO iterations (each num_envs x num_steps policy steps)."""
+    seed: int = host_field(0, resumable=False)
+    """Random seed (training and initialization; the terrain has its own)."""
+    num_seeds: int = 1
+    """Seeds trained side by side in one vmapped program (seed, seed+1, ...)."""
+    log_every: int = 10
+    """Iterations per jitted chunk: progress and TensorBoard are updated between chunks."""
+    checkpoint_every: int = host_field(100)
+    """Iterations between checkpoints (rounded up to whole chunks); 0 keeps only the final one."""
+    run_dir: str = host_field("runs/piploco")
+    """Where checkpoints, TensorBoard events and the summary go."""
+    resume: bool = host_field(False)
+    """Continue from the latest checkpoint in run_dir."""
+    tensorboard: bool = host_field(True)
+    """Write TensorBoard event files."""
+    progress: bool = host_field(True)
+    """Show a progress bar."""
+    time_limit_s: float = host_field(0.0)
+    """Stop after this many seconds of training (checkpointing first); 0 means no limit."""
+    num_devices: int = resumable_field(1)
+    """Devices to shard the robots over (data parallel on a jax.sharding mesh); 0 uses all of them."""
+    distributed: bool = resumable_field(False)
+    """Call jax.distributed.initialize() first (several hosts; set its coordinator through the env)."""
+
+    def validate(self) -> None:
+        self.env.validate()
+        self.ppo.validate()
+        self.model.validate()
+        require(self.num_iterations >= 1, f"num_iterations must be >= 1, got {self.num_iterations}")
+        require(self.num_seeds >= 1, f"num_seeds must be >= 1, got {self.num_seeds}")
+        require(self.log_every >= 1, f"log_every must be >= 1, got {self.log_every}")
+        require(self.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
+        require(bool(self.run_dir), "run_dir must be a path")
+        require(self.num_devices >= 0, f"num_devices must be >= 0, got {self.num_devices}")
+        if self.num_devices > 1:
+            per_mb = self.ppo.num_envs // self.ppo.num_minibatches
+            require(
+                self.ppo.num_envs % self.num_devices == 0 and per_mb % self.num_devices == 0,
+                f"ppo.num_envs ({self.ppo.num_envs}) and its minibatches ({per_mb}) must divide over "
+                f"num_devices ({self.num_devices})",
+            )
+
+    def resolved(self) -> TrainConfig:
+        """The config with derived values filled in (env history long enough for the model)."""
+        need = max(self.env.history_len, self.model.history_len)
+        return dataclasses.replace(self, env=dataclasses.replace(self.env, history_len=need))
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Algorithm 1's settings. The sizes, discount, lambda and beta are the paper's Table I; the
+    fields after ``constraint_budget`` make it work in closed loop (docs/planner.md, deviations)."""
+
+    horizon: int = 10
+    """Planning horizon H."""
+    iterations: int = 6
+    """MPPI iterations N."""
+    num_samples: int = 500
+    """Gaussian samples M."""
+    num_policy_samples: int = 30
+    """Cloned-policy samples M_pi."""
+    num_elites: int = 60
+    """Elite set size."""
+    gamma: float = 0.99
+    """Discount."""
+    constraint_weight: float = 1.0
+    """lambda."""
+    momentum: float = 0.95
+    """beta: weight of the new elite fit."""
+    temperature: float = 0.5
+    """T: elite weights softmax((R - R_max) / (T * std of the elite returns)), so the weighting does
+    not depend on the scale of the returns (the paper's softmax(T (R - R_max)) on dt-scaled
+    returns weights the elites uniformly)."""
+    constraint_budget: float = 0.0
+    """b: samples with C <= b are feasible."""
+    init_std: float = 0.3
+    """Action std of the Gaussian at the start of each call (policy warm start) or at t = 0."""
+    min_std: float = 0.05
+    """Lower clip of the action and command std."""
+    max_std: float = 2.0
+    """Upper clip of the action and command std."""
+    command_std: float = 0.3
+    """Std of the command samples around the target command at the start of each call."""
+    policy_noise: float = 0.1
+    """Gaussian noise on the cloned policy's samples (the first stays noise-free)."""
+    warm_start: str = "policy"
+    """'policy': every call centres the Gaussian on the noise-free cloned-policy dream under the
+    target command and the command samples on the target; 'shift': the paper's previous mean
+    shifted by one step and the previous command distribution (the policy dream only at t = 0)."""
+    command_weight: float = 1.0
+    """Reference governor: weight of sum_k gamma^k r_track(nu, nu_tgt) over the infinite horizon,
+    r_track being the env's tracking rewards (scales from the run) of nu as if tracked exactly. It
+    anchors nu at the target, which the model's own reward (tracking of nu) does not."""
+    action_prior: float = 0.05
+    """Weight of the penalty sum_k gamma^k ||a_k - a_pi_k||^2 on each candidate's distance from the
+    noise-free cloned-policy plan a_pi (a trust region around the policy the model was trained on,
+    against plans that exploit model error); 0 turns it off."""
+    trust_region: float = 0.0
+    """If > 0: a constraint |nu - nu_tgt| <= trust_region per axis; 0 turns it off."""
+    command_low: tuple[float, float, float] = (-2.5, -2.5, -1.5)
+    """Lower bounds of the command samples (vx, vy, wz); the target must lie strictly inside."""
+    command_high: tuple[float, float, float] = (2.5, 2.5, 1.5)
+    """Upper bounds of the command samples."""
+    fallback_margin: float = 0.0
+    """Apply the plan only if its objective R - lambda C beats the noise-free cloned-policy plan's
+    (under the target) by more than this and it violates the constraints no more than that plan
+    (or the budget); otherwise apply the policy's action and the target. Negative turns it off."""
+    sample_output: bool = False
+    """Return an action sampled from N(mu, sigma) (the paper); False (default) returns the mean."""
+    unroll: bool = False
+    """Unroll the horizon and iteration loops (lax.scan unroll=H and N): one straight-line program
+    with no device loop (a GPU while loop reads its condition back to the host every trip) and more
+    fusion for XLA, at a longer compile; same numbers. For latency-bound single-robot planning."""
+
+    def validate(self) -> None:
+        require(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
+        require(self.num_samples >= 1 and self.num_policy_samples >= 0, "planner sample counts must be >= 1 / >= 0")
+        require(
+            1 <= self.num_elites <= self.num_samples + self.num_policy_samples,
+            f"planner.num_elites must be in 1..{self.num_samples + self.num_policy_samples}, got {self.num_elites}",
+        )
+        require(0 < self.gamma <= 1 and 0 <= self.momentum <= 1, "planner.gamma in (0, 1], momentum in [0, 1]")
+        require(self.temperature > 0 and self.constraint_weight >= 0, "planner.temperature > 0, constraint_weight >= 0")
+        require(0 < self.min_std <= self.max_std, "planner.min_std must be in (0, max_std]")
+        require(self.init_std > 0 and self.command_std >= 0 and self.policy_noise >= 0, "planner stds must be >= 0")
+        require(
+            self.warm_start in ("policy", "shift"), f"planner.warm_start: 'policy' or 'shift', not {self.warm_start!r}"
+        )
+        require(
+            self.command_weight >= 0 and self.trust_region >= 0 and self.action_prior >= 0,
+            "planner.command_weight, action_prior and trust_region must be >= 0",
+        )
+        require(
+            len(self.command_low) == 3 and len(self.command_high) == 3,
+            "planner.command_low / command_high need 3 values (vx, vy, wz)",
+        )
+        require(
+            all(lo < hi for lo, hi in zip(self.command_low, self.command_high)),
+            f"planner.command_low {self.command_low} must be below command_high {self.command_high}",
+        )
+
+    def check_target(self, target: Sequence[float]) -> None:
+        """A target command must sit strictly inside the command bounds (a clipped bound biases nu)."""
+        t = np.asarray(target, np.float64).reshape(-1)
+        lo, hi = np.asarray(self.command_low), np.asarray(self.command_high)
+        require(
+            t.shape == (3,) and bool(np.all((t > lo) & (t < hi))),
+            f"target command {t.tolist()} must lie strictly inside the planner's command bounds "
+            f"{list(self.command_low)} .. {list(self.command_high)}",
+        )
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation of a run directory's latest checkpoint."""
+
+    run_dir: str = "runs/paper"
+    """The training run (config.json and checkpoints/)."""
+    num_envs: int = 1024
+    """Robots rolled out in MJX."""
+    seconds: float = 20.0
+    """Rollout length (s)."""
+    terrain: Literal["train", "flat"] = "flat"
+    """'flat' ground, or the terrain the run trained on."""
+    randomization: Literal["train", "off"] = "train"
+    """Keep the run's domain randomization and pushes, or evaluate on nominal dynamics."""
+    settle_s: float = 1.0
+    """Seconds after a new xy command left out of the tracking errors."""
+    seed: int = 1
+    """Evaluation seed (commands, spawns, noise)."""
+    video: str = ""
+    """Write a video (.mp4 or .gif) of the first robots; empty for none."""
+    video_robots: int = 2
+    """Robots side by side in the video."""
+    video_seconds: float = 6.0
+    """Length of the video (s)."""
+    sim2sim: bool = False
+    """Also run the policy in MuJoCo's C engine (one robot, flat, nominal dynamics)."""
+    sim2sim_episodes: int = 4
+    """Episodes for sim2sim (each of ``seconds``, a fresh command every resample_time)."""
+    json: str = ""
+    """Write the figures to this JSON file too."""
+
+    def validate(self) -> None:
+        require(self.num_envs >= 1, f"num_envs must be >= 1, got {self.num_envs}")
+        require(self.seconds > 0 and self.video_seconds > 0, "seconds and video_seconds must be > 0")
+        require(self.settle_s >= 0, f"settle_s must be >= 0, got {self.settle_s}")
+        require(1 <= self.video_robots <= self.num_envs, "video_robots must be in 1..num_envs")
+        require(self.sim2sim_episodes >= 1, "sim2sim_episodes must be >= 1")
+        if self.video:
+            require(
+                Path(self.video).suffix.lower() in (".mp4", ".gif"), f"video must end in .mp4 or .gif: {self.video}"
+            )
+            require(Path(self.video).absolute().parent.is_dir(), f"folder of {self.video} does not exist")
+        require(Path(self.run_dir).is_dir(), f"run directory {self.run_dir} does not exist")

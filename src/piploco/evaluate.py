@@ -20,9 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -30,55 +28,10 @@ import mujoco
 import numpy as np
 
 from piploco.checkpoint import Checkpointer, CheckpointError, load_policy, read_config, restore_abstract
-from piploco.config import ConfigError, RandomizationConfig, TerrainConfig, require
+from piploco.config import ConfigError, EvalConfig, RandomizationConfig, TerrainConfig, TrainConfig
 from piploco.env import Go1Env, proprio_obs, quat_to_mat, wrap_to_pi, yaw_of
 from piploco.go1 import constants as C
-from piploco.trainer import TrainConfig, Trainer
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """Evaluation of a run directory's latest checkpoint."""
-
-    run_dir: str = "runs/paper"
-    """The training run (config.json and checkpoints/)."""
-    num_envs: int = 1024
-    """Robots rolled out in MJX."""
-    seconds: float = 20.0
-    """Rollout length (s)."""
-    terrain: Literal["train", "flat"] = "flat"
-    """'flat' ground, or the terrain the run trained on."""
-    randomization: Literal["train", "off"] = "train"
-    """Keep the run's domain randomization and pushes, or evaluate on nominal dynamics."""
-    settle_s: float = 1.0
-    """Seconds after a new xy command left out of the tracking errors."""
-    seed: int = 1
-    """Evaluation seed (commands, spawns, noise)."""
-    video: str = ""
-    """Write a video (.mp4 or .gif) of the first robots; empty for none."""
-    video_robots: int = 2
-    """Robots side by side in the video."""
-    video_seconds: float = 6.0
-    """Length of the video (s)."""
-    sim2sim: bool = False
-    """Also run the policy in MuJoCo's C engine (one robot, flat, nominal dynamics)."""
-    sim2sim_episodes: int = 4
-    """Episodes for sim2sim (each of ``seconds``, a fresh command every resample_time)."""
-    json: str = ""
-    """Write the figures to this JSON file too."""
-
-    def validate(self) -> None:
-        require(self.num_envs >= 1, f"num_envs must be >= 1, got {self.num_envs}")
-        require(self.seconds > 0 and self.video_seconds > 0, "seconds and video_seconds must be > 0")
-        require(self.settle_s >= 0, f"settle_s must be >= 0, got {self.settle_s}")
-        require(1 <= self.video_robots <= self.num_envs, "video_robots must be in 1..num_envs")
-        require(self.sim2sim_episodes >= 1, "sim2sim_episodes must be >= 1")
-        if self.video:
-            require(
-                Path(self.video).suffix.lower() in (".mp4", ".gif"), f"video must end in .mp4 or .gif: {self.video}"
-            )
-            require(Path(self.video).absolute().parent.is_dir(), f"folder of {self.video} does not exist")
-        require(Path(self.run_dir).is_dir(), f"run directory {self.run_dir} does not exist")
+from piploco.trainer import Trainer
 
 
 def eval_train_config(config: TrainConfig, ev: EvalConfig) -> TrainConfig:

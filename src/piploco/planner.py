@@ -22,116 +22,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from piploco.config import ConfigError, require
+from piploco.config import ConfigError, PlannerConfig
 from piploco.go1.constants import JOINT_RANGE, NOMINAL_Q
 from piploco.rewards import tracking_kernel
 
 Constraint = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 """c(o, a, nu) -> g [...]: satisfied where g <= 0; the violation is max(g, 0) summed."""
-
-
-@dataclass(frozen=True)
-class PlannerConfig:
-    """Algorithm 1's settings. The sizes, discount, lambda and beta are the paper's Table I; the
-    fields after ``constraint_budget`` make it work in closed loop (docs/planner.md, deviations)."""
-
-    horizon: int = 10
-    """Planning horizon H."""
-    iterations: int = 6
-    """MPPI iterations N."""
-    num_samples: int = 500
-    """Gaussian samples M."""
-    num_policy_samples: int = 30
-    """Cloned-policy samples M_pi."""
-    num_elites: int = 60
-    """Elite set size."""
-    gamma: float = 0.99
-    """Discount."""
-    constraint_weight: float = 1.0
-    """lambda."""
-    momentum: float = 0.95
-    """beta: weight of the new elite fit."""
-    temperature: float = 0.5
-    """T: elite weights softmax((R - R_max) / (T * std of the elite returns)), so the weighting does
-    not depend on the scale of the returns (the paper's softmax(T (R - R_max)) on dt-scaled
-    returns weights the elites uniformly)."""
-    constraint_budget: float = 0.0
-    """b: samples with C <= b are feasible."""
-    init_std: float = 0.3
-    """Action std of the Gaussian at the start of each call (policy warm start) or at t = 0."""
-    min_std: float = 0.05
-    """Lower clip of the action and command std."""
-    max_std: float = 2.0
-    """Upper clip of the action and command std."""
-    command_std: float = 0.3
-    """Std of the command samples around the target command at the start of each call."""
-    policy_noise: float = 0.1
-    """Gaussian noise on the cloned policy's samples (the first stays noise-free)."""
-    warm_start: str = "policy"
-    """'policy': every call centres the Gaussian on the noise-free cloned-policy dream under the
-    target command and the command samples on the target; 'shift': the paper's previous mean
-    shifted by one step and the previous command distribution (the policy dream only at t = 0)."""
-    command_weight: float = 1.0
-    """Reference governor: weight of sum_k gamma^k r_track(nu, nu_tgt) over the infinite horizon,
-    r_track being the env's tracking rewards (scales from the run) of nu as if tracked exactly. It
-    anchors nu at the target, which the model's own reward (tracking of nu) does not."""
-    action_prior: float = 0.05
-    """Weight of the penalty sum_k gamma^k ||a_k - a_pi_k||^2 on each candidate's distance from the
-    noise-free cloned-policy plan a_pi (a trust region around the policy the model was trained on,
-    against plans that exploit model error); 0 turns it off."""
-    trust_region: float = 0.0
-    """If > 0: a constraint |nu - nu_tgt| <= trust_region per axis; 0 turns it off."""
-    command_low: tuple[float, float, float] = (-2.5, -2.5, -1.5)
-    """Lower bounds of the command samples (vx, vy, wz); the target must lie strictly inside."""
-    command_high: tuple[float, float, float] = (2.5, 2.5, 1.5)
-    """Upper bounds of the command samples."""
-    fallback_margin: float = 0.0
-    """Apply the plan only if its objective R - lambda C beats the noise-free cloned-policy plan's
-    (under the target) by more than this and it violates the constraints no more than that plan
-    (or the budget); otherwise apply the policy's action and the target. Negative turns it off."""
-    sample_output: bool = False
-    """Return an action sampled from N(mu, sigma) (the paper); False (default) returns the mean."""
-    unroll: bool = False
-    """Unroll the horizon and iteration loops (lax.scan unroll=H and N): one straight-line program
-    with no device loop (a GPU while loop reads its condition back to the host every trip) and more
-    fusion for XLA, at a longer compile; same numbers. For latency-bound single-robot planning."""
-
-    def validate(self) -> None:
-        require(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
-        require(self.num_samples >= 1 and self.num_policy_samples >= 0, "planner sample counts must be >= 1 / >= 0")
-        require(
-            1 <= self.num_elites <= self.num_samples + self.num_policy_samples,
-            f"planner.num_elites must be in 1..{self.num_samples + self.num_policy_samples}, got {self.num_elites}",
-        )
-        require(0 < self.gamma <= 1 and 0 <= self.momentum <= 1, "planner.gamma in (0, 1], momentum in [0, 1]")
-        require(self.temperature > 0 and self.constraint_weight >= 0, "planner.temperature > 0, constraint_weight >= 0")
-        require(0 < self.min_std <= self.max_std, "planner.min_std must be in (0, max_std]")
-        require(self.init_std > 0 and self.command_std >= 0 and self.policy_noise >= 0, "planner stds must be >= 0")
-        require(
-            self.warm_start in ("policy", "shift"), f"planner.warm_start: 'policy' or 'shift', not {self.warm_start!r}"
-        )
-        require(
-            self.command_weight >= 0 and self.trust_region >= 0 and self.action_prior >= 0,
-            "planner.command_weight, action_prior and trust_region must be >= 0",
-        )
-        require(
-            len(self.command_low) == 3 and len(self.command_high) == 3,
-            "planner.command_low / command_high need 3 values (vx, vy, wz)",
-        )
-        require(
-            all(lo < hi for lo, hi in zip(self.command_low, self.command_high)),
-            f"planner.command_low {self.command_low} must be below command_high {self.command_high}",
-        )
-
-    def check_target(self, target: Sequence[float]) -> None:
-        """A target command must sit strictly inside the command bounds (a clipped bound biases nu)."""
-        t = np.asarray(target, np.float64).reshape(-1)
-        lo, hi = np.asarray(self.command_low), np.asarray(self.command_high)
-        require(
-            t.shape == (3,) and bool(np.all((t > lo) & (t < hi))),
-            f"target command {t.tolist()} must lie strictly inside the planner's command bounds "
-            f"{list(self.command_low)} .. {list(self.command_high)}",
-        )
 
 
 class ModelFns(NamedTuple):

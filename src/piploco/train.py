@@ -32,9 +32,11 @@ from piploco.config import (
     RandomizationConfig,
     RewardScales,
     TerrainConfig,
+    TrainConfig,
+    host_defaults,
 )
 from piploco.parallel import batch_sharding, mesh_for, state_shardings
-from piploco.trainer import TrainConfig, Trainer
+from piploco.trainer import Trainer
 
 PRESETS = {
     "paper": TrainConfig(run_dir="runs/paper"),
@@ -122,25 +124,13 @@ def _per_iteration(metrics: dict, num_seeds: int) -> dict:
     return {k: np.asarray(v).mean(0) if num_seeds > 1 else np.asarray(v) for k, v in metrics.items()}
 
 
-_HOST_ONLY = {
-    "num_iterations": 1,
-    "resume": False,
-    "progress": False,
-    "tensorboard": False,
-    "run_dir": "-",
-    "checkpoint_every": 0,
-    "time_limit_s": 0.0,
-    "seed": 0,
-}
-
-
 def programs(config: TrainConfig):
     """(trainer, jitted init, jitted chunk) for a config, shared by every run whose programs are the same.
 
     Fields that only steer the host loop (run_dir, resume, iterations, ...) do not enter the key,
     so a resumed run, a test or a notebook reuses the compiled programs of an earlier run.
     """
-    return _programs(dataclasses.replace(config, **_HOST_ONLY))
+    return _programs(dataclasses.replace(config, **host_defaults(TrainConfig)))
 
 
 @functools.lru_cache(maxsize=8)

@@ -8,8 +8,6 @@ host loop in `piploco.train` runs ``Trainer.run_chunk`` for progress, logging an
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import jax
@@ -17,67 +15,11 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from piploco.config import ConfigError, EnvConfig, ModelConfig, PPOConfig, require
+from piploco.config import ConfigError, TrainConfig
 from piploco.env import Go1Env, command_curriculum
 from piploco.internal_model import InternalModel, ModelBatch
 from piploco.networks import ActorCritic, RunningStats, gaussian_log_prob
 from piploco.ppo import PPOBatch, adapt_learning_rate, compute_gae, ppo_loss
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """A training run."""
-
-    env: EnvConfig = field(default_factory=EnvConfig)
-    ppo: PPOConfig = field(default_factory=PPOConfig)
-    model: ModelConfig = field(default_factory=ModelConfig)
-    num_iterations: int = 2000
-    """PPO iterations (each num_envs x num_steps policy steps)."""
-    seed: int = 0
-    """Random seed (training and initialization; the terrain has its own)."""
-    num_seeds: int = 1
-    """Seeds trained side by side in one vmapped program (seed, seed+1, ...)."""
-    log_every: int = 10
-    """Iterations per jitted chunk: progress and TensorBoard are updated between chunks."""
-    checkpoint_every: int = 100
-    """Iterations between checkpoints (rounded up to whole chunks); 0 keeps only the final one."""
-    run_dir: str = "runs/piploco"
-    """Where checkpoints, TensorBoard events and the summary go."""
-    resume: bool = False
-    """Continue from the latest checkpoint in run_dir."""
-    tensorboard: bool = True
-    """Write TensorBoard event files."""
-    progress: bool = True
-    """Show a progress bar."""
-    time_limit_s: float = 0.0
-    """Stop after this many seconds of training (checkpointing first); 0 means no limit."""
-    num_devices: int = 1
-    """Devices to shard the robots over (data parallel on a jax.sharding mesh); 0 uses all of them."""
-    distributed: bool = False
-    """Call jax.distributed.initialize() first (several hosts; set its coordinator through the env)."""
-
-    def validate(self) -> None:
-        self.env.validate()
-        self.ppo.validate()
-        self.model.validate()
-        require(self.num_iterations >= 1, f"num_iterations must be >= 1, got {self.num_iterations}")
-        require(self.num_seeds >= 1, f"num_seeds must be >= 1, got {self.num_seeds}")
-        require(self.log_every >= 1, f"log_every must be >= 1, got {self.log_every}")
-        require(self.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
-        require(bool(self.run_dir), "run_dir must be a path")
-        require(self.num_devices >= 0, f"num_devices must be >= 0, got {self.num_devices}")
-        if self.num_devices > 1:
-            per_mb = self.ppo.num_envs // self.ppo.num_minibatches
-            require(
-                self.ppo.num_envs % self.num_devices == 0 and per_mb % self.num_devices == 0,
-                f"ppo.num_envs ({self.ppo.num_envs}) and its minibatches ({per_mb}) must divide over "
-                f"num_devices ({self.num_devices})",
-            )
-
-    def resolved(self) -> TrainConfig:
-        """The config with derived values filled in (env history long enough for the model)."""
-        need = max(self.env.history_len, self.model.history_len)
-        return dataclasses.replace(self, env=dataclasses.replace(self.env, history_len=need))
 
 
 @struct.dataclass
