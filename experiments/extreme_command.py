@@ -155,6 +155,7 @@ def main() -> None:
     ap.add_argument("--action-prior", type=float, default=PlannerConfig.action_prior)
     ap.add_argument("--max-roll-pitch", type=float, default=0.3, help="the roll / pitch constraint bound (rad)")
     ap.add_argument("--controllers", nargs="+", default=["planner", "cloned_policy", "expert"])
+    ap.add_argument("--records", default="", help="also save every controller's per-step records (.npz)")
     ap.add_argument("--tag", default="", help="output name (default: extreme_command / nominal_command / step_down)")
     ap.add_argument("--out", default=".")
     args = ap.parse_args()
@@ -217,7 +218,7 @@ def run(args) -> None:
     }
     controllers = {name: builders[name]() for name in args.controllers}
     steps = int(round(args.seconds / env.dt))
-    records = {}
+    records, saved = {}, {}
     result = {"target": target, "robots": args.robots, "seconds": args.seconds, "terrain": args.terrain}
     if args.terrain == "step_down":
         result["step_height"] = args.step_height
@@ -230,12 +231,16 @@ def run(args) -> None:
         t0 = time.perf_counter()
         rec = jax.block_until_ready(fn(jax.random.PRNGKey(0)))
         wall = time.perf_counter() - t0
+        if args.records:
+            saved.update({f"{name}/{k}": np.asarray(v) for k, v in rec.items() if k != "qpos"})
         records[name] = {k: v for k, v in rec.items() if k not in ("qpos", "dream", "obs", "next_obs")}
         result[name] = summarize(rec, env.dt) | diagnostics(rec) | {"wall_s_incl_compile": wall}
         if args.terrain == "step_down":
             result[name]["survival"] = float(np.mean(np.asarray(rec["fall"]).sum(0) == 0))
         print(name, json.dumps(result[name]), flush=True)
     (out / f"{tag}.json").write_text(json.dumps(result, indent=2))
+    if args.records:
+        np.savez_compressed(args.records, **saved)
     plot(records, env.dt, out / f"{tag}.png", target)
     print(
         f"\n{'controller':>14} {'vx':>6} {'vy':>6} {'wz':>6} {'max|roll|':>9} {'max|pitch|':>10} "

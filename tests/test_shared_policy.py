@@ -28,12 +28,24 @@ def test_gpu_checkpoint_loads_and_evaluates_on_the_cpu(shared_run):
 
 def test_extreme_command_script_runs_the_planner_on_one_robot(shared_run, tmp_path):
     small = ["--samples", "16", "--policy-samples", "4", "--elites", "4", "--iterations", "1", "--horizon", "2"]
-    cmd = [sys.executable, str(SCRIPT), str(shared_run), "--robots", "1", "--seconds", "0.1", *small]
-    res = subprocess.run(
-        [*cmd, "--controllers", "planner", "--out", str(tmp_path)], capture_output=True, text=True, timeout=900
-    )
+    cmd = [sys.executable, str(SCRIPT), str(shared_run), "--robots", "1", *small]
+    target = [1.0, 0.5, 0.2]
+    args = ["--target", *map(str, target), "--seconds", "0.08", "--controllers", "planner", "--out", str(tmp_path)]
+    npz = tmp_path / "records.npz"
+    res = subprocess.run([*cmd, *args, "--records", str(npz)], capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-2000:]
-    out = json.loads((tmp_path / "extreme_command.json").read_text())
+    rec = dict(np.load(npz))
+    T, obs = 4, 45
+    assert rec["planner/dream"].shape == (T, 1, 3, obs) and rec["planner/action"].shape == (T, 1, 12)
+    assert rec["planner/constraint/joint_limits"].shape == (T, 1) and np.all(np.isfinite(rec["planner/command"]))
+    assert rec["planner/plan/n_feasible"].shape == (T, 1)
+    # The env holds the target; each dream starts from the real observation with the chosen command.
+    np.testing.assert_allclose(
+        rec["planner/obs"][1:, :, :3], np.broadcast_to(np.multiply(target, [2, 2, 0.25]), (3, 1, 3)), rtol=1e-6
+    )
+    np.testing.assert_allclose(rec["planner/dream"][:, :, 0, 3:], rec["planner/obs"][:, :, 3:], rtol=1e-6)
+    np.testing.assert_allclose(rec["planner/dream"][:, :, 0, :3], rec["planner/command"] * [2, 2, 0.25], rtol=1e-6)
+    out = json.loads((tmp_path / "nominal_command.json").read_text())
     p = out["planner"]
     assert p["falls"] == 0 and 0 <= p["used_plan_mean"] <= 1 and p["n_feasible_mean"] >= 0
     assert {"elite_policy_share_mean", "policy_gap_mean", "advantage_mean"} <= set(p)

@@ -189,50 +189,6 @@ def test_evaluate_mjx_sim2sim_and_video(trained, tmp_path):
         evaluate(EvalConfig(run_dir=str(run_dir), video=str(tmp_path / "x.avi")))
 
 
-def test_closed_loop_planner_on_the_trained_dreamer(trained):
-    from piploco.config import RandomizationConfig, TerrainConfig
-    from piploco.deploy import (
-        cloned_policy_controller,
-        closed_loop,
-        deployment_config,
-        make_planner,
-        planner_controller,
-    )
-    from piploco.planner import PlannerConfig, joint_position_limits, roll_pitch_bounds
-
-    run_dir, _ = trained
-
-    def deploy(cfg):
-        env = dataclasses.replace(
-            cfg.env, terrain=TerrainConfig(kind="flat"), randomization=RandomizationConfig(enabled=False)
-        )
-        return dataclasses.replace(cfg, env=deployment_config(env))
-
-    trainer, policy = load_policy(run_dir, deploy)
-    layout_cons = {"joints": joint_position_limits(_layout(trainer)), "tilt": roll_pitch_bounds(_layout(trainer))}
-    pcfg = PlannerConfig(horizon=3, iterations=2, num_samples=16, num_policy_samples=4, num_elites=4)
-    planner = make_planner(trainer, pcfg, list(layout_cons.values()))
-    target = np.array([1.0, 0.5, 0.2], np.float32)
-    im = policy["params"]["im"]
-    rec = jax.jit(lambda k: closed_loop(trainer.env, planner_controller(planner, im), target, k, 4, 2, layout_cons))(
-        jax.random.PRNGKey(0)
-    )
-    assert rec["dream"].shape == (4, 2, 4, trainer.obs_size) and rec["action"].shape == (4, 2, 12)
-    assert rec["constraint/joints"].shape == (4, 2) and np.all(np.isfinite(rec["constraint/tilt"]))
-    # The env's command is held at the target; the dream starts from the real obs with the chosen command.
-    np.testing.assert_allclose(rec["obs"][1:, :, :3], np.broadcast_to(target * [2.0, 2.0, 0.25], (3, 2, 3)), rtol=1e-6)
-    np.testing.assert_allclose(rec["dream"][:, :, 0, 3:], rec["obs"][:, :, 3:], rtol=1e-6)
-    assert rec["command"].shape == (4, 2, 3) and np.all(np.isfinite(rec["command"]))
-    rec_pi = closed_loop(trainer.env, cloned_policy_controller(trainer, im), target, jax.random.PRNGKey(0), 2, 2)
-    assert rec_pi["action"].shape == (2, 2, 12) and np.all(np.isfinite(rec_pi["action"]))
-
-
-def _layout(trainer):
-    from piploco.deploy import layout_of
-
-    return layout_of(trainer)
-
-
 @pytest.mark.parametrize("variant", ["none", "himloco", "nlm", "plm", "flm"])
 def test_every_variant_trains_under_vmapped_seeds(variant, tmp_path):
     """jax.vmap(trainer.train) over seed keys traces for every variant (shapes only: no compile)."""
