@@ -232,7 +232,7 @@ class Go1Env:
         """A fresh robot: random tile (level <= max_init_level), pose, velocities, command and domain."""
         k_level, k_col, k_spawn = jax.random.split(key, 3)
         tc = self.config.terrain
-        if self.terrain.flat or tc.kind == "step_down":
+        if tc.kind != "mixed":  # one tile: flat ground or the step-down
             level = col = jnp.zeros((), jnp.int32)
         else:
             level = jax.random.randint(k_level, (), 0, tc.max_init_level + 1)

@@ -106,8 +106,7 @@ def joint_velocity_limits(layout: ObsLayout, max_qd: float = 20.0) -> Constraint
 
 def roll_pitch(gravity: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(roll, pitch) in rad from the projected gravity [..., 3] (base frame)."""
-    g = gravity
-    return jnp.arctan2(g[..., 1], -g[..., 2]), jnp.arctan2(g[..., 0], -g[..., 2])
+    return jnp.arctan2(gravity[..., 1], -gravity[..., 2]), jnp.arctan2(gravity[..., 0], -gravity[..., 2])
 
 
 def roll_pitch_bounds(layout: ObsLayout, max_roll: float = 0.3, max_pitch: float = 0.3) -> Constraint:
@@ -283,11 +282,10 @@ class Planner:
 
     def evaluate(self, params, obs, actions, nu, target=None):
         """(return R, violation C, dreamed observations [H+1, obs]) of one candidate."""
-        no_policy = (jnp.zeros((0, 3)), jnp.zeros((0,) + actions.shape))
-        ret, viol, _, dreams = self.evaluate_batch(params, obs, actions[None], nu[None], *no_policy, target)
+        ret, viol, _, dreams = self.evaluate_batch(params, obs, actions[None], nu[None], *self._no_policy(), target)
         return ret[0], viol[0], dreams[0]
 
-    def _warm_start(self, params, state: PlanState, obs, target, anchor) -> PlanState:
+    def _warm_start(self, state: PlanState, target, anchor) -> PlanState:
         cfg = self.cfg
         fresh = PlanState(
             mean=anchor,
@@ -316,7 +314,7 @@ class Planner:
         c_lo, c_hi = jnp.asarray(cfg.command_low, jnp.float32), jnp.asarray(cfg.command_high, jnp.float32)
         target = jnp.asarray(target_command, jnp.float32)
         anchor = self.policy_rollout(params, obs, target, jnp.zeros((H, A)))
-        state = self._warm_start(params, state, obs, target, anchor)
+        state = self._warm_start(state, target, anchor)
 
         def iteration(carry, k):
             mean, std, cmd_mean, cmd_std = carry

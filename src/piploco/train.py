@@ -309,7 +309,7 @@ class Run:
                 np.median([h["perf/steps_per_second"] for h in history[1:] or history])
             )
         Path(cfg.run_dir, "summary.json").write_text(json.dumps(summary, indent=2))
-        history_path.write_text(json.dumps(history))
+        history_path.write_text(json.dumps(history))  # also prunes a resumed run's stale entries if no chunk ran
         return summary
 
     def _writer(self):
