@@ -231,3 +231,54 @@ def test_a_copied_out_policy_loads_and_reports_the_logged_level(trained, tmp_pat
     summary["final"]["terrain_level"] = 3.25
     (copy / "summary.json").write_text(json.dumps(summary))
     assert training_terrain_level(str(copy), mixed) == 3.25
+
+
+def test_the_cli_parses_while_another_thread_parses(tmp_path, monkeypatch):
+    """tyro reads field docs with ast.parse. On CPython 3.11 the AST converter's recursion count is
+    shared by all threads (cpython#106905): when a garbage collection mid-parse runs Python code (a
+    finalizer, e.g. of a coroutine orbax left unawaited), another thread's parse can interleave and ours
+    fails with "AST constructor recursion depth mismatch". Here a gc callback yields to such a thread;
+    without the collector paused during parsing, every one of these parses failed on CPython 3.11.7."""
+    import ast
+    import gc
+    import importlib.util
+    import sys
+    import time
+
+    from piploco.config import cli
+
+    main_thread, stop = threading.current_thread(), threading.Event()
+
+    def churn():
+        while not stop.is_set():
+            try:
+                ast.parse("x = (1 +\n 2)\n" * 50)
+            except SystemError:
+                pass  # this thread's own parse may lose; the CLI's must not
+
+    def yield_mid_collection(phase, info):
+        if phase == "start" and threading.current_thread() is main_thread:
+            time.sleep(0.001)
+
+    # tyro caches what it read per class, and parses the whole module of a nested config class.
+    source = (
+        "import dataclasses\n\n\n@dataclasses.dataclass(frozen=True)\nclass Inner:\n    n: int = 0\n"
+        '    """A count."""\n\n\n@dataclasses.dataclass(frozen=True)\nclass Options:\n    inner: Inner = Inner()\n'
+        + "".join(f"x{i} = [1, 2, (3, 4)]\n" for i in range(300))
+    )
+    thread = threading.Thread(target=churn, daemon=True)
+    thread.start()
+    gc.callbacks.append(yield_mid_collection)
+    try:
+        for i in range(5):
+            name = f"piploco_cli_race_{i}"
+            (tmp_path / f"{name}.py").write_text(source)
+            spec = importlib.util.spec_from_file_location(name, tmp_path / f"{name}.py")
+            module = importlib.util.module_from_spec(spec)
+            monkeypatch.setitem(sys.modules, name, module)
+            spec.loader.exec_module(module)
+            assert cli(module.Options, args=["--inner.n", str(i)], description="test").inner.n == i
+    finally:
+        gc.callbacks.remove(yield_mid_collection)
+        stop.set()
+        thread.join()

@@ -50,6 +50,28 @@ def resumable_names(cls) -> frozenset[str]:
     return frozenset(f.name for f in dataclasses.fields(cls) if f.metadata.get("resumable"))
 
 
+def cli(cls, *, args: Sequence[str], description: str, default=None):
+    """Parse command-line ``args`` into ``cls`` with tyro (its fields' docstrings are the help text).
+
+    tyro reads those docstrings with `ast.parse`. In CPython 3.11 the AST converter keeps its recursion
+    count in state shared by every thread (python/cpython#106905): a garbage-collector finalizer running
+    mid-conversion (orbax leaves unawaited coroutines behind after a failed restore) can let another
+    thread's parse interleave and fail ours with "AST constructor recursion depth mismatch". With the
+    collector paused no Python code runs inside a conversion, so none can interleave.
+    """
+    import gc
+
+    import tyro
+
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return tyro.cli(cls, default=default, args=list(args), description=description)
+    finally:
+        if enabled:
+            gc.enable()
+
+
 def require_range(name: str, lo_hi: tuple[float, float]) -> None:
     lo, hi = lo_hi
     require(math.isfinite(lo) and math.isfinite(hi) and lo <= hi, f"{name}: need a finite range lo <= hi, got {lo_hi}")

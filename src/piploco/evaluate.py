@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 
 from piploco.checkpoint import Checkpointer, CheckpointError, load_policy, read_config, restore_abstract
-from piploco.config import ConfigError, EvalConfig, RandomizationConfig, TerrainConfig, TrainConfig
+from piploco.config import ConfigError, EvalConfig, RandomizationConfig, TerrainConfig, TrainConfig, cli
 from piploco.env import Go1Env, proprio_obs, quat_to_mat, wrap_to_pi, yaw_of
 from piploco.go1 import constants as C
 from piploco.trainer import Trainer
@@ -244,13 +244,11 @@ def print_figures(out: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import tyro
-
     argv = sys.argv[1:] if argv is None else argv
     if argv and not argv[0].startswith("-"):
         argv = ["--run-dir", argv[0], *argv[1:]]
     try:
-        ev = tyro.cli(
+        ev = cli(
             EvalConfig,
             args=argv,
             description="Evaluate a piploco run's latest checkpoint: python -m piploco.evaluate RUN_DIR [OPTIONS].",

@@ -33,6 +33,7 @@ from piploco.config import (
     RewardScales,
     TerrainConfig,
     TrainConfig,
+    cli,
     host_defaults,
 )
 from piploco.parallel import batch_sharding, mesh_for, state_shardings
@@ -84,22 +85,12 @@ def default_preset() -> str:
 
 def parse_args(argv: list[str]) -> TrainConfig:
     """Preset first, then tyro over the dataclasses for every override and `--help`."""
-    import tyro
-
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--preset", choices=sorted(PRESETS), default=None)
     known, rest = pre.parse_known_args(argv)
     preset = known.preset or default_preset()
     description = f"Train PIP-Loco (preset {preset!r}; choose with --preset {{{','.join(sorted(PRESETS))}}})."
-    for attempt in range(3):
-        try:
-            return tyro.cli(TrainConfig, default=PRESETS[preset], args=rest, description=description)
-        except SystemError as e:
-            # tyro reads field docs with ast.parse; CPython 3.11's AST state is shared across threads
-            # (python/cpython#106905), so a parse racing another thread's can fail spuriously. Retry.
-            if "recursion depth mismatch" not in str(e) or attempt == 2:
-                raise
-    raise AssertionError("unreachable")
+    return cli(TrainConfig, default=PRESETS[preset], args=rest, description=description)
 
 
 def chunk_summary(metrics: dict, num_seeds: int) -> dict:
