@@ -29,10 +29,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from piploco.config import ModelConfig
+from piploco.go1.obs import ObsLayout
 from piploco.internal_model import InternalModel
 from piploco.planner import (
     ModelFns,
-    ObsLayout,
     Planner,
     PlannerConfig,
     command_bounds,

@@ -202,19 +202,19 @@ def run(args) -> None:
         env = dataclasses.replace(env, randomization=RandomizationConfig(enabled=False))
         return dataclasses.replace(cfg, env=deployment_config(env))
 
-    trainer, policy = load_policy(args.run_dir, deploy)
-    env: Go1Env = trainer.env
-    layout = layout_of(trainer)
+    policy, weights = load_policy(args.run_dir, deploy)
+    env = Go1Env(policy.config.env)
+    layout = layout_of(policy)
     cons = {
         "joint_limits": joint_position_limits(layout, margin=0.1),
         "roll_pitch": roll_pitch_bounds(layout, args.max_roll_pitch, args.max_roll_pitch),
     }
-    planner = make_planner(trainer, pcfg, list(cons.values()))
-    im = policy["params"]["im"]
+    planner = make_planner(policy, pcfg, list(cons.values()))
+    im = weights["params"]["im"]
     builders = {
         "planner": lambda: planner_controller(planner, im),
-        "cloned_policy": lambda: cloned_policy_controller(trainer, im),
-        "expert": lambda: expert_controller(trainer, policy),
+        "cloned_policy": lambda: cloned_policy_controller(policy, im),
+        "expert": lambda: expert_controller(policy, weights),
     }
     controllers = {name: builders[name]() for name in args.controllers}
     steps = int(round(args.seconds / env.dt))

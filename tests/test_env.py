@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -32,8 +33,7 @@ def test_shapes_dtypes_and_no_recompile(randomized):
         assert st.obs["velocity"].shape == (NUM, 3)
         assert st.reward.shape == (NUM,) and st.done.shape == (NUM,)
     # reset and step agree leaf by leaf on shape and dtype (what makes jit reuse its program)
-    for x, y in zip(jax.tree.leaves(s), jax.tree.leaves(s3)):
-        assert x.shape == y.shape and x.dtype == y.dtype
+    chex.assert_trees_all_equal_shapes_and_dtypes(s, s3)
     assert set(s.metrics) == set(s3.metrics)
     assert all(
         k.startswith(("reward/", "episode/")) or k in ("nan_resets", "terrain_level", "command_vx_max")
@@ -53,10 +53,40 @@ def test_pd_stand_upright_for_two_seconds(nominal):
         assert not np.any(np.asarray(s.done)), "a standing robot terminated"
     heights = np.array(heights)
     assert np.all((heights[50:] > 0.25) & (heights[50:] < 0.40)), heights[-1]
-    gravity = np.asarray(s.obs["state"][:, 6:9])
+    layout = nominal.env.layout
+    gravity = np.asarray(s.obs["state"][:, layout.gravity])
     assert np.all(gravity[:, 2] < -0.98), gravity
     # near the nominal pose: Kp = 40 leaves ~0.13 rad of calf sag under the body weight
-    np.testing.assert_allclose(np.asarray(s.obs["state"][:, 9:21]), 0.0, atol=0.2)
+    np.testing.assert_allclose(np.asarray(s.obs["state"][:, layout.dof_pos]), 0.0, atol=0.2)
+
+
+def test_one_observation_layout(nominal):
+    """o_t's terms, sizes and slices come from piploco.go1.obs, and the env's o_t is its `build`."""
+    from piploco.go1.obs import ObsLayout
+
+    full, short = ObsLayout(), ObsLayout(use_ang_vel=False)
+    assert (full.size, short.size) == (45, 42) and (EnvConfig().obs_size, EnvConfig(use_ang_vel=False).obs_size) == (
+        45,
+        42,
+    )
+    assert (full.command, full.gravity, full.dof_pos, full.dof_vel, full.last_action) == (
+        slice(0, 3),
+        slice(6, 9),
+        slice(9, 21),
+        slice(21, 33),
+        slice(33, 45),
+    )
+    assert short.gravity == slice(3, 6) and short.last_action == slice(30, 42) and "ang_vel" not in short.terms
+    assert full.noise().shape == (45,) and short.noise().shape == (42,) and full.noise()[full.command].max() == 0
+    with pytest.raises(KeyError, match="ang_vel"):
+        short.slice("ang_vel")
+    s = nominal.fresh(n=2)
+    o = np.asarray(s.obs["state"])  # noise-free env: o_t is exactly build(state)
+    q = np.asarray(s.pipeline_state.qpos[:, 7:])
+    np.testing.assert_allclose(np.asarray(full.joint_angles(o)), q, atol=1e-6)
+    o2 = full.set_command(o, jnp.array([1.0, -0.5, 0.2]))
+    np.testing.assert_allclose(np.asarray(o2[:, :3]), [[2.0, -1.0, 0.05]] * 2, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(o2[:, 3:]), o[:, 3:])
 
 
 def test_mjx_matches_mujoco_c(nominal):
@@ -104,8 +134,7 @@ def test_nan_resets_only_that_robot(nominal):
     out = nominal.step(s, jnp.zeros((NUM, 12)))
     assert np.asarray(out.metrics["nan_resets"]).tolist() == [1.0, 0.0, 0.0, 0.0]
     assert np.asarray(out.done)[0] == 1
-    for leaf in jax.tree.leaves((out.obs, out.reward, out.pipeline_state.qpos, out.pipeline_state.qvel)):
-        assert np.all(np.isfinite(np.asarray(leaf)))
+    chex.assert_tree_all_finite((out.obs, out.reward, out.pipeline_state.qpos, out.pipeline_state.qvel))
 
 
 def test_randomization_ranges(randomized):
@@ -257,3 +286,23 @@ def test_render_two_robots_headless(tmp_path, suffix):
         render_rollout(m, q, tmp_path / "walk.avi", dt=0.02)
     with pytest.raises(RenderError, match="qpos must be"):
         render_frames(m, q[..., :5])
+
+
+def test_import_sets_no_gl_backend_and_a_bad_one_is_one_line(monkeypatch):
+    import os
+    import subprocess
+    import sys
+
+    from piploco.go1.model import go1_model
+    from piploco.render import RenderError, render_frames
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    names = "{'MUJOCO_GL', 'PYOPENGL_PLATFORM'}"
+    code = f"import os, piploco, piploco.env, piploco.render; print(sorted({names} & set(os.environ)))"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+    monkeypatch.setenv("MUJOCO_GL", "vulkan")
+    m = go1_model("feet")
+    with pytest.raises(RenderError, match="MUJOCO_GL must be egl, osmesa or glfw") as e:
+        render_frames(m, np.zeros((1, m.nq)))
+    assert "\n" not in str(e.value)

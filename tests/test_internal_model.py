@@ -122,7 +122,7 @@ def test_actor_gradients_do_not_reach_the_internal_model():
         model=ModelConfig(variant="nlm", horizon=2, hidden=(16,), estimator_hidden=(8,)),
     )
     tr = Trainer(cfg)
-    params, ns, npv = tr.init_policy(jax.random.PRNGKey(0))
+    params, ns, npv = tr.policy.init(jax.random.PRNGKey(0))
     obs = {
         "state": jax.random.normal(jax.random.PRNGKey(1), (4, 45)),
         "history": jax.random.normal(jax.random.PRNGKey(2), (4, 6, 45)),
@@ -130,7 +130,7 @@ def test_actor_gradients_do_not_reach_the_internal_model():
     }
 
     def actor_out(params):
-        actor_in, _ = tr.inputs(params, ns, npv, obs)
+        actor_in, _ = tr.policy.inputs(params, ns, npv, obs)
         return jnp.sum(tr.ac.apply(params["ac"], actor_in, method=tr.ac.policy)[0] ** 2) + jnp.sum(actor_in**2)
 
     g = jax.grad(actor_out)(params)

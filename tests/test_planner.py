@@ -4,16 +4,17 @@ from __future__ import annotations
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from piploco.config import ConfigError, ModelConfig
+from piploco.go1.obs import ObsLayout
 from piploco.internal_model import InternalModel
 from piploco.planner import (
     ModelFns,
-    ObsLayout,
     Planner,
     PlannerConfig,
     command_bounds,
@@ -70,8 +71,7 @@ def test_all_infeasible_still_finite():
     pl = Planner(QUAD, 2, cfg, constraints=[never], set_command=ident)
     action, cmd, state, info = _plan(pl)
     assert int(info["n_feasible"]) == 0
-    for x in jax.tree.leaves((action, cmd, state, info)):
-        assert np.all(np.isfinite(np.asarray(x)))
+    chex.assert_tree_all_finite((action, cmd, state.mean, state.std, info))
     assert float(jnp.linalg.norm(action)) < 0.5  # least violation pulls the action towards 0
 
 

@@ -119,7 +119,7 @@ class ProbeEnv:
 
 
 def test_probe_env_ppo_finds_the_known_optimum():
-    from piploco.trainer import AutoReset
+    from piploco.wrappers import AutoReset
 
     cfg = TrainConfig(
         ppo=PPOConfig(
@@ -139,7 +139,7 @@ def test_probe_env_ppo_finds_the_known_optimum():
     trainer = Trainer(cfg, env=AutoReset(ProbeEnv(), episode_length=1))
     ts, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
     x = jax.random.uniform(jax.random.PRNGKey(5), (256, 2), minval=-1, maxval=1)
-    act = trainer.make_policy(ts.params, ts.norm_state, ts.norm_priv)
+    act = trainer.policy.make_act(ts.params, ts.norm_state, ts.norm_priv)
     err = jnp.mean(jnp.sum(jnp.square(act(x, None) - x * jnp.array([1.0, -1.0])), -1))
     assert float(err) < 0.05, float(err)
     assert float(metrics["reward/total"][-1]) > float(metrics["reward/total"][0])
@@ -159,3 +159,9 @@ def test_cli_presets_and_overrides():
         parse_args(["--preset", "cpu", "--ppo.num-envs", "63"]).validate()
     with pytest.raises(ConfigError, match="model.variant"):
         parse_args(["--preset", "cpu", "--model.variant", "dreamer9"]).validate()
+    # The env's history must cover the model's window; it is never lengthened behind the user's back.
+    with pytest.raises(ConfigError, match="--env.history-len 8"):
+        parse_args(["--preset", "cpu", "--model.variant", "flm", "--model.horizon", "8"]).validate()
+    parse_args(
+        ["--preset", "cpu", "--model.variant", "flm", "--model.horizon", "8", "--env.history-len", "8"]
+    ).validate()

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import chex
 import jax
 import numpy as np
 
@@ -17,11 +18,12 @@ SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "extreme_command.
 
 
 def test_gpu_checkpoint_loads_and_evaluates_on_the_cpu(shared_run):
-    trainer, policy = load_policy(shared_run)  # saved on a GPU: restored onto this machine's device
-    leaves = jax.tree.leaves(policy)
-    assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
+    policy, weights = load_policy(shared_run)  # saved on a GPU: restored onto this machine's device
+    leaves = jax.tree.leaves(weights)
+    chex.assert_tree_all_finite(weights)
     assert {x.devices().pop().platform for x in leaves} == {jax.devices()[0].platform}
-    assert policy["params"]["im"]["dyn"]["params"]["Dense_0"]["kernel"].shape[-1] == 512
+    assert policy.config.model.variant == "nlm"
+    assert weights["params"]["im"]["dyn"]["params"]["Dense_0"]["kernel"].shape[-1] == 512
     out = evaluate(EvalConfig(run_dir=str(shared_run), num_envs=2, seconds=0.4, settle_s=0.0))
     assert np.isfinite(out["mjx"]["lin_rmse"]) and out["mjx"]["robots"] == 2
 

@@ -10,11 +10,13 @@ import json
 import threading
 from pathlib import Path
 
+import chex
 import jax
 import numpy as np
 import pytest
 
 from piploco.checkpoint import CheckpointError, load_policy
+from piploco.env import Go1Env
 from piploco.evaluate import EvalConfig, evaluate
 from piploco.train import PRESETS, Run, main, programs
 
@@ -91,10 +93,7 @@ def test_kill_and_resume_reproduces_the_uninterrupted_run_exactly(trained, tmp_p
     assert chunk._cache_size() == 1  # a restored state runs the fresh run's program, no recompile
     a = _final_state(run_a, tiny(run_a))
     b = _final_state(run_b, tiny(run_b))
-    leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
-    assert len(leaves_a) == len(leaves_b)
-    for x, y in zip(leaves_a, leaves_b):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    chex.assert_trees_all_equal(a, b)  # same tree, every leaf bit for bit
     hb = json.loads((run_b / "history.json").read_text())
     assert [h["iteration"] for h in hb] == [10, 20, 30, 40]  # the curve before the kill is kept
     assert hb[:2] == logged and hb[2]["reward/total"] == ha[2]["reward/total"]  # 30 recomputed
@@ -118,9 +117,9 @@ def test_a_run_directory_in_use_is_refused(trained):
 
 def test_policy_loader_and_checkpoint_errors(trained, tmp_path):
     run_dir, _ = trained
-    trainer, policy = load_policy(run_dir)
-    act = trainer.make_policy(**policy)
-    env = trainer.env
+    policy, weights = load_policy(run_dir)  # the acting networks only: no trainer, env or optimizer
+    act = policy.make_act(**weights)
+    env = Go1Env(policy.config.env)
     state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
     assert act(state.obs, jax.random.PRNGKey(0)).shape == (2, 12)
 
@@ -224,7 +223,7 @@ def test_a_copied_out_policy_loads_and_reports_the_logged_level(trained, tmp_pat
     shutil.copytree(src / "policy", copy / "checkpoints" / str(last) / "policy")
     _, policy = load_policy(copy)
     _, ref = load_policy(run_dir)
-    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(policy), jax.tree.leaves(ref)))
+    chex.assert_trees_all_equal(policy, ref)
     cfg = read_config(copy)
     mixed = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, terrain=TerrainConfig(kind="mixed")))
     summary = json.loads((copy / "summary.json").read_text())

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 from piploco.config import TrainConfig, resumable_names
+from piploco.policy import Policy
 from piploco.trainer import Trainer
 
 
@@ -166,26 +167,28 @@ def restore_abstract(trainer: Trainer, config: TrainConfig | None = None):
     return jax.eval_shape(jax.vmap(trainer.init) if many else trainer.init, keys)
 
 
-def load_policy(run_dir: str | Path, config_overrides=None, seed_index: int = 0):
-    """(trainer, policy dict) from a run directory alone; ``trainer.make_policy(**policy)`` acts.
+def load_policy(run_dir: str | Path, config_overrides=None, seed_index: int = 0) -> tuple[Policy, dict]:
+    """(policy, weights) from a run directory alone; ``policy.make_act(**weights)`` acts.
 
-    ``config_overrides(config) -> config`` may change the env (e.g. evaluation terrain) but not shapes.
-    A run of several seeds gives the policy of seed ``seed_index``.
+    ``policy.config`` is the run's config after ``config_overrides(config) -> config``, which may change
+    the env (e.g. evaluation terrain) but not shapes. A run of several seeds gives the weights of seed
+    ``seed_index``. Builds no trainer, env or optimizer: only the acting networks and their weights.
     """
     config = read_config(run_dir)
     if config_overrides is not None:
         config = config_overrides(config)
-    trainer = Trainer(config)
+    config.validate()
     keys, many = _seeds(config)
-    init = lambda k: _policy_of(trainer.init_policy(k))  # noqa: E731
+    if many and not 0 <= seed_index < config.num_seeds:
+        raise CheckpointError(f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seeds")
+    policy = Policy.for_go1(config)
+    init = lambda k: _policy_of(policy.init(k))  # noqa: E731
     abstract = jax.eval_shape(jax.vmap(init) if many else init, keys)
     with Checkpointer(run_dir) as ckpt:
-        policy = ckpt.restore_policy(abstract)
+        weights = ckpt.restore_policy(abstract)
     if many:
-        if not 0 <= seed_index < config.num_seeds:
-            raise CheckpointError(f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seeds")
-        policy = jax.tree.map(lambda x: x[seed_index], policy)
-    return trainer, policy
+        weights = jax.tree.map(lambda x: x[seed_index], weights)
+    return policy, weights
 
 
 def _policy_of(p):

@@ -15,6 +15,8 @@ from typing import Literal
 
 import numpy as np
 
+from piploco.go1.obs import ObsLayout
+
 NOISE_LEVELS = {"none": 0.0, "low": 0.5, "medium": 1.0, "high": 2.0}
 """Observation-noise levels as multiples of HIMLoco's noise (its config's noise scales); the paper gives none."""
 
@@ -296,7 +298,7 @@ class EnvConfig:
 
     @property
     def obs_size(self) -> int:
-        return 45 if self.use_ang_vel else 42
+        return ObsLayout(self.use_ang_vel).size
 
     def validate(self) -> None:
         require(self.collision in ("feet", "full"), f"env.collision must be 'feet' or 'full', got {self.collision!r}")
@@ -465,6 +467,12 @@ class TrainConfig:
         self.env.validate()
         self.ppo.validate()
         self.model.validate()
+        window = self.model.history_len
+        require(
+            self.env.history_len >= window,
+            f"env.history_len ({self.env.history_len}) must cover the model's window of {window} observations "
+            f"(model.{'horizon' if self.model.variant == 'flm' else 'history'}): pass --env.history-len {window}",
+        )
         require(self.num_iterations >= 1, f"num_iterations must be >= 1, got {self.num_iterations}")
         require(self.num_seeds >= 1, f"num_seeds must be >= 1, got {self.num_seeds}")
         require(self.log_every >= 1, f"log_every must be >= 1, got {self.log_every}")
@@ -478,11 +486,6 @@ class TrainConfig:
                 f"ppo.num_envs ({self.ppo.num_envs}) and its minibatches ({per_mb}) must divide over "
                 f"num_devices ({self.num_devices})",
             )
-
-    def resolved(self) -> TrainConfig:
-        """The config with derived values filled in (env history long enough for the model)."""
-        need = max(self.env.history_len, self.model.history_len)
-        return dataclasses.replace(self, env=dataclasses.replace(self.env, history_len=need))
 
 
 @dataclass(frozen=True)

@@ -27,8 +27,9 @@ import jax.numpy as jnp
 
 from piploco.config import EnvConfig
 from piploco.env import Go1Env
-from piploco.planner import Constraint, ModelFns, ObsLayout, Planner, PlannerConfig, roll_pitch
-from piploco.trainer import Trainer
+from piploco.go1.obs import ObsLayout, roll_pitch
+from piploco.planner import Constraint, ModelFns, Planner, PlannerConfig
+from piploco.policy import Policy
 
 
 class Controller(NamedTuple):
@@ -44,30 +45,30 @@ def deployment_config(env: EnvConfig) -> EnvConfig:
     return dataclasses.replace(env, commands=commands, auto_reset=True)
 
 
-def layout_of(trainer: Trainer) -> ObsLayout:
-    return ObsLayout(use_ang_vel=trainer.config.env.use_ang_vel)
+def layout_of(policy: Policy) -> ObsLayout:
+    return ObsLayout(policy.config.env.use_ang_vel)
 
 
-def dreamer_fns(trainer: Trainer) -> ModelFns:
+def dreamer_fns(policy: Policy) -> ModelFns:
     """The NLM Dreamer's (dynamics, reward, value, cloned policy), the very functions trained."""
-    im = trainer.im
+    im = policy.im
     if im.cfg.variant != "nlm":
         raise ValueError(f"the planner plans over the NLM Dreamer; this run trained {im.cfg.variant!r}")
     return ModelFns(im.dynamics, im.reward, im.value, im.policy)
 
 
-def tracking_scales(trainer: Trainer) -> tuple[float, float]:
+def tracking_scales(policy: Policy) -> tuple[float, float]:
     """The run's per-step tracking-reward weights (scale * dt), the units of the model's reward."""
-    r, dt = trainer.config.env.rewards, trainer.env.dt
+    r, dt = policy.config.env.rewards, policy.config.env.dt
     return (r.tracking_lin_vel * dt, r.tracking_ang_vel * dt)
 
 
-def make_planner(trainer: Trainer, config: PlannerConfig | None = None, constraints=(), **kw) -> Planner:
+def make_planner(policy: Policy, config: PlannerConfig | None = None, constraints=(), **kw) -> Planner:
     """The planner over a run's NLM Dreamer, with the run's observation layout and tracking scales."""
-    layout = layout_of(trainer)
+    layout = layout_of(policy)
     kw = {"set_command": layout.set_command, "set_last_action": layout.set_last_action} | kw
-    kw.setdefault("tracking_scales", tracking_scales(trainer))
-    return Planner(dreamer_fns(trainer), trainer.action_size, config, constraints=constraints, **kw)
+    kw.setdefault("tracking_scales", tracking_scales(policy))
+    return Planner(dreamer_fns(policy), policy.action_size, config, constraints=constraints, **kw)
 
 
 def planner_controller(planner: Planner, params_im) -> Controller:
@@ -85,8 +86,8 @@ def planner_controller(planner: Planner, params_im) -> Controller:
     return Controller(init, act)
 
 
-def cloned_policy_controller(trainer: Trainer, params_im) -> Controller:
-    layout, fns = layout_of(trainer), dreamer_fns(trainer)
+def cloned_policy_controller(policy: Policy, params_im) -> Controller:
+    layout, fns = layout_of(policy), dreamer_fns(policy)
 
     def act(carry, obs, target, key):
         o = jax.vmap(layout.set_command)(obs["state"], target)
@@ -96,8 +97,8 @@ def cloned_policy_controller(trainer: Trainer, params_im) -> Controller:
     return Controller(lambda n: jnp.zeros(()), act)
 
 
-def expert_controller(trainer: Trainer, policy: dict) -> Controller:
-    layout, actor = layout_of(trainer), trainer.make_policy(**policy)
+def expert_controller(policy: Policy, weights: dict) -> Controller:
+    layout, actor = layout_of(policy), policy.make_act(**weights)
 
     def act(carry, obs, target, key):
         obs = dict(obs, state=jax.vmap(layout.set_command)(obs["state"], target))
@@ -117,7 +118,7 @@ def closed_loop(
 ) -> dict[str, jax.Array]:
     """Run ``steps`` policy steps; returns time-major records (see the module docstring)."""
     constraints = dict(constraints or {})
-    layout = ObsLayout(use_ang_vel=env.config.use_ang_vel)
+    layout = env.layout
     target = jnp.broadcast_to(jnp.asarray(target, jnp.float32), (num_envs, 3))
     k_reset, key = jax.random.split(key)
     state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))

@@ -9,7 +9,7 @@ trainer), a finished robot is reset inside ``step`` to a freshly drawn state, an
 
 Observations are a dict:
 
-* ``state``: o_t [45] (or [42] without base angular velocity), HIMLoco order and scales, noisy.
+* ``state``: o_t [45] (or [42] without base angular velocity), noisy; its layout is `piploco.go1.obs`.
 * ``history``: [M, 45] the last M noisy observations, newest first.
 * ``privileged_state``: critic input, noise-free: o_t, true base linear velocity * 2, external force
   * 0.1, 187 terrain heights, friction, payload, CoM shift, foot contacts.
@@ -31,6 +31,8 @@ from flax import struct
 from piploco import terrain as terrain_lib
 from piploco.config import NOISE_LEVELS, EnvConfig
 from piploco.go1 import constants as C
+from piploco.go1 import control
+from piploco.go1 import obs as obs_lib
 from piploco.go1.model import go1_model
 from piploco.rewards import StepQuantities, compute_rewards
 
@@ -48,9 +50,6 @@ sys.stdout.write(
 )
 
 
-# Uniform noise half-widths in scaled units (HIMLoco, noise level 1.0).
-_NOISE_ANG_VEL, _NOISE_GRAVITY, _NOISE_Q, _NOISE_QD = 0.05, 0.05, 0.01, 0.075
-OBS_SCALES = {"lin_vel": 2.0, "ang_vel": 0.25, "dof_pos": 1.0, "dof_vel": 0.05, "cmd": (2.0, 2.0, 0.25)}
 NUM_HEIGHTS = terrain_lib.SCAN_POINTS.shape[0]
 PRIVILEGED_EXTRA = 3 + 3 + NUM_HEIGHTS + 1 + 1 + 3 + 4
 
@@ -117,39 +116,6 @@ def yaw_of(rot: jax.Array) -> jax.Array:
     return jnp.arctan2(rot[1, 0], rot[0, 0])
 
 
-def wrap_to_pi(a: jax.Array) -> jax.Array:
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
-
-
-def proprio_obs(command, ang_vel, gravity, q, qd, last_action, use_ang_vel: bool = True) -> jax.Array:
-    """o_t without noise, HIMLoco order and scales: command, [ang vel], gravity, q - q0, qd, last action."""
-    parts = [
-        command * jnp.asarray(OBS_SCALES["cmd"]),
-        ang_vel * OBS_SCALES["ang_vel"],
-        gravity,
-        (q - C.NOMINAL_Q) * OBS_SCALES["dof_pos"],
-        qd * OBS_SCALES["dof_vel"],
-        last_action,
-    ]
-    if not use_ang_vel:
-        parts.pop(1)
-    return jnp.clip(jnp.concatenate(parts), -100.0, 100.0)
-
-
-def noise_vector(use_ang_vel: bool = True) -> np.ndarray:
-    """Per-element uniform noise amplitude of o_t at noise level 1 ("medium")."""
-    sizes = [(3, 0.0), (3, _NOISE_ANG_VEL), (3, _NOISE_GRAVITY), (12, _NOISE_Q), (12, _NOISE_QD), (12, 0.0)]
-    if not use_ang_vel:
-        sizes.pop(1)
-    return np.concatenate([np.full(n, a, np.float32) for n, a in sizes])
-
-
-def pd_torque(target, q, qd, kp, kd, domain: DomainParams) -> jax.Array:
-    """The actuator: PD with randomized gains and motor strength (swap for a learned actuator net)."""
-    tau = domain.motor_strength * (kp * domain.kp_factor * (target - q) - kd * domain.kd_factor * qd)
-    return jnp.clip(tau, -C.TORQUE_LIMIT, C.TORQUE_LIMIT)
-
-
 class Go1Env:
     """Unitree Go1 velocity-tracking on flat ground or HIMLoco's terrain curriculum."""
 
@@ -157,28 +123,37 @@ class Go1Env:
         config = config or EnvConfig()
         config.validate()
         self.config = config
-        tc = config.terrain
-        if tc.kind == "flat":
+        self.layout = obs_lib.ObsLayout(config.use_ang_vel)
+        terrain_cfg = config.terrain
+        if terrain_cfg.kind == "flat":
             self.terrain = terrain_lib.flat_terrain()
             heights = None
         else:
-            if tc.kind == "step_down":
-                heights, origins, types = terrain_lib.step_down(tc.step_height, tc.step_distance, tc.horizontal_scale)
+            if terrain_cfg.kind == "step_down":
+                heights, origins, types = terrain_lib.step_down(
+                    terrain_cfg.step_height, terrain_cfg.step_distance, terrain_cfg.horizontal_scale
+                )
             else:
                 heights, origins, types = terrain_lib.generate(
-                    tc.num_rows, tc.num_cols, tc.tile_size, tc.horizontal_scale, tc.border, tc.proportions, tc.seed
+                    terrain_cfg.num_rows,
+                    terrain_cfg.num_cols,
+                    terrain_cfg.tile_size,
+                    terrain_cfg.horizontal_scale,
+                    terrain_cfg.border,
+                    terrain_cfg.proportions,
+                    terrain_cfg.seed,
                 )
             self.terrain = terrain_lib.Terrain(
                 heights=jnp.asarray(heights),
                 origins=jnp.asarray(origins),
                 col_types=jnp.asarray(types, jnp.int32),
-                horizontal_scale=tc.horizontal_scale,
+                horizontal_scale=terrain_cfg.horizontal_scale,
                 flat=False,
             )
         self.mj_model = go1_model(
             config.collision,
             heights=heights,
-            horizontal_scale=tc.horizontal_scale,
+            horizontal_scale=terrain_cfg.horizontal_scale,
             timestep=config.physics_dt,
             solver_iterations=config.solver_iterations,
             ls_iterations=config.ls_iterations,
@@ -231,12 +206,12 @@ class Go1Env:
     def reset(self, key: jax.Array) -> EnvState:
         """A fresh robot: random tile (level <= max_init_level), pose, velocities, command and domain."""
         k_level, k_col, k_spawn = jax.random.split(key, 3)
-        tc = self.config.terrain
-        if tc.kind != "mixed":  # one tile: flat ground or the step-down
+        terrain_cfg = self.config.terrain
+        if terrain_cfg.kind != "mixed":  # one tile: flat ground or the step-down
             level = col = jnp.zeros((), jnp.int32)
         else:
-            level = jax.random.randint(k_level, (), 0, tc.max_init_level + 1)
-            col = jax.random.randint(k_col, (), 0, tc.num_cols)
+            level = jax.random.randint(k_level, (), 0, terrain_cfg.max_init_level + 1)
+            col = jax.random.randint(k_col, (), 0, terrain_cfg.num_cols)
         vx_range = jnp.asarray(self.config.commands.vx_range, jnp.float32)
         data, task = self._spawn(k_spawn, level, col, vx_range)
         obs, task = self._observe(data, task, reset=jnp.ones((), bool))
@@ -257,7 +232,7 @@ class Go1Env:
         if not r.enabled:
             one = jnp.ones(n)
             return DomainParams(jnp.ones(()), jnp.zeros(()), jnp.zeros(3), one, one, one, jnp.zeros((), jnp.int32))
-        u = lambda k, lohi, shape=(): jax.random.uniform(k, shape, minval=lohi[0], maxval=lohi[1])  # noqa: E731
+        u = lambda key, lohi, shape=(): jax.random.uniform(key, shape, minval=lohi[0], maxval=lohi[1])  # noqa: E731
         return DomainParams(
             friction=u(ks[0], r.friction),
             payload=u(ks[1], r.payload),
@@ -270,17 +245,17 @@ class Go1Env:
 
     def sample_command(self, key: jax.Array, vx_range: jax.Array) -> tuple[jax.Array, jax.Array]:
         """(command [3], heading target []) with small xy commands zeroed."""
-        cc = self.config.commands
+        commands = self.config.commands
         k1, k2, k3 = jax.random.split(key, 3)
         vx = jax.random.uniform(k1, minval=vx_range[0], maxval=vx_range[1])
-        vy = jax.random.uniform(k2, minval=cc.vy_range[0], maxval=cc.vy_range[1])
-        if cc.heading_command:
+        vy = jax.random.uniform(k2, minval=commands.vy_range[0], maxval=commands.vy_range[1])
+        if commands.heading_command:
             heading = jax.random.uniform(k3, minval=-jnp.pi, maxval=jnp.pi)
             wz = jnp.zeros(())
         else:
             heading = jnp.zeros(())
-            wz = jax.random.uniform(k3, minval=cc.wz_range[0], maxval=cc.wz_range[1])
-        keep = jnp.hypot(vx, vy) > cc.zero_below
+            wz = jax.random.uniform(k3, minval=commands.wz_range[0], maxval=commands.wz_range[1])
+        keep = jnp.hypot(vx, vy) > commands.zero_below
         return jnp.stack([vx * keep, vy * keep, wz]), heading
 
     def _spawn(self, key, level, col, vx_range) -> tuple[mjx.Data, TaskState]:
@@ -334,12 +309,15 @@ class Go1Env:
         """Run ``substeps`` PD-controlled physics steps; returns (data, last torque [12])."""
         cfg = self.config
         model = self.randomized_model(task.domain) if cfg.randomization.enabled else self.mjx_model
-        target = C.NOMINAL_Q + cfg.action_scale * action
-        prev_target = C.NOMINAL_Q + cfg.action_scale * task.last_action
+        target = control.joint_targets(action, cfg.action_scale)
+        prev_target = control.joint_targets(task.last_action, cfg.action_scale)
+        d = task.domain
 
         def substep(data, i):
             tgt = jnp.where(i < task.domain.delay, prev_target, target)
-            tau = pd_torque(tgt, data.qpos[7:], data.qvel[6:], cfg.kp, cfg.kd, task.domain)
+            tau = control.pd_torque(
+                tgt, data.qpos[7:], data.qvel[6:], cfg.kp, cfg.kd, d.kp_factor, d.kd_factor, d.motor_strength
+            )
             data = mjx.step(model, data.replace(ctrl=tau))
             return data, tau
 
@@ -378,26 +356,28 @@ class Go1Env:
         safe_qvel = jnp.where(bad, 0.0, data.qvel)
         data = data.replace(qpos=safe_qpos, qvel=safe_qvel)
 
-        k = self._kinematics(data, task)
+        kin = self._kinematics(data, task)
         first = task.step == 0
-        feet_vel_w = jnp.where(first, 0.0, (k["feet_pos"] - task.last_feet_pos) / self.dt)
-        rot = k["rot"]
+        feet_vel_w = jnp.where(first, 0.0, (kin["feet_pos"] - task.last_feet_pos) / self.dt)
+        rot = kin["rot"]
         fatal = self._count_contacts(data, self._fatal_geoms) > 0
-        fallen = (k["base_height"] < cfg.min_base_height) | (k["gravity"][2] > -cfg.max_tilt_cos) | fatal
+        fallen = (
+            control.has_fallen(kin["base_height"], kin["gravity"][2], cfg.min_base_height, cfg.max_tilt_cos) | fatal
+        )
         quantities = StepQuantities(
             command=task.command,
-            lin_vel=k["lin_vel"],
-            ang_vel=k["ang_vel"],
-            gravity=k["gravity"],
-            q=k["q"],
-            qd=k["qd"],
-            last_qd=jnp.where(first, k["qd"], task.last_qd),
+            lin_vel=kin["lin_vel"],
+            ang_vel=kin["ang_vel"],
+            gravity=kin["gravity"],
+            q=kin["q"],
+            qd=kin["qd"],
+            last_qd=jnp.where(first, kin["qd"], task.last_qd),
             tau=tau,
             action=action,
             last_action=task.last_action,
             last_last_action=task.last_last_action,
-            base_height=k["base_height"],
-            feet_pos_b=(k["feet_pos"] - data.qpos[:3]) @ rot,
+            base_height=kin["base_height"],
+            feet_pos_b=(kin["feet_pos"] - data.qpos[:3]) @ rot,
             feet_vel_b=feet_vel_w @ rot,
             collisions=self._count_contacts(data, self._penalty_geoms),
             fell=(fallen & ~bad).astype(jnp.float32),
@@ -418,8 +398,7 @@ class Go1Env:
         command = jnp.where(resample, new_cmd, task.command)
         heading = jnp.where(resample, new_heading, task.heading_target)
         if cfg.commands.heading_command:
-            wz = jnp.clip(0.5 * wrap_to_pi(heading - yaw_of(rot)), -2.0, 2.0)
-            command = command.at[2].set(wz)
+            command = command.at[2].set(control.heading_yaw_rate(heading, yaw_of(rot)))
 
         ep_return = task.ep_return + reward
         task = task.replace(
@@ -428,8 +407,8 @@ class Go1Env:
             heading_target=heading,
             last_action=action,
             last_last_action=task.last_action,
-            last_qd=k["qd"],
-            last_feet_pos=k["feet_pos"],
+            last_qd=kin["qd"],
+            last_feet_pos=kin["feet_pos"],
             step=task.step + 1,
             ep_return=ep_return,
         )
@@ -446,11 +425,11 @@ class Go1Env:
             }
         )
         if cfg.auto_reset:
-            data, task = self._auto_reset(data, task, done, k["base_pos"], k_reset)
+            data, task = self._auto_reset(data, task, done, kin["base_pos"], k_reset)
             reset_flag = done
         else:
             reset_flag = jnp.zeros((), bool)
-        obs, task = self._observe(data, task, reset=reset_flag, kin=None if cfg.auto_reset else k)
+        obs, task = self._observe(data, task, reset=reset_flag, kin=None if cfg.auto_reset else kin)
         info = dict(state.info)
         info["truncation"] = (timeout & ~terminated).astype(jnp.float32)
         info["first_step"] = reset_flag.astype(jnp.float32)
@@ -466,17 +445,26 @@ class Go1Env:
             info=info,
         )
 
+    def update_curriculum(self, state: EnvState, rollout_metrics: dict) -> EnvState:
+        """The trainer's hook between PPO iterations (batched ``state``): widen the command curriculum
+        from the rollout's mean linear-velocity tracking reward (`command_curriculum`)."""
+        scale = self.config.rewards.tracking_lin_vel * self.dt
+        frac = jnp.mean(rollout_metrics["reward/tracking_lin_vel"]) / scale if scale else jnp.zeros(())
+        return state.replace(task=command_curriculum(state.task, frac, self.config))
+
     def _auto_reset(self, data, task, done, base_pos, key) -> tuple[mjx.Data, TaskState]:
         """Replace finished robots with freshly drawn ones, moving them on the terrain curriculum."""
-        tc = self.config.terrain
+        terrain_cfg = self.config.terrain
         level = task.level
-        if tc.kind == "mixed" and tc.curriculum:
+        if terrain_cfg.kind == "mixed" and terrain_cfg.curriculum:
             dist = jnp.linalg.norm(base_pos[:2] - task.origin[:2])
-            promote = dist > tc.tile_size / 2
+            promote = dist > terrain_cfg.tile_size / 2
             demote = (dist < jnp.linalg.norm(task.command[:2]) * self.config.episode_length_s * 0.5) & ~promote
             level = level + promote.astype(jnp.int32) - demote.astype(jnp.int32)
             k_lvl, key = jax.random.split(key)
-            level = jnp.where(level >= tc.num_rows, jax.random.randint(k_lvl, (), 0, tc.num_rows), level)
+            level = jnp.where(
+                level >= terrain_cfg.num_rows, jax.random.randint(k_lvl, (), 0, terrain_cfg.num_rows), level
+            )
             level = jnp.maximum(level, 0)
         new_data, new_task = self._spawn(key, level, task.col, task.vx_range)
         new_task = new_task.replace(key=task.key)
@@ -504,29 +492,26 @@ class Go1Env:
     def _count_contacts(self, data: mjx.Data, geoms: np.ndarray) -> jax.Array:
         if geoms.size == 0:
             return jnp.zeros(())
-        con = data._impl.contact
+        con = data._impl.contact  # mjx.Data has no public contact field (mujoco-mjx 3.17)
         hit = jnp.isin(con.geom1, geoms) | jnp.isin(con.geom2, geoms)
         return jnp.sum(hit & (con.dist < 0)).astype(jnp.float32)
 
     def _observe(self, data, task: TaskState, reset, kin=None) -> tuple[dict, TaskState]:
         """(obs dict, task with updated history) for the current state."""
-        cfg = self.config
-        k = kin if kin is not None else self._kinematics(data, task)
+        kin = kin if kin is not None else self._kinematics(data, task)
         key, k_noise = jax.random.split(task.key)
-        clean = proprio_obs(
-            task.command, k["ang_vel"], k["gravity"], k["q"], k["qd"], task.last_action, cfg.use_ang_vel
-        )
-        scale = jnp.asarray(noise_vector(cfg.use_ang_vel)) * self._noise_scale
+        clean = self.layout.build(task.command, kin["ang_vel"], kin["gravity"], kin["q"], kin["qd"], task.last_action)
+        scale = jnp.asarray(self.layout.noise()) * self._noise_scale
         noisy = jnp.clip(clean + scale * jax.random.uniform(k_noise, clean.shape, minval=-1.0, maxval=1.0), -100, 100)
 
-        feet_h = k["feet_pos"][:, 2] - terrain_lib.height_at(self.terrain, k["feet_pos"][:, :2]) - C.FOOT_RADIUS
+        feet_h = kin["feet_pos"][:, 2] - terrain_lib.height_at(self.terrain, kin["feet_pos"][:, :2]) - C.FOOT_RADIUS
         contacts = jnp.where(reset, 0.0, (feet_h < 0.01).astype(jnp.float32))
-        heights = jnp.clip(k["base_pos"][2] - 0.5 - k["scan"], -1.0, 1.0) * 5.0
+        heights = jnp.clip(kin["base_pos"][2] - 0.5 - kin["scan"], -1.0, 1.0) * 5.0
         d = task.domain
         privileged = jnp.concatenate(
             [
                 clean,
-                k["lin_vel"] * OBS_SCALES["lin_vel"],
+                kin["lin_vel"] * obs_lib.LIN_VEL_SCALE,
                 task.force * 0.1,
                 heights,
                 d.friction[None],
@@ -535,10 +520,8 @@ class Go1Env:
                 contacts,
             ]
         )
-        history = jnp.where(
-            reset, jnp.broadcast_to(noisy, task.history.shape), jnp.concatenate([noisy[None], task.history[:-1]])
-        )
-        obs = {"state": noisy, "history": history, "privileged_state": privileged, "velocity": k["lin_vel"]}
+        history = control.push_history(task.history, noisy, reset)
+        obs = {"state": noisy, "history": history, "privileged_state": privileged, "velocity": kin["lin_vel"]}
         return obs, task.replace(key=key, history=history)
 
     def _zero_metrics(self) -> dict[str, jax.Array]:
@@ -561,10 +544,10 @@ def command_curriculum(task: TaskState, tracking_fraction: jax.Array, config: En
     ``tracking_fraction`` is the batch's mean tracking_lin_vel term over its maximum (1.0 per step).
     Works on a batched ``TaskState`` (vx_range [..., 2]).
     """
-    cc = config.commands
-    if not cc.curriculum:
+    commands = config.commands
+    if not commands.curriculum:
         return task
     grow = tracking_fraction > 0.8
-    lo = jnp.where(grow, jnp.maximum(task.vx_range[..., 0] - 0.2, -cc.max_vx), task.vx_range[..., 0])
-    hi = jnp.where(grow, jnp.minimum(task.vx_range[..., 1] + 0.2, cc.max_vx), task.vx_range[..., 1])
+    lo = jnp.where(grow, jnp.maximum(task.vx_range[..., 0] - 0.2, -commands.max_vx), task.vx_range[..., 0])
+    hi = jnp.where(grow, jnp.minimum(task.vx_range[..., 1] + 0.2, commands.max_vx), task.vx_range[..., 1])
     return task.replace(vx_range=jnp.stack([lo, hi], -1))

@@ -29,8 +29,10 @@ import numpy as np
 
 from piploco.checkpoint import Checkpointer, CheckpointError, load_policy, read_config, restore_abstract
 from piploco.config import ConfigError, EvalConfig, RandomizationConfig, TerrainConfig, TrainConfig, cli
-from piploco.env import Go1Env, proprio_obs, quat_to_mat, wrap_to_pi, yaw_of
+from piploco.env import Go1Env, quat_to_mat, yaw_of
 from piploco.go1 import constants as C
+from piploco.go1 import control
+from piploco.policy import Policy
 from piploco.trainer import Trainer
 
 
@@ -48,11 +50,10 @@ def eval_train_config(config: TrainConfig, ev: EvalConfig) -> TrainConfig:
     return dataclasses.replace(config, env=env, ppo=ppo)
 
 
-def make_rollout(trainer: Trainer, policy: dict, steps: int, settle_steps: int, record: int = 0):
+def make_rollout(env: Go1Env, policy: Policy, weights: dict, steps: int, settle_steps: int, record: int = 0):
     """A jitted ``rollout(key) -> (sums, qpos [T, record, nq])`` of the deterministic policy."""
-    env: Go1Env = trainer.env
-    act = trainer.make_policy(**policy)
-    n = trainer.config.ppo.num_envs
+    act = policy.make_act(**weights)
+    n = policy.config.ppo.num_envs
 
     def run(key):
         k_reset, key = jax.random.split(key)
@@ -104,22 +105,22 @@ def figures(sums: dict, num_envs: int) -> dict:
 class Sim2Sim:
     """The policy on the same MJCF in MuJoCo's C engine: one robot, flat ground, nominal dynamics."""
 
-    def __init__(self, trainer: Trainer, policy: dict):
-        cfg = trainer.config.env
+    def __init__(self, policy: Policy, weights: dict):
+        cfg = policy.config.env
         self.cfg = cfg
         self.env = Go1Env(dataclasses.replace(cfg, terrain=TerrainConfig(kind="flat")))
         self.model = self.env.mj_model
         self.data = mujoco.MjData(self.model)
-        self.act = jax.jit(trainer.make_policy(**policy))
+        self.act = jax.jit(policy.make_act(**weights))
         self.obs = jax.jit(self._obs)
         self.command = jax.jit(self.env.sample_command)
-        self.priv_size = trainer.priv_size
+        self.priv_size = policy.priv_size
         self.qpos: list[np.ndarray] = []
 
     def _obs(self, qpos, qvel, command, last_action):
         rot = quat_to_mat(qpos[3:7] / jnp.linalg.norm(qpos[3:7]))
         gravity = rot.T @ jnp.array([0.0, 0.0, -1.0])
-        o = proprio_obs(command, qvel[3:6], gravity, qpos[7:], qvel[6:], last_action, self.cfg.use_ang_vel)
+        o = self.env.layout.build(command, qvel[3:6], gravity, qpos[7:], qvel[6:], last_action)
         return o, rot.T @ qvel[:3], yaw_of(rot)
 
     def episode(self, key: jax.Array, steps: int, settle_steps: int, record: bool = False) -> dict:
@@ -130,7 +131,7 @@ class Sim2Sim:
         vx_range = jnp.asarray(cfg.commands.vx_range, jnp.float32)
         resample = max(int(round(cfg.commands.resample_time / cfg.dt)), 1)
         last_action = np.zeros(C.NUM_JOINTS, np.float32)
-        history = None
+        history = np.zeros((cfg.history_len, cfg.obs_size), np.float32)
         lin_sq = yaw_sq = 0.0
         count, since, fell = 0, 0, False
         for t in range(steps):
@@ -141,11 +142,9 @@ class Sim2Sim:
             o, _, yaw = (np.asarray(x) for x in self.obs(d.qpos, d.qvel, command, last_action))
             if cfg.commands.heading_command:
                 command = command.copy()
-                command[2] = np.clip(0.5 * float(wrap_to_pi(heading - yaw)), -2.0, 2.0)
+                command[2] = control.heading_yaw_rate(heading, yaw)
                 o = np.asarray(self.obs(d.qpos, d.qvel, command, last_action)[0])
-            history = (
-                np.repeat(o[None], cfg.history_len, 0) if history is None else np.concatenate([o[None], history[:-1]])
-            )
+            history = control.push_history(history, o, reset=t == 0)
             obs = {
                 "state": o[None],
                 "history": history[None],
@@ -153,17 +152,17 @@ class Sim2Sim:
                 "velocity": np.zeros((1, 3), np.float32),
             }
             action = np.clip(np.asarray(self.act(obs, key))[0], -cfg.clip_actions, cfg.clip_actions)
-            target = C.NOMINAL_Q + cfg.action_scale * action
+            target = control.joint_targets(action, cfg.action_scale)
             for _ in range(cfg.substeps):
-                tau = cfg.kp * (target - d.qpos[7:]) - cfg.kd * d.qvel[6:]
-                d.ctrl[:] = np.clip(tau, -C.TORQUE_LIMIT, C.TORQUE_LIMIT)
+                d.ctrl[:] = control.pd_torque(target, d.qpos[7:], d.qvel[6:], cfg.kp, cfg.kd)
                 mujoco.mj_step(m, d)
             last_action = action.astype(np.float32)
             if record:
                 self.qpos.append(d.qpos.copy())
             _, vel, _ = (np.asarray(x) for x in self.obs(d.qpos, d.qvel, command, last_action))
             rot = np.asarray(quat_to_mat(d.qpos[3:7] / np.linalg.norm(d.qpos[3:7])))
-            if d.qpos[2] < cfg.min_base_height or -rot[2, 2] > -cfg.max_tilt_cos or not np.all(np.isfinite(d.qpos)):
+            fallen = control.has_fallen(d.qpos[2], -rot[2, 2], cfg.min_base_height, cfg.max_tilt_cos)
+            if fallen or not np.all(np.isfinite(d.qpos)):
                 fell = True
                 break
             if since >= settle_steps:
@@ -196,12 +195,13 @@ def training_terrain_level(run_dir: str, config: TrainConfig) -> float | None:
 def evaluate(ev: EvalConfig) -> dict:
     ev.validate()
     saved = read_config(ev.run_dir)
-    trainer, policy = load_policy(ev.run_dir, lambda c: eval_train_config(c, ev))
-    dt = trainer.config.env.dt
+    policy, weights = load_policy(ev.run_dir, lambda c: eval_train_config(c, ev))
+    env = Go1Env(policy.config.env)
+    dt = env.dt
     steps = max(int(round(ev.seconds / dt)), 1)
     settle = int(round(ev.settle_s / dt))
     record = ev.video_robots if ev.video else 0
-    sums, qpos = make_rollout(trainer, policy, steps, settle, record)(jax.random.PRNGKey(ev.seed))
+    sums, qpos = make_rollout(env, policy, weights, steps, settle, record)(jax.random.PRNGKey(ev.seed))
     out = {"mjx": figures(jax.device_get(sums), ev.num_envs)}
     out["mjx"]["robots"], out["mjx"]["seconds"] = ev.num_envs, ev.seconds
     level = training_terrain_level(ev.run_dir, saved)
@@ -211,10 +211,10 @@ def evaluate(ev: EvalConfig) -> dict:
         from piploco.render import render_rollout
 
         keep = min(int(round(ev.video_seconds / dt)), steps)
-        render_rollout(trainer.env.mj_model, np.asarray(qpos)[:keep], ev.video, dt, every=2)
+        render_rollout(env.mj_model, np.asarray(qpos)[:keep], ev.video, dt, every=2)
         out["video"] = ev.video
     if ev.sim2sim:
-        sim = Sim2Sim(trainer, policy)
+        sim = Sim2Sim(policy, weights)
         keys = jax.random.split(jax.random.PRNGKey(ev.seed + 1), ev.sim2sim_episodes)
         eps = [sim.episode(k, steps, settle) for k in keys]
         total = {k: sum(e[k] for e in eps) for k in eps[0]}

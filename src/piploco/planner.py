@@ -14,7 +14,6 @@ four pure functions (`ModelFns`); `InternalModel` supplies the NLM Dreamer's, th
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
@@ -23,7 +22,8 @@ import numpy as np
 from flax import struct
 
 from piploco.config import ConfigError, PlannerConfig
-from piploco.go1.constants import JOINT_RANGE, NOMINAL_Q
+from piploco.go1.constants import JOINT_RANGE
+from piploco.go1.obs import ObsLayout, roll_pitch
 from piploco.rewards import tracking_kernel
 
 Constraint = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -50,48 +50,13 @@ class PlanState:
     started: jax.Array  # [] bool: False until the first plan
 
 
-@dataclass(frozen=True)
-class ObsLayout:
-    """Where things sit in o_t (HIMLoco order) and how they are scaled."""
-
-    use_ang_vel: bool = True
-    cmd_scale: tuple[float, float, float] = (2.0, 2.0, 0.25)
-    dof_vel_scale: float = 0.05
-
-    @property
-    def _o(self) -> int:
-        return 3 if self.use_ang_vel else 0
-
-    @property
-    def gravity(self) -> slice:
-        return slice(3 + self._o, 6 + self._o)
-
-    @property
-    def dof_pos(self) -> slice:
-        return slice(6 + self._o, 18 + self._o)
-
-    @property
-    def dof_vel(self) -> slice:
-        return slice(18 + self._o, 30 + self._o)
-
-    @property
-    def last_action(self) -> slice:
-        return slice(30 + self._o, 42 + self._o)
-
-    def set_command(self, obs: jax.Array, nu: jax.Array) -> jax.Array:
-        return obs.at[:3].set(nu * jnp.asarray(self.cmd_scale))
-
-    def set_last_action(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        return obs.at[self.last_action].set(action)
-
-
 # ---- constraints (compose freely; chosen at deployment) -------------------------------------------
 def joint_position_limits(layout: ObsLayout, margin: float = 0.1) -> Constraint:
     """Joint angles stay ``margin`` rad inside the Go1's limits."""
     lo, hi = jnp.asarray(JOINT_RANGE[:, 0] + margin), jnp.asarray(JOINT_RANGE[:, 1] - margin)
 
     def c(o, a, nu):
-        q = o[layout.dof_pos] + NOMINAL_Q
+        q = layout.joint_angles(o)
         return jnp.maximum(q - hi, lo - q)
 
     return c
@@ -99,14 +64,9 @@ def joint_position_limits(layout: ObsLayout, margin: float = 0.1) -> Constraint:
 
 def joint_velocity_limits(layout: ObsLayout, max_qd: float = 20.0) -> Constraint:
     def c(o, a, nu):
-        return jnp.abs(o[layout.dof_vel] / layout.dof_vel_scale) - max_qd
+        return jnp.abs(layout.joint_velocities(o)) - max_qd
 
     return c
-
-
-def roll_pitch(gravity: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(roll, pitch) in rad from the projected gravity [..., 3] (base frame)."""
-    return jnp.arctan2(gravity[..., 1], -gravity[..., 2]), jnp.arctan2(gravity[..., 0], -gravity[..., 2])
 
 
 def roll_pitch_bounds(layout: ObsLayout, max_roll: float = 0.3, max_pitch: float = 0.3) -> Constraint:
@@ -384,7 +344,7 @@ class Planner:
         return jnp.zeros((0, 3)), jnp.zeros((0, self.cfg.horizon, self.action_size))
 
 
-def export_planner(planner: Planner, params, batch: int | None = None, obs_size: int = 45) -> bytes:
+def export_planner(planner: Planner, params, batch: int | None = None, obs_size: int = ObsLayout().size) -> bytes:
     """Serialize the jitted planner with ``params`` baked in (jax.export); batch None = one robot.
 
     The exported function works on plain arrays (no piploco types), so the blob runs anywhere jax

@@ -1,9 +1,10 @@
 """Render rollouts to MP4 or GIF with MuJoCo's offscreen renderer, headless.
 
-MuJoCo needs an OpenGL backend without a screen: ``MUJOCO_GL=egl`` (Mesa's EGL: Debian packages
-``libegl1`` and ``libegl-mesa0``, software rendering on a CPU machine, the GPU's driver on a GPU
-machine) or ``MUJOCO_GL=osmesa`` (``libosmesa6``). ``import piploco`` sets ``egl`` when nothing is
-chosen and no display is present; set ``MUJOCO_GL`` yourself before importing piploco to pick another. MP4 is
+Rendering opens its own offscreen OpenGL context, with the backend ``MUJOCO_GL`` names (``egl``:
+Mesa's EGL, Debian packages ``libegl1`` and ``libegl-mesa0``, software rendering on a CPU machine, the
+GPU's driver on a GPU machine; ``osmesa``: ``libosmesa6``; ``glfw``: a display). Unset, it is ``egl``
+where no display is present and libEGL exists, else ``glfw``. Nothing is chosen at import, and the
+environment is left as it is (PyOpenGL's ``PYOPENGL_PLATFORM`` aside, which EGL needs). MP4 is
 encoded by the ffmpeg binary that the ``imageio-ffmpeg`` wheel ships (through mediapy); GIF by Pillow.
 
 A rollout is a stack of ``qpos`` arrays: ``[T, nq]`` for one robot or ``[T, R, nq]`` for a few,
@@ -12,6 +13,7 @@ which are drawn side by side, each with a camera tracking its trunk.
 
 from __future__ import annotations
 
+import ctypes.util
 import os
 from pathlib import Path
 
@@ -34,6 +36,31 @@ def _check_path(path: str | Path) -> Path:
     return path
 
 
+def _gl_context(width: int, height: int):
+    """(backend, a current offscreen OpenGL context): MUJOCO_GL's backend, else EGL without a display
+    where libEGL exists, else GLFW. Each is imported only here (PyOpenGL fixes its platform on import)."""
+    backend = os.environ.get("MUJOCO_GL", "").strip().lower()
+    if not backend:
+        headless = not os.environ.get("DISPLAY") and ctypes.util.find_library("EGL")
+        backend = "egl" if headless else "glfw"
+    try:
+        if backend == "egl":
+            from mujoco.egl import GLContext
+        elif backend == "osmesa":
+            from mujoco.osmesa import GLContext
+        elif backend == "glfw":
+            from mujoco.glfw import GLContext
+        else:
+            raise RenderError(f"MUJOCO_GL must be egl, osmesa or glfw to render, got {backend!r}")
+        gl = GLContext(width, height)
+        gl.make_current()
+    except RenderError:
+        raise
+    except Exception as e:  # the GL backend's own errors are long and varied
+        raise RenderError(f"no OpenGL context (MUJOCO_GL={backend}): {str(e).splitlines()[0]}") from None
+    return backend, gl
+
+
 def render_frames(
     mj_model: mujoco.MjModel,
     qpos: np.ndarray,
@@ -51,27 +78,34 @@ def render_frames(
         raise RenderError(f"qpos must be [T, nq] or [T, R, nq] with nq = {mj_model.nq}, got {qpos.shape}")
     mj_model.vis.global_.offwidth = max(mj_model.vis.global_.offwidth, width)
     mj_model.vis.global_.offheight = max(mj_model.vis.global_.offheight, height)
+    backend, gl = _gl_context(width, height)
     try:
-        renderer = mujoco.Renderer(mj_model, height, width)
-    except Exception as e:  # the GL backend's own errors are long and varied
-        backend = os.environ.get("MUJOCO_GL", "default")
+        con = mujoco.MjrContext(mj_model, mujoco.mjtFontScale.mjFONTSCALE_150)
+    except Exception as e:
+        gl.free()
         raise RenderError(f"no OpenGL context (MUJOCO_GL={backend}): {str(e).splitlines()[0]}") from None
-    data = mujoco.MjData(mj_model)
+    mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, con)
+    data, scene = mujoco.MjData(mj_model), mujoco.MjvScene(mj_model, maxgeom=10_000)
+    opt, pert, rect = mujoco.MjvOption(), mujoco.MjvPerturb(), mujoco.MjrRect(0, 0, width, height)
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
     cam.trackbodyid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "trunk")
     cam.distance, cam.elevation, cam.azimuth = distance, elevation, azimuth
     T, R, _ = qpos.shape
     frames = np.zeros((T, height, R * width, 3), np.uint8)
+    rgb = np.zeros((height, width, 3), np.uint8)
     try:
         for t in range(T):
             for r in range(R):
                 data.qpos[:] = qpos[t, r]
                 mujoco.mj_forward(mj_model, data)
-                renderer.update_scene(data, camera=cam)
-                frames[t, :, r * width : (r + 1) * width] = renderer.render()
+                mujoco.mjv_updateScene(mj_model, data, opt, pert, cam, mujoco.mjtCatBit.mjCAT_ALL, scene)
+                mujoco.mjr_render(rect, scene, con)
+                mujoco.mjr_readPixels(rgb, None, rect, con)
+                frames[t, :, r * width : (r + 1) * width] = rgb[::-1]  # OpenGL's rows run bottom-up
     finally:
-        renderer.close()
+        con.free()
+        gl.free()
     return frames
 
 

@@ -126,15 +126,15 @@ def programs(config: TrainConfig):
 
 @functools.lru_cache(maxsize=8)
 def _programs(config: TrainConfig):
-    trainer = Trainer(config)
+    mesh = mesh_for(config.num_devices) if config.num_devices != 1 else None
+    parallel = mesh is not None and mesh.size > 1
+    trainer = Trainer(config, batch_sharding=batch_sharding(mesh) if parallel else None)
     init, chunk = trainer.init, trainer.run_chunk
     seeds = config.num_seeds > 1
     if seeds:
         init, chunk = jax.vmap(init), jax.vmap(chunk, in_axes=(0, None))
-    mesh = mesh_for(config.num_devices) if config.num_devices != 1 else None
-    if mesh is None or mesh.size == 1:
+    if not parallel:
         return trainer, jax.jit(init), jax.jit(chunk, static_argnums=1, donate_argnums=0), None
-    trainer.shard_batch = batch_sharding(mesh)  # read while tracing: robots stay split in the rollout
     shard = state_shardings(jax.eval_shape(init, _keys(config)), mesh, seeds)
     whole = NamedSharding(mesh, PartitionSpec())
     chunk_fn = jax.jit(chunk, static_argnums=1, donate_argnums=0, out_shardings=(shard, whole))
@@ -226,7 +226,7 @@ class Run:
             # Restored arrays come committed to a device and fresh ones do not, which would compile
             # the chunk program a second time; hand it uncommitted arrays, like a fresh run's.
             return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), ts)
-        self.ckpt.write_config(self.config.resolved())
+        self.ckpt.write_config(self.config)
         return self._init(self._keys)
 
     def __call__(self) -> dict:

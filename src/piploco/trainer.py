@@ -16,9 +16,10 @@ import optax
 from flax import struct
 
 from piploco.config import ConfigError, TrainConfig
-from piploco.env import Go1Env, command_curriculum
-from piploco.internal_model import InternalModel, ModelBatch
+from piploco.env import Go1Env
+from piploco.internal_model import ModelBatch
 from piploco.networks import ActorCritic, RunningStats, gaussian_log_prob
+from piploco.policy import Policy, split_obs
 from piploco.ppo import PPOBatch, adapt_learning_rate, compute_gae, ppo_loss
 
 
@@ -52,65 +53,16 @@ class Transition(NamedTuple):
     std: jax.Array
 
 
-def split_obs(obs) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """(state, history, privileged, velocity) of a Go1 obs dict, or of any brax env's obs.
-
-    A plain array is used for actor and critic; a dict with 'state' / 'privileged_state' (brax and
-    mujoco_playground's convention) is split; missing history/velocity become stand-ins.
-    """
-    if isinstance(obs, dict):
-        s = obs["state"]
-        priv = obs.get("privileged_state", s)
-    else:
-        s = priv = obs
-    hist = obs["history"] if isinstance(obs, dict) and "history" in obs else s[..., None, :]
-    vel = obs["velocity"] if isinstance(obs, dict) and "velocity" in obs else jnp.zeros(s.shape[:-1] + (3,))
-    return s, hist, priv, vel
-
-
-class AutoReset:
-    """Auto-reset and time limit for any brax-interface env whose step does not reset itself.
-
-    A finished env is replaced by ``env.reset`` of a fresh key (no cached first state);
-    ``info['truncation']`` flags time-outs.
-    """
-
-    def __init__(self, env, episode_length: int = 1000):
-        self.env, self.episode_length = env, episode_length
-
-    def __getattr__(self, name):
-        return getattr(self.env, name)
-
-    def reset(self, key):
-        key, k = jax.random.split(key)
-        state = self.env.reset(k)
-        info = dict(state.info, steps=jnp.zeros(()), truncation=jnp.zeros(()), reset_key=key)
-        return state.replace(info=info)
-
-    def step(self, state, action):
-        key, k = jax.random.split(state.info["reset_key"])
-        nxt = self.env.step(state, action)
-        steps = state.info["steps"] + 1
-        timeout = steps >= self.episode_length
-        done = jnp.maximum(nxt.done, timeout.astype(nxt.done.dtype))
-        fresh = self.env.reset(k)
-        fresh = fresh.replace(info=dict(nxt.info))
-        out = jax.tree.map(lambda a, b: jnp.where(done > 0, a, b), fresh, nxt)
-        info = dict(out.info, steps=jnp.where(done > 0, 0.0, steps), reset_key=key)
-        info["truncation"] = (timeout & (nxt.done == 0)).astype(jnp.float32)
-        return out.replace(done=done, reward=nxt.reward, metrics=nxt.metrics, info=info)
-
-
 class Trainer:
     """Holds the static pieces of a run; its methods are pure functions of `TrainState`."""
 
-    def __init__(self, config: TrainConfig, env=None):
+    def __init__(self, config: TrainConfig, env=None, batch_sharding=None):
+        """``env``: any brax-interface env (default: the Go1 env of ``config.env``). ``batch_sharding``: a
+        sharding of the robot axis (`piploco.parallel.batch_sharding`), kept through the rollout."""
         config.validate()
-        config = config.resolved()
         self.config = config
         self.env = env if env is not None else Go1Env(config.env)
-        self.is_go1 = isinstance(self.env, Go1Env)
-        if not self.is_go1 and config.model.variant != "none":
+        if not isinstance(self.env, Go1Env) and config.model.variant != "none":
             raise ConfigError(
                 "model.variant must be 'none' for a non-Go1 environment (the internal model needs Go1 obs)"
             )
@@ -122,34 +74,21 @@ class Trainer:
             self.obs_size = self.priv_size = int(obs_shapes)
         self.action_size = self.env.action_size
         p = config.ppo
-        self.im = InternalModel(config.model, self.obs_size, self.action_size)
-        self.ac = ActorCritic(self.action_size, p.actor_hidden, p.critic_hidden, p.init_std)
+        self.policy = Policy(config, self.obs_size, self.priv_size, self.action_size)
+        self.im, self.ac = self.policy.im, self.policy.ac
         self.tx_ac = optax.chain(optax.clip_by_global_norm(p.max_grad_norm), optax.scale_by_adam())
         self.tx_im = optax.chain(optax.clip_by_global_norm(config.model.max_grad_norm), optax.scale_by_adam())
         self._vreset = jax.vmap(self.env.reset)
         self._vstep = jax.vmap(self.env.step)
-        self.shard_batch: Any = None  # set by `piploco.parallel`: keeps the robot axis sharded
+        self.batch_sharding = batch_sharding
 
     def _constrain(self, tree):
-        return tree if self.shard_batch is None else jax.lax.with_sharding_constraint(tree, self.shard_batch)
-
-    @property
-    def actor_in_size(self) -> int:
-        return self.obs_size + self.im.extra_size
+        return tree if self.batch_sharding is None else jax.lax.with_sharding_constraint(tree, self.batch_sharding)
 
     # ---- init -----------------------------------------------------------------------------------
-    def init_policy(self, key: jax.Array):
-        """(params, state normalizer, privileged normalizer) of a fresh policy."""
-        k_ac, k_im = jax.random.split(key)
-        params = {
-            "ac": self.ac.init(k_ac, jnp.zeros(self.actor_in_size), jnp.zeros(self.priv_size)),
-            "im": self.im.init(k_im),
-        }
-        return params, RunningStats.create(self.obs_size), RunningStats.create(self.priv_size)
-
     def init(self, key: jax.Array) -> TrainState:
         k_pol, k_env, key = jax.random.split(key, 3)
-        params, norm_state, norm_priv = self.init_policy(k_pol)
+        params, norm_state, norm_priv = self.policy.init(k_pol)
         env_state = self._vreset(jax.random.split(k_env, self.config.ppo.num_envs))
         return TrainState(
             params=params,
@@ -163,32 +102,13 @@ class Trainer:
             iteration=jnp.zeros((), jnp.int32),
         )
 
-    # ---- acting ---------------------------------------------------------------------------------
-    def inputs(self, params, norm_state, norm_priv, obs):
-        """(actor input, critic input) for a batch of observations; internal-model outputs carry no gradient."""
-        s, hist, priv, _ = split_obs(obs)
-        extra = jax.lax.stop_gradient(jax.vmap(self.im.actor_extra, (None, 0, 0))(params["im"], s, hist))
-        if self.config.ppo.normalize_obs:
-            s, priv = norm_state.normalize(s), norm_priv.normalize(priv)
-        return jnp.concatenate([s, extra], -1), priv
-
-    def make_policy(self, params, norm_state, norm_priv, deterministic: bool = True):
-        """A batched acting function ``(obs, key) -> action`` built from trained parameters."""
-
-        def act(obs, key):
-            actor_in, _ = self.inputs(params, norm_state, norm_priv, obs)
-            mean, std = self.ac.apply(params["ac"], actor_in, method=ActorCritic.policy)
-            return mean if deterministic else mean + std * jax.random.normal(key, mean.shape)
-
-        return act
-
     def rollout(self, ts: TrainState):
         """``num_steps`` policy steps of every env; returns (env state, key, transitions, metrics)."""
 
         def step(carry, _):
             env_state, key = carry
             key, k_act = jax.random.split(key)
-            actor_in, critic_in = self.inputs(ts.params, ts.norm_state, ts.norm_priv, env_state.obs)
+            actor_in, critic_in = self.policy.inputs(ts.params, ts.norm_state, ts.norm_priv, env_state.obs)
             (mean, std), value = self.ac.apply(ts.params["ac"], actor_in, critic_in)
             action = mean + std * jax.random.normal(k_act, mean.shape)
             nxt = self._constrain(self._vstep(env_state, action))
@@ -252,7 +172,7 @@ class Trainer:
         """One PPO iteration: rollout, GAE, epochs x minibatches of the joint update."""
         p = self.config.ppo
         env_state, key, traj, roll_metrics = self.rollout(ts)
-        last_actor_in, last_critic_in = self.inputs(ts.params, ts.norm_state, ts.norm_priv, env_state.obs)
+        last_actor_in, last_critic_in = self.policy.inputs(ts.params, ts.norm_state, ts.norm_priv, env_state.obs)
         last_value = self.ac.apply(ts.params["ac"], last_critic_in, method=ActorCritic.value)
         del last_actor_in
         # Time-outs are not failures: bootstrap them with the critic (rsl_rl's approximation).
@@ -290,10 +210,9 @@ class Trainer:
             return (ts, key), metrics
 
         (ts, key), upd_metrics = jax.lax.scan(epoch, (ts, key), None, length=p.num_epochs)
-        if self.is_go1:
-            scale = self.config.env.rewards.tracking_lin_vel * self.env.dt
-            frac = jnp.mean(roll_metrics["reward/tracking_lin_vel"]) / scale if scale else jnp.zeros(())
-            env_state = env_state.replace(task=command_curriculum(env_state.task, frac, self.config.env))
+        curriculum = getattr(self.env, "update_curriculum", None)  # the env's hook between iterations
+        if curriculum is not None:
+            env_state = curriculum(env_state, roll_metrics)
         if p.normalize_obs:  # after the update, so the stored inputs stay consistent with it
             ts = ts.replace(norm_state=ts.norm_state.update(traj.state), norm_priv=ts.norm_priv.update(traj.priv))
         ts = ts.replace(env_state=env_state, key=key, iteration=ts.iteration + 1)

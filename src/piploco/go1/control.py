@@ -1,0 +1,56 @@
+"""The Go1's low-level control and episode rules, written once for the MJX env and the MuJoCo-C sim2sim.
+
+Each function is pure and array-module agnostic: NumPy inputs give NumPy results (the sim2sim loop),
+JAX inputs (or tracers) give JAX results (the jitted env).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from piploco.go1 import constants as C
+
+MAX_HEADING_YAW_RATE = 2.0
+"""rad/s: the heading controller's clip (HIMLoco)."""
+HEADING_GAIN = 0.5
+"""The heading controller's proportional gain (HIMLoco)."""
+
+
+def _xp(*arrays):
+    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+
+
+def wrap_to_pi(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def pd_torque(target, q, qd, kp, kd, kp_factor=1.0, kd_factor=1.0, strength=1.0):
+    """The actuator: PD towards the joint targets, gains and motor strength scaled by the randomized
+    factors (1 = nominal), clipped to the Go1's torque limits."""
+    tau = strength * (kp * kp_factor * (target - q) - kd * kd_factor * qd)
+    return _xp(target, q, qd, kp_factor, kd_factor, strength).clip(tau, -C.TORQUE_LIMIT, C.TORQUE_LIMIT)
+
+
+def joint_targets(action, action_scale: float):
+    """Joint position targets of a (clipped) policy action: the nominal pose plus the scaled action."""
+    return C.NOMINAL_Q + action_scale * action
+
+
+def heading_yaw_rate(heading, yaw):
+    """The yaw-rate command that turns the base towards ``heading`` (heading-command mode)."""
+    xp = _xp(heading, yaw)
+    return xp.clip(HEADING_GAIN * wrap_to_pi(heading - yaw), -MAX_HEADING_YAW_RATE, MAX_HEADING_YAW_RATE)
+
+
+def has_fallen(base_height, gravity_z, min_base_height: float, max_tilt_cos: float):
+    """The fall test: the base below ``min_base_height`` above the ground, or tilted past
+    arccos(``max_tilt_cos``) (``gravity_z``: the projected gravity's z, -1 upright)."""
+    return (base_height < min_base_height) | (gravity_z > -max_tilt_cos)
+
+
+def push_history(history, obs, reset=False):
+    """The observation history [M, obs], newest first, after ``obs``; on ``reset`` filled with it."""
+    xp = _xp(history, obs, reset)
+    return xp.where(reset, xp.broadcast_to(obs, history.shape), xp.concatenate([obs[None], history[:-1]]))

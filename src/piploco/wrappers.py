@@ -1,0 +1,39 @@
+"""Wrappers that give any brax-interface env what piploco's trainer expects of one."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+class AutoReset:
+    """Auto-reset and time limit for any brax-interface env whose step does not reset itself.
+
+    A finished env is replaced by ``env.reset`` of a fresh key (no cached first state);
+    ``info['truncation']`` flags time-outs.
+    """
+
+    def __init__(self, env, episode_length: int = 1000):
+        self.env, self.episode_length = env, episode_length
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, key):
+        key, k = jax.random.split(key)
+        state = self.env.reset(k)
+        info = dict(state.info, steps=jnp.zeros(()), truncation=jnp.zeros(()), reset_key=key)
+        return state.replace(info=info)
+
+    def step(self, state, action):
+        key, k = jax.random.split(state.info["reset_key"])
+        nxt = self.env.step(state, action)
+        steps = state.info["steps"] + 1
+        timeout = steps >= self.episode_length
+        done = jnp.maximum(nxt.done, timeout.astype(nxt.done.dtype))
+        fresh = self.env.reset(k)
+        fresh = fresh.replace(info=dict(nxt.info))
+        out = jax.tree.map(lambda a, b: jnp.where(done > 0, a, b), fresh, nxt)
+        info = dict(out.info, steps=jnp.where(done > 0, 0.0, steps), reset_key=key)
+        info["truncation"] = (timeout & (nxt.done == 0)).astype(jnp.float32)
+        return out.replace(done=done, reward=nxt.reward, metrics=nxt.metrics, info=info)
