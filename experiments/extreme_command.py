@@ -132,6 +132,9 @@ def diagnostics(rec: dict) -> dict:
     for k, v in rec.items():
         if k.startswith("plan/"):
             out[k[5:] + "_mean"] = float(np.mean(np.asarray(v, np.float32)))
+    if "plan/model_error" in rec:  # its spread, to set model_error_gate from
+        err = np.asarray(rec["plan/model_error"], np.float32)[1:]
+        out["model_error_p50_p90_p99_max"] = [float(x) for x in np.percentile(err, [50, 90, 99, 100])]
     return out
 
 
@@ -153,6 +156,7 @@ def main() -> None:
     ap.add_argument("--warm-start", choices=["policy", "shift"], default="policy")
     ap.add_argument("--init-std", type=float, default=PlannerConfig.init_std)
     ap.add_argument("--action-prior", type=float, default=PlannerConfig.action_prior)
+    ap.add_argument("--model-error-gate", type=float, default=PlannerConfig.model_error_gate)
     ap.add_argument("--max-roll-pitch", type=float, default=0.3, help="the roll / pitch constraint bound (rad)")
     ap.add_argument("--controllers", nargs="+", default=["planner", "cloned_policy", "expert"])
     ap.add_argument("--records", default="", help="also save every controller's per-step records (.npz)")
@@ -185,6 +189,7 @@ def run(args) -> None:
         warm_start=args.warm_start,
         init_std=args.init_std,
         action_prior=args.action_prior,
+        model_error_gate=args.model_error_gate,
         command_low=(-2.5, -2.5, -1.5),
         command_high=(2.5, 2.5, 1.5),
     )

@@ -132,7 +132,8 @@ def test_on_the_nlm_dreamer_with_deployment_constraints_and_export():
     code = (
         "import sys, jax, jax.numpy as jnp; from jax import export;"
         f"call = export.deserialize(bytearray(open({f.name!r}, 'rb').read())).call;"
-        "s = (jnp.zeros((4, 12)), jnp.full((4, 12), 0.5), jnp.zeros(3), jnp.full(3, 0.3), jnp.zeros((), bool));"
+        "s = (jnp.zeros((4, 12)), jnp.full((4, 12), 0.5), jnp.zeros(3), jnp.full(3, 0.3), jnp.zeros((), bool),"
+        " jnp.zeros(0));"
         "a = call(*s, jnp.zeros(45).at[8].set(-1.0), jnp.array([2.0, 2.0, 0.5]), jax.random.PRNGKey(0))[0];"
         "print(a.shape)"
     )
@@ -349,3 +350,23 @@ def test_diagnostics_in_info():
     for k in ("n_feasible", "elite_policy_share", "policy_gap", "command", "used_plan"):
         assert k in info and np.all(np.isfinite(np.asarray(info[k], np.float32)))
     assert 0.0 <= float(info["elite_policy_share"]) <= 1.0 and int(info["n_feasible"]) == 128 + 8
+
+
+def test_model_error_gate_falls_back_where_the_model_was_just_wrong():
+    cfg = PlannerConfig(num_samples=256, num_elites=16, model_error_gate=0.5, **SMALL)
+    with pytest.raises(ConfigError, match="obs_size"):
+        Planner(QUAD, 2, cfg, set_command=ident)
+    pl = Planner(QUAD, 2, cfg, set_command=ident, obs_size=8)
+    plan = jax.jit(pl.plan)
+    key = jax.random.PRNGKey(0)
+    action, _, state, info = plan(None, pl.init_state(), jnp.zeros(8), jnp.zeros(3), key)
+    assert bool(info["used_plan"]) and float(info["model_error"]) == 0.0  # nothing predicted yet
+    np.testing.assert_allclose(state.predicted[3:5], action, atol=1e-6)  # the dreamed o_{t+1}
+    # The world did what the model said: plan again.
+    _, _, _, info = plan(None, state, state.predicted, jnp.zeros(3), key)
+    assert bool(info["used_plan"]) and float(info["model_error"]) < 1e-10
+    # It did not: the policy acts (its action is 0 here), and the error is reported.
+    surprise = state.predicted.at[3:5].add(3.0)
+    action, _, _, info = plan(None, state, surprise, jnp.zeros(3), key)
+    assert not bool(info["used_plan"]) and float(info["model_error"]) == pytest.approx(18 / 8, rel=1e-5)
+    np.testing.assert_array_equal(np.asarray(action), 0.0)

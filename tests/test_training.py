@@ -12,6 +12,7 @@ from pathlib import Path
 
 import chex
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -119,9 +120,9 @@ def test_policy_loader_and_checkpoint_errors(trained, tmp_path):
     run_dir, _ = trained
     policy, weights = load_policy(run_dir)  # the acting networks only: no trainer, env or optimizer
     act = policy.make_act(**weights)
-    env = Go1Env(policy.config.env)
-    state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
-    assert act(state.obs, jax.random.PRNGKey(0)).shape == (2, 12)
+    shapes = Go1Env(policy.config.env).observation_size  # building the env compiles nothing
+    obs = {name: jnp.zeros((2, *shape)) for name, shape in shapes.items()}
+    assert act(obs, jax.random.PRNGKey(0)).shape == (2, 12)
 
     with pytest.raises(CheckpointError, match="not a piploco run directory"):
         load_policy(tmp_path)

@@ -547,6 +547,11 @@ class PlannerConfig:
     """Apply the plan only if its objective R - lambda C beats the noise-free cloned-policy plan's
     (under the target) by more than this and it violates the constraints no more than that plan
     (or the budget); otherwise apply the policy's action and the target. Negative turns it off."""
+    model_error_gate: float = 0.0
+    """If > 0: apply the policy's action and the target (the fallback) whenever the model's last
+    one-step prediction missed the observed o_t by more than this (mean squared error over o_t, the
+    command slots aside): plan only where the model has just been right. 0 turns it off; the error
+    is reported (``model_error``) either way."""
     sample_output: bool = False
     """Return an action sampled from N(mu, sigma) (the paper); False (default) returns the mean."""
     unroll: bool = False
@@ -569,8 +574,11 @@ class PlannerConfig:
             self.warm_start in ("policy", "shift"), f"planner.warm_start: 'policy' or 'shift', not {self.warm_start!r}"
         )
         require(
-            self.command_weight >= 0 and self.trust_region >= 0 and self.action_prior >= 0,
-            "planner.command_weight, action_prior and trust_region must be >= 0",
+            self.command_weight >= 0
+            and self.trust_region >= 0
+            and self.action_prior >= 0
+            and self.model_error_gate >= 0,
+            "planner.command_weight, action_prior, trust_region and model_error_gate must be >= 0",
         )
         require(
             len(self.command_low) == 3 and len(self.command_high) == 3,

@@ -68,6 +68,7 @@ def make_planner(policy: Policy, config: PlannerConfig | None = None, constraint
     layout = layout_of(policy)
     kw = {"set_command": layout.set_command, "set_last_action": layout.set_last_action} | kw
     kw.setdefault("tracking_scales", tracking_scales(policy))
+    kw.setdefault("obs_size", policy.obs_size)
     return Planner(dreamer_fns(policy), policy.action_size, config, constraints=constraints, **kw)
 
 
@@ -81,6 +82,7 @@ def planner_controller(planner: Planner, params_im) -> Controller:
         keys = jax.random.split(key, target.shape[0])
         action, command, carry, info = plan(params_im, carry, obs["state"], target, keys)
         keep = ("dream", "n_feasible", "elite_policy_share", "policy_gap", "used_plan", "advantage", "violation")
+        keep += ("model_error",)
         return action, command, carry, {k: info[k] for k in keep}
 
     return Controller(init, act)

@@ -48,6 +48,7 @@ class PlanState:
     cmd_mean: jax.Array  # [3]
     cmd_std: jax.Array  # [3]
     started: jax.Array  # [] bool: False until the first plan
+    predicted: jax.Array  # [obs] the applied plan's dreamed o_{t+1} ([0] without an ``obs_size``)
 
 
 # ---- constraints (compose freely; chosen at deployment) -------------------------------------------
@@ -129,9 +130,13 @@ class Planner:
         action_bounds: tuple[float, float] = (-10.0, 10.0),
         set_last_action: Callable[[jax.Array, jax.Array], jax.Array] | None = None,
         tracking_scales: tuple[float, float] = (0.0, 0.0),
+        obs_size: int | None = None,
     ):
         config = config or PlannerConfig()
         config.validate()
+        if config.model_error_gate > 0 and obs_size is None:
+            raise ConfigError("planner.model_error_gate needs the Planner's obs_size (make_planner passes it)")
+        self.obs_size = obs_size
         if not np.isfinite(reward_weight) or not np.all(np.isfinite(tracking_scales)):
             raise ConfigError("planner reward_weight and tracking_scales must be finite")
         self.fns, self.cfg, self.action_size = fns, config, action_size
@@ -155,7 +160,17 @@ class Planner:
             cmd_mean=jnp.zeros(3),
             cmd_std=jnp.full(3, self.cfg.command_std, jnp.float32),
             started=jnp.zeros((), bool),
+            predicted=jnp.zeros(self.obs_size or 0),
         )
+
+    def model_error(self, state: PlanState, obs: jax.Array) -> jax.Array:
+        """Mean squared error of the last call's dreamed o_{t+1} against the observed o_t, the command
+        slots aside (0 before the first plan or without an ``obs_size``)."""
+        if self.obs_size is None:
+            return jnp.zeros(())
+        zero = jnp.zeros(3)
+        err = jnp.mean(jnp.square(self.set_command(obs, zero) - self.set_command(state.predicted, zero)))
+        return jnp.where(state.started, err, 0.0)
 
     def policy_rollout(self, params, obs, nu, noise):
         """Actions [H, A] of the cloned policy dreamed through the dynamics from ``obs`` under ``nu``."""
@@ -253,6 +268,7 @@ class Planner:
             cmd_mean=target,
             cmd_std=jnp.full(3, cfg.command_std, jnp.float32),
             started=jnp.ones((), bool),
+            predicted=state.predicted,
         )
         if cfg.warm_start == "policy":
             return fresh
@@ -274,6 +290,7 @@ class Planner:
         c_lo, c_hi = jnp.asarray(cfg.command_low, jnp.float32), jnp.asarray(cfg.command_high, jnp.float32)
         target = jnp.asarray(target_command, jnp.float32)
         anchor = self.policy_rollout(params, obs, target, jnp.zeros((H, A)))
+        model_error = self.model_error(state, obs)
         state = self._warm_start(state, target, anchor)
 
         def iteration(carry, k):
@@ -318,6 +335,8 @@ class Planner:
         if cfg.fallback_margin >= 0:  # beat the policy on R - lambda C, and violate no more than it
             no_worse = viol[0] <= jnp.maximum(viol[1], cfg.constraint_budget)
             use_plan = no_worse & (ret[0] > ret[1] + cfg.fallback_margin)
+        if cfg.model_error_gate > 0:  # plan only where the model has just been right
+            use_plan = use_plan & (model_error <= cfg.model_error_gate)
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]
         action = jnp.where(use_plan, jnp.clip(first, lo, hi), anchor[0])
         command = jnp.where(use_plan, cmd_mean, target)
@@ -332,28 +351,33 @@ class Planner:
             "policy_gap": jnp.linalg.norm(action - pi_action),
             "used_plan": use_plan,
             "advantage": ret[0] - ret[1],  # the plan's model objective over the policy plan's
+            "model_error": model_error,  # the last one-step prediction's error on this o_t
             "command": command,
             "mean": mean,
         }
         # Warm start for the next call ('shift'): shift one step, repeat the last.
         shift = lambda x: jnp.concatenate([x[1:], x[-1:]])  # noqa: E731
-        new_state = PlanState(shift(mean), shift(std), cmd_mean, cmd_std, jnp.ones((), bool))
+        predicted = pick(dreams)[1] if self.obs_size is not None else state.predicted
+        new_state = PlanState(shift(mean), shift(std), cmd_mean, cmd_std, jnp.ones((), bool), predicted)
         return action, command, new_state, info
 
     def _no_policy(self):
         return jnp.zeros((0, 3)), jnp.zeros((0, self.cfg.horizon, self.action_size))
 
 
-def export_planner(planner: Planner, params, batch: int | None = None, obs_size: int = ObsLayout().size) -> bytes:
+def export_planner(planner: Planner, params, batch: int | None = None, obs_size: int | None = None) -> bytes:
     """Serialize the jitted planner with ``params`` baked in (jax.export); batch None = one robot.
+    ``obs_size``: the planner's own, else the Go1's o_t (`ObsLayout`).
 
     The exported function works on plain arrays (no piploco types), so the blob runs anywhere jax
     does; `load_exported` wraps it back into the ``plan`` signature.
     """
     from jax import export
 
-    def flat(mean, std, cmd_mean, cmd_std, started, obs, cmd, key):
-        st = PlanState(mean, std, cmd_mean, cmd_std, started)
+    obs_size = obs_size or planner.obs_size or ObsLayout().size
+
+    def flat(mean, std, cmd_mean, cmd_std, started, predicted, obs, cmd, key):
+        st = PlanState(mean, std, cmd_mean, cmd_std, started, predicted)
         action, command, new, info = planner.plan(params, st, obs, cmd, key)
         return action, command, tuple(jax.tree.leaves(new)), info
 
@@ -372,13 +396,14 @@ def export_planner(planner: Planner, params, batch: int | None = None, obs_size:
 def load_exported(blob: bytes) -> Callable:
     """The exported planner as ``(plan_state, obs, target_command, key) -> (action, command, plan_state, info)``.
 
-    Needs only jax and this module's `PlanState` (or any object with its five fields)."""
+    Needs only jax and this module's `PlanState` (or any object with its six fields)."""
     from jax import export
 
     call = export.deserialize(bytearray(blob)).call
 
     def run(plan_state, obs, target_command, key):
-        leaves = (plan_state.mean, plan_state.std, plan_state.cmd_mean, plan_state.cmd_std, plan_state.started)
+        p = plan_state
+        leaves = (p.mean, p.std, p.cmd_mean, p.cmd_std, p.started, p.predicted)
         action, command, new, info = call(*leaves, obs, target_command, key)
         return action, command, PlanState(*new), info
 
