@@ -91,10 +91,10 @@ class ObsLayout:
 
     def set_command(self, obs: jax.Array, nu: jax.Array) -> jax.Array:
         """o_t with the command nu (unscaled vx, vy, wz) written in."""
-        return obs.at[..., self.command].set(nu * jnp.asarray(CMD_SCALE))
+        return jnp.asarray(obs).at[..., self.command].set(nu * jnp.asarray(CMD_SCALE))
 
     def set_last_action(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        return obs.at[..., self.last_action].set(action)
+        return jnp.asarray(obs).at[..., self.last_action].set(action)
 
     def joint_angles(self, obs: jax.Array) -> jax.Array:
         """q from o_t."""
