@@ -136,4 +136,4 @@ def test_actor_gradients_do_not_reach_the_internal_model():
     g = jax.grad(actor_out)(params)
     assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(g["im"]))
     assert any(float(jnp.max(jnp.abs(x))) > 0 for x in jax.tree.leaves(g["ac"]))
-    assert tr.actor_in_size == 45 + 3 + 2 * 45
+    assert tr.policy.actor_in_size == 45 + 3 + 2 * 45
