@@ -31,6 +31,7 @@ import numpy as np
 from piploco.config import VARIANTS
 from piploco.train import PRESETS
 from piploco.trainer import Trainer
+from piploco.wrappers import KeepFirstTask
 
 
 def _shim_device_put() -> None:
@@ -116,7 +117,7 @@ def bench_brax(envs: int, steps: int, iterations: int) -> dict:
     from piploco.env import Go1Env
 
     # brax wraps the env its own way (EpisodeWrapper + AutoResetWrapper): the env leaves resets to it.
-    env = BraxObs(Go1Env(dataclasses.replace(cfg.env, auto_reset=False)))
+    env = BraxObs(KeepFirstTask(Go1Env(dataclasses.replace(cfg.env, auto_reset=False))))
     factory = functools.partial(
         ppo_networks.make_ppo_networks,
         policy_hidden_layer_sizes=p.actor_hidden,

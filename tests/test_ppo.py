@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from flax import struct
 
-from piploco.config import ConfigError, ModelConfig, PPOConfig, TrainConfig
+from piploco.config import ConfigError, EnvConfig, ModelConfig, PPOConfig, TrainConfig
 from piploco.networks import RunningStats, gaussian_log_prob
 from piploco.ppo import PPOBatch, adapt_learning_rate, compute_gae, ppo_loss
 from piploco.trainer import Trainer
@@ -165,3 +165,41 @@ def test_cli_presets_and_overrides():
     parse_args(
         ["--preset", "cpu", "--model.variant", "flm", "--model.horizon", "8", "--env.history-len", "8"]
     ).validate()
+
+
+def test_keep_first_task_restores_the_task_after_a_done():
+    """What brax's AutoResetWrapper cannot restore (the Go1 state's task) comes back from info."""
+    from flax import struct
+
+    from piploco.wrappers import KeepFirstTask
+
+    @struct.dataclass
+    class Task:
+        key: jax.Array
+        steps: jax.Array
+
+    @struct.dataclass
+    class State:
+        task: Task
+        done: jax.Array
+        info: dict
+
+    class Counter:  # done on its third step; its task counts steps
+        config = EnvConfig(auto_reset=False)
+
+        def reset(self, key):
+            return State(Task(key, jnp.zeros(())), jnp.zeros(()), {})
+
+        def step(self, state, action):
+            steps = state.task.steps + 1
+            return state.replace(task=state.task.replace(steps=steps), done=(steps >= 3).astype(jnp.float32))
+
+    env = KeepFirstTask(Counter())
+    s = env.reset(jax.random.PRNGKey(0))
+    seen = []
+    for _ in range(5):
+        s = env.step(s, None)
+        seen.append((int(s.task.steps), float(s.info["needs_reset"])))
+    assert seen == [(1, 0.0), (2, 0.0), (3, 1.0), (1, 0.0), (2, 0.0)]
+    with pytest.raises(ValueError, match="auto_reset=False"):
+        KeepFirstTask(type("AutoResetting", (), {"config": EnvConfig()})())

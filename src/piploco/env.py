@@ -3,7 +3,8 @@
 Batch with ``jax.vmap`` at the call site. The class follows brax's ``Env`` interface
 (``observation_size``, ``action_size``, ``reset``, ``step``; a state with ``pipeline_state``, ``obs``,
 ``reward``, ``done``, ``metrics``, ``info``) so brax's own PPO can train it; set
-``EnvConfig.auto_reset=False`` for brax, whose wrapper resets. With ``auto_reset`` on (piploco's
+``EnvConfig.auto_reset=False`` for brax, whose wrapper resets, and wrap the env in
+`piploco.wrappers.KeepFirstTask`. With ``auto_reset`` on (piploco's
 trainer), a finished robot is reset inside ``step`` to a freshly drawn state, and
 ``info["truncation"]`` marks time-outs so that a trainer can bootstrap them.
 
@@ -218,10 +219,6 @@ class Go1Env:
         zero = jnp.zeros(())
         metrics = self._zero_metrics()
         info = {"truncation": zero, "first_step": jnp.ones(())}
-        if not self.config.auto_reset:
-            # For wrappers that reset by restoring the first state (brax's AutoResetWrapper restores
-            # pipeline_state and obs): the task is restored from here on the step after a done.
-            info.update(first_task=task, needs_reset=zero)
         return EnvState(data, obs, zero, zero, task, metrics, info)
 
     def sample_domain(self, key: jax.Array) -> DomainParams:
@@ -342,9 +339,6 @@ class Go1Env:
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         cfg = self.config
         task = state.task
-        if not cfg.auto_reset:
-            first_task = state.info["first_task"].replace(key=task.key)
-            task = jax.tree.map(lambda a, b: jnp.where(state.info["needs_reset"] > 0, a, b), first_task, task)
         key, k_perturb, k_cmd, k_reset = jax.random.split(task.key, 4)
         action = jnp.clip(action, -cfg.clip_actions, cfg.clip_actions)
         data, task = self._perturb(state.pipeline_state, task, k_perturb)
@@ -433,8 +427,6 @@ class Go1Env:
         info = dict(state.info)
         info["truncation"] = (timeout & ~terminated).astype(jnp.float32)
         info["first_step"] = reset_flag.astype(jnp.float32)
-        if not cfg.auto_reset:
-            info["needs_reset"] = done.astype(jnp.float32)
         return state.replace(
             pipeline_state=data,
             obs=obs,

@@ -37,3 +37,30 @@ class AutoReset:
         info = dict(out.info, steps=jnp.where(done > 0, 0.0, steps), reset_key=key)
         info["truncation"] = (timeout & (nxt.done == 0)).astype(jnp.float32)
         return out.replace(done=done, reward=nxt.reward, metrics=nxt.metrics, info=info)
+
+
+class KeepFirstTask:
+    """For brax's AutoResetWrapper around the Go1 env (``EnvConfig(auto_reset=False)``).
+
+    brax resets a finished env by restoring the ``pipeline_state`` and ``obs`` of its first state; it
+    knows nothing of the Go1 state's ``task`` (command, curriculum, domain parameters, history). This
+    keeps the first task in ``info`` and restores it, with the running key, on the step after a done.
+    """
+
+    def __init__(self, env):
+        if getattr(getattr(env, "config", None), "auto_reset", False):
+            raise ValueError("KeepFirstTask wraps an env that does not reset itself: EnvConfig(auto_reset=False)")
+        self.env = env
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, key):
+        state = self.env.reset(key)
+        return state.replace(info=dict(state.info, first_task=state.task, needs_reset=jnp.zeros(())))
+
+    def step(self, state, action):
+        first = state.info["first_task"].replace(key=state.task.key)
+        task = jax.tree.map(lambda a, b: jnp.where(state.info["needs_reset"] > 0, a, b), first, state.task)
+        nxt = self.env.step(state.replace(task=task), action)
+        return nxt.replace(info=dict(nxt.info, needs_reset=jnp.asarray(nxt.done, jnp.float32)))
