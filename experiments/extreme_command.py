@@ -156,7 +156,13 @@ def main() -> None:
     ap.add_argument("--warm-start", choices=["policy", "shift"], default="policy")
     ap.add_argument("--init-std", type=float, default=PlannerConfig.init_std)
     ap.add_argument("--action-prior", type=float, default=PlannerConfig.action_prior)
-    ap.add_argument("--model-error-gate", type=float, default=PlannerConfig.model_error_gate)
+    ap.add_argument(
+        "--model-error-gate",
+        type=float,
+        default=0.004,
+        help="fall back to the policy where the last one-step prediction's MSE exceeds this (0: off); 0.004 "
+        "sits between the median (0.0016) and the 90th percentile (0.006) measured on the shared checkpoint",
+    )
     ap.add_argument("--max-roll-pitch", type=float, default=0.3, help="the roll / pitch constraint bound (rad)")
     ap.add_argument("--controllers", nargs="+", default=["planner", "cloned_policy", "expert"])
     ap.add_argument("--records", default="", help="also save every controller's per-step records (.npz)")
