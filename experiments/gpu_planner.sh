@@ -6,7 +6,8 @@
 #   bash experiments/gpu_planner.sh new      # the same experiments on that newly trained policy
 # Experiments (experiments/extreme_command.py): extreme command (2, 2, 0.5) for 10 s, nominal command
 # (1, 0, 0) for 10 s, the 0.45 m step-down for 6 s; 16 robots each; planner vs cloned policy vs expert.
-# Then planner-only variants on the extreme command (VARIANTS=0 skips them).
+# Then planner-only variants (VARIANTS=0 skips them): the model-error gate off (extreme and step-down),
+# action prior and roll/pitch bound variants, a fallback margin, the paper's shift warm start.
 WHICH=${1:-shared}
 TAG=planner_$WHICH; source experiments/gpu_common.sh
 SHARED_TGZ=${SHARED_TGZ:-.cache/nlm_paper_840it.tgz}
@@ -37,6 +38,8 @@ run
 run --target 1 0 0
 run --terrain step_down --target 1 0 0 --seconds 6
 if [ "${VARIANTS:-1}" = 1 ]; then
+  run --controllers planner --model-error-gate 0 --tag extreme_gate_off
+  run --controllers planner --terrain step_down --target 1 0 0 --seconds 6 --model-error-gate 0 --tag step_down_gate_off
   run --controllers planner --action-prior 0.05 --max-roll-pitch 0.2 --tag extreme_prior_0.05_rp_0.2
   run --controllers planner --action-prior 0 --tag extreme_prior_0
   run --controllers planner --action-prior 0.2 --max-roll-pitch 0.2 --tag extreme_prior_0.2_rp_0.2
