@@ -156,6 +156,25 @@ def test_randomization_ranges(randomized):
     assert float(nd.friction) == 1.0 and float(nd.payload) == 0.0 and int(nd.delay) == 0
 
 
+def test_base_force_is_a_one_substep_kick(randomized):
+    """HIMLoco's base force lasts one physics substep of every 8th policy step (a kick): its effect on
+    the base velocity is F * dt_physics / M, not the 4x of a force held over the policy step."""
+    env = randomized.env
+    s = randomized.fresh(seed=3)
+    kick = randomized.step(s, jnp.zeros((NUM, 12)))  # step 0: a force is drawn and kicks
+    quiet = randomized.step(s.replace(task=s.task.replace(step=s.task.step + 1)), jnp.zeros((NUM, 12)))
+    force = np.asarray(kick.task.force)
+    assert np.all(np.abs(force) <= env.config.randomization.base_force) and np.abs(force).max() > 5.0
+    np.testing.assert_array_equal(np.asarray(kick.pipeline_state.xfrc_applied), 0.0)  # nothing held after it
+    mass = env.mj_model.body_mass.sum() + np.asarray(s.task.domain.payload)
+    impulse = force[:, :2] * env.config.physics_dt / mass[:, None]  # the kick's delta-v in x, y
+    dv = np.asarray(kick.pipeline_state.qvel[:, :2] - quiet.pipeline_state.qvel[:, :2])
+    big = np.abs(impulse) > 0.005
+    assert big.sum() >= 2
+    ratio = dv[big] / impulse[big]
+    assert np.all((ratio > 0.5) & (ratio < 1.6)), ratio  # a held force would give about 4
+
+
 def test_commands_zero_small_and_heading(randomized):
     env = randomized.env
     cmds, heading = jax.vmap(env.sample_command, (0, None))(

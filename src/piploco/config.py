@@ -213,9 +213,10 @@ class RandomizationConfig:
     max_delay_substeps: int = 3
     """Action delay drawn from 0..max physics substeps (0 disables)."""
     base_force: float = 30.0
-    """Random force on the trunk, U(-f, f) N per axis."""
+    """Random force on the trunk, U(-f, f) N per axis, drawn every ``force_interval`` policy steps and
+    applied for one physics substep (a kick, as HIMLoco's one-simulate() force tensor)."""
     force_interval: int = 8
-    """Policy steps between base-force resamples."""
+    """Policy steps between base-force kicks."""
     push_vel: float = 1.0
     """Pushes set the base xy velocity to U(-v, v) m/s."""
     push_interval_s: float = 16.0

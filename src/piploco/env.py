@@ -309,32 +309,40 @@ class Go1Env:
         target = control.joint_targets(action, cfg.action_scale)
         prev_target = control.joint_targets(task.last_action, cfg.action_scale)
         d = task.domain
+        # HIMLoco's base force acts on the first physics substep of a resampling step only (Isaac Gym's
+        # apply_rigid_body_force_tensors lasts one simulate()): a kick, not a held force.
+        kicking = cfg.randomization.enabled & self._kick_step(task)
+        kick = jnp.where(kicking, task.force, 0.0)
 
         def substep(data, i):
             tgt = jnp.where(i < task.domain.delay, prev_target, target)
             tau = control.pd_torque(
                 tgt, data.qpos[7:], data.qvel[6:], cfg.kp, cfg.kd, d.kp_factor, d.kd_factor, d.motor_strength
             )
-            data = mjx.step(model, data.replace(ctrl=tau))
+            xfrc = data.xfrc_applied.at[self._trunk, :3].set(jnp.where(i == 0, kick, 0.0))
+            data = mjx.step(model, data.replace(ctrl=tau, xfrc_applied=xfrc))
             return data, tau
 
         data, taus = jax.lax.scan(substep, data, jnp.arange(cfg.substeps))
         return data, taus[-1]
 
     def _perturb(self, data: mjx.Data, task: TaskState, key: jax.Array) -> tuple[mjx.Data, TaskState]:
-        """Random base forces every ``force_interval`` steps and velocity pushes every ``push_interval_s``."""
+        """A random base force drawn every ``force_interval`` steps (`physics` applies it as a one-substep
+        kick) and velocity pushes every ``push_interval_s``."""
         r = self.config.randomization
         if not r.enabled:
             return data, task
         k_force, k_push = jax.random.split(key)
         new_force = jax.random.uniform(k_force, (3,), minval=-r.base_force, maxval=r.base_force)
-        force = jnp.where(task.step % r.force_interval == 0, new_force, task.force)
-        xfrc = data.xfrc_applied.at[self._trunk, :3].set(force)
+        force = jnp.where(self._kick_step(task), new_force, task.force)
         push_every = max(int(round(r.push_interval_s / self.dt)), 1)
         push = (task.step > 0) & (task.step % push_every == 0)
         push_v = jax.random.uniform(k_push, (2,), minval=-r.push_vel, maxval=r.push_vel)
         qvel = data.qvel.at[:2].set(jnp.where(push, push_v, data.qvel[:2]))
-        return data.replace(xfrc_applied=xfrc, qvel=qvel), task.replace(force=force)
+        return data.replace(qvel=qvel), task.replace(force=force)
+
+    def _kick_step(self, task: TaskState) -> jax.Array:
+        return task.step % self.config.randomization.force_interval == 0
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         cfg = self.config
