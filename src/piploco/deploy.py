@@ -81,8 +81,16 @@ def planner_controller(planner: Planner, params_im) -> Controller:
     def act(carry, obs, target, key):
         keys = jax.random.split(key, target.shape[0])
         action, command, carry, info = plan(params_im, carry, obs["state"], target, keys)
-        keep = ("dream", "n_feasible", "elite_policy_share", "policy_gap", "used_plan", "advantage", "violation")
-        keep += ("model_error",)
+        keep = (
+            "dream",
+            "n_feasible",
+            "elite_policy_share",
+            "policy_gap",
+            "used_plan",
+            "advantage",
+            "violation",
+            "model_error",
+        )
         return action, command, carry, {k: info[k] for k in keep}
 
     return Controller(init, act)

@@ -311,8 +311,7 @@ class Go1Env:
         d = task.domain
         # HIMLoco's base force acts on the first physics substep of a resampling step only (Isaac Gym's
         # apply_rigid_body_force_tensors lasts one simulate()): a kick, not a held force.
-        kicking = cfg.randomization.enabled & self._kick_step(task)
-        kick = jnp.where(kicking, task.force, 0.0)
+        kick = jnp.where(self._kick_step(task), task.force, 0.0)  # force stays 0 without randomization
 
         def substep(data, i):
             tgt = jnp.where(i < task.domain.delay, prev_target, target)
@@ -502,7 +501,11 @@ class Go1Env:
         key, k_noise = jax.random.split(task.key)
         clean = self.layout.build(task.command, kin["ang_vel"], kin["gravity"], kin["q"], kin["qd"], task.last_action)
         scale = jnp.asarray(self.layout.noise()) * self._noise_scale
-        noisy = jnp.clip(clean + scale * jax.random.uniform(k_noise, clean.shape, minval=-1.0, maxval=1.0), -100, 100)
+        noisy = jnp.clip(
+            clean + scale * jax.random.uniform(k_noise, clean.shape, minval=-1.0, maxval=1.0),
+            -obs_lib.CLIP,
+            obs_lib.CLIP,
+        )
 
         feet_h = kin["feet_pos"][:, 2] - terrain_lib.height_at(self.terrain, kin["feet_pos"][:, :2]) - C.FOOT_RADIUS
         contacts = jnp.where(reset, 0.0, (feet_h < 0.01).astype(jnp.float32))

@@ -357,7 +357,7 @@ class Planner:
         }
         # Warm start for the next call ('shift'): shift one step, repeat the last.
         shift = lambda x: jnp.concatenate([x[1:], x[-1:]])  # noqa: E731
-        predicted = pick(dreams)[1] if self.obs_size is not None else state.predicted
+        predicted = info["dream"][1] if self.obs_size is not None else state.predicted
         new_state = PlanState(shift(mean), shift(std), cmd_mean, cmd_std, jnp.ones((), bool), predicted)
         return action, command, new_state, info
 

@@ -36,29 +36,33 @@ def _check_path(path: str | Path) -> Path:
     return path
 
 
-def _gl_context(width: int, height: int):
-    """(backend, a current offscreen OpenGL context): MUJOCO_GL's backend, else EGL without a display
-    where libEGL exists, else GLFW. Each is imported only here (PyOpenGL fixes its platform on import)."""
+def _gl_context(mj_model: mujoco.MjModel, width: int, height: int):
+    """(a current offscreen OpenGL context, its MuJoCo render context drawing offscreen): MUJOCO_GL's
+    backend, else EGL without a display where libEGL exists, else GLFW. Each is imported only here
+    (PyOpenGL fixes its platform on import)."""
     backend = os.environ.get("MUJOCO_GL", "").strip().lower()
     if not backend:
         headless = not os.environ.get("DISPLAY") and ctypes.util.find_library("EGL")
         backend = "egl" if headless else "glfw"
+    if backend not in ("egl", "osmesa", "glfw"):
+        raise RenderError(f"MUJOCO_GL must be egl, osmesa or glfw to render, got {backend!r}")
+    gl = None
     try:
         if backend == "egl":
             from mujoco.egl import GLContext
         elif backend == "osmesa":
             from mujoco.osmesa import GLContext
-        elif backend == "glfw":
-            from mujoco.glfw import GLContext
         else:
-            raise RenderError(f"MUJOCO_GL must be egl, osmesa or glfw to render, got {backend!r}")
+            from mujoco.glfw import GLContext
         gl = GLContext(width, height)
         gl.make_current()
-    except RenderError:
-        raise
+        con = mujoco.MjrContext(mj_model, mujoco.mjtFontScale.mjFONTSCALE_150)
     except Exception as e:  # the GL backend's own errors are long and varied
+        if gl is not None:
+            gl.free()
         raise RenderError(f"no OpenGL context (MUJOCO_GL={backend}): {str(e).splitlines()[0]}") from None
-    return backend, gl
+    mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, con)
+    return gl, con
 
 
 def render_frames(
@@ -78,13 +82,7 @@ def render_frames(
         raise RenderError(f"qpos must be [T, nq] or [T, R, nq] with nq = {mj_model.nq}, got {qpos.shape}")
     mj_model.vis.global_.offwidth = max(mj_model.vis.global_.offwidth, width)
     mj_model.vis.global_.offheight = max(mj_model.vis.global_.offheight, height)
-    backend, gl = _gl_context(width, height)
-    try:
-        con = mujoco.MjrContext(mj_model, mujoco.mjtFontScale.mjFONTSCALE_150)
-    except Exception as e:
-        gl.free()
-        raise RenderError(f"no OpenGL context (MUJOCO_GL={backend}): {str(e).splitlines()[0]}") from None
-    mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, con)
+    gl, con = _gl_context(mj_model, width, height)
     data, scene = mujoco.MjData(mj_model), mujoco.MjvScene(mj_model, maxgeom=10_000)
     opt, pert, rect = mujoco.MjvOption(), mujoco.MjvPerturb(), mujoco.MjrRect(0, 0, width, height)
     cam = mujoco.MjvCamera()

@@ -30,7 +30,7 @@ def pd_torque(target, q, qd, kp, kd, kp_factor=1.0, kd_factor=1.0, strength=1.0)
     """The actuator: PD towards the joint targets, gains and motor strength scaled by the randomized
     factors (1 = nominal), clipped to the Go1's torque limits."""
     tau = strength * (kp * kp_factor * (target - q) - kd * kd_factor * qd)
-    return _xp(target, q, qd, kp_factor, kd_factor, strength).clip(tau, -C.TORQUE_LIMIT, C.TORQUE_LIMIT)
+    return _xp(tau).clip(tau, -C.TORQUE_LIMIT, C.TORQUE_LIMIT)
 
 
 def joint_targets(action, action_scale: float):

@@ -66,10 +66,6 @@ class ObsLayout:
     dof_vel = property(lambda self: self.slice("dof_vel"))
     last_action = property(lambda self: self.slice("last_action"))
 
-    @property
-    def cmd_scale(self) -> tuple[float, float, float]:
-        return CMD_SCALE
-
     def scale(self, term: str) -> float:
         return dict((name, s) for name, _, s, _ in _TERMS)[term]
 
