@@ -5,6 +5,9 @@ set -uo pipefail
 TAG=${TAG:-run}
 python3 -c "import mujoco.mjx, brax" 2>/dev/null || [ -d /tmp/site/mujoco ] || python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:src PYTHONUNBUFFERED=1
+# One persistent compilation cache for the call's python processes (the same env step and planner
+# programs recur across experiments).
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache} JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 FINAL=${OUT:-/tmp/out}; OUT=/tmp/stage_$TAG; mkdir -p "$OUT" "$FINAL"
 pack() { tar czf "$FINAL/results_$TAG.tgz.tmp" -C "$OUT" . && mv "$FINAL/results_$TAG.tgz.tmp" "$FINAL/results_$TAG.tgz"; }
 (while sleep 15; do pack; done) & PACKER=$!

@@ -36,7 +36,8 @@ def test_shapes_dtypes_and_no_recompile(randomized):
     chex.assert_trees_all_equal_shapes_and_dtypes(s, s3)
     assert set(s.metrics) == set(s3.metrics)
     assert all(
-        k.startswith(("reward/", "episode/")) or k in ("nan_resets", "terrain_level", "command_vx_max")
+        k.startswith(("reward/", "episode/"))
+        or k in ("nan_resets", "terrain_level", "command_vx_max", "command_score_low", "command_score_high")
         for k in s3.metrics
     )
     np.testing.assert_allclose(s3.obs["history"][:, 0], s3.obs["state"])
@@ -183,6 +184,79 @@ def test_commands_zero_small_and_heading(randomized):
     xy = np.linalg.norm(np.asarray(cmds[:, :2]), axis=1)
     assert np.all((xy == 0) | (xy > 0.2))
     assert np.all(np.abs(np.asarray(heading)) <= np.pi)
+
+
+def test_only_the_high_velocity_group_draws_from_the_widened_range(randomized):
+    env = randomized.env
+    keys = jax.random.split(jax.random.PRNGKey(3), 4000)
+    wide = jnp.array([-2.0, 2.0])
+    low, _ = jax.vmap(env.sample_command, (0, None, None))(keys, wide, False)
+    high, _ = jax.vmap(env.sample_command, (0, None, None))(keys, wide, True)
+    low, high = np.asarray(low), np.asarray(high)
+    assert np.abs(low[:, 0]).max() <= 1.0  # the other 80 % keep commands.vx_range
+    assert np.abs(high[:, 0]).max() > 1.9 and np.mean(np.abs(high[:, 0]) >= 1.0) > 0.4
+    fast = np.abs(high[:, 0]) >= 1.0
+    assert np.all(high[fast, 1] == 0.0) and np.any(high[~fast, 1] != 0.0)  # HIMLoco zeroes vy above 1 m/s
+    groups = np.asarray(randomized.fresh(n=NUM).task.high_vel)
+    many = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 2000)).task.high_vel
+    assert groups.dtype == bool and 0.17 < float(np.mean(np.asarray(many))) < 0.23
+
+
+def test_curriculum_statistics_accumulate_per_episode(randomized):
+    env, cfg = randomized.env, randomized.env.config
+    s = randomized.fresh(seed=5)
+    a = jnp.zeros((NUM, 12))
+    s1 = randomized.step(s, a)
+    s2 = randomized.step(s1, a)
+    track = np.asarray(s1.metrics["reward/tracking_lin_vel"] + s2.metrics["reward/tracking_lin_vel"])
+    np.testing.assert_allclose(np.asarray(s2.task.ep_tracking), track, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(s2.task.curriculum), [[0.0, 0.0, 2.0]] * NUM)
+    # The next step times every episode out: its score joins the statistics, which outlive the reset.
+    s2 = s2.replace(task=s2.task.replace(step=jnp.full(NUM, cfg.episode_steps - 1, jnp.int32)))
+    s3 = randomized.step(s2, a)
+    assert np.all(np.asarray(s3.done) == 1.0) and np.all(np.asarray(s3.task.ep_tracking) == 0.0)
+    total = track + np.asarray(s3.metrics["reward/tracking_lin_vel"])
+    score = total / (cfg.episode_steps * cfg.rewards.tracking_lin_vel * env.dt)
+    np.testing.assert_allclose(np.asarray(s3.task.curriculum[:, 0]), score, rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(s3.task.curriculum[:, 1:]), [[1.0, 3.0]] * NUM)
+
+
+def test_command_curriculum_widens_once_per_episode_length_when_both_groups_pass(randomized):
+    env, cfg = randomized.env, randomized.env.config
+    task = randomized.fresh(n=6).task.replace(high_vel=jnp.array([True, True, False, False, False, False]))
+    check = jax.jit(lambda t: env.update_curriculum(randomized.fresh(n=6).replace(task=t), {}).task)
+
+    def with_stats(scores, counts, steps):
+        return task.replace(curriculum=jnp.stack([jnp.array(scores), jnp.array(counts), jnp.full(6, steps)], -1))
+
+    n = float(cfg.episode_steps)
+    passing = ([1.7, 0.0, 0.9, 0.85, 0.0, 0.0], [2.0, 0.0, 1.0, 1.0, 0.0, 0.0])  # means 0.85 and 0.875
+    early = check(with_stats(*passing, n - 1))  # not yet an episode length since the last check
+    np.testing.assert_array_equal(np.asarray(early.vx_range), np.asarray(task.vx_range))
+    assert float(early.curriculum[0, 2]) == n - 1
+    grown = check(with_stats(*passing, n))
+    np.testing.assert_allclose(np.asarray(grown.vx_range), [[-1.2, 1.2]] * 6, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(grown.tracking_score[0]), [0.875, 0.85], rtol=1e-6)
+    assert np.all(np.asarray(grown.curriculum) == 0.0)  # the statistics start over
+    one_fails = check(with_stats([1.7, 0.0, 0.9, 0.5, 0.0, 0.0], passing[1], n))  # low group: 0.7
+    np.testing.assert_array_equal(np.asarray(one_fails.vx_range), np.asarray(task.vx_range))
+    no_high_episode = check(with_stats([0.0, 0.0, 0.9, 0.85, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0, 0.0, 0.0], n))
+    np.testing.assert_array_equal(np.asarray(no_high_episode.vx_range), np.asarray(task.vx_range))
+    at_limit = check(with_stats(*passing, n).replace(vx_range=jnp.tile(jnp.array([-1.9, 1.9]), (6, 1))))
+    np.testing.assert_allclose(np.asarray(at_limit.vx_range), [[-cfg.commands.max_vx, cfg.commands.max_vx]] * 6)
+
+
+def test_friction_is_himlocos_effective_contact_friction(randomized):
+    # PhysX averages the robot's friction (HIMLoco: 0.2..1.25) with the ground's 1.0.
+    lo, hi = RandomizationConfig().friction
+    np.testing.assert_allclose([lo, hi], [(0.2 + 1.0) / 2, (1.25 + 1.0) / 2])
+    env = randomized.env
+    domain = jax.vmap(env.sample_domain)(jax.random.split(jax.random.PRNGKey(2), 500))
+    f = np.asarray(domain.friction)
+    assert f.min() >= lo and f.max() <= hi and f.max() - f.min() > 0.4
+    # MuJoCo takes the larger of the two geoms' frictions: every geom carries the draw, so contacts see it.
+    model = env.randomized_model(jax.tree.map(lambda x: x[0], domain))
+    np.testing.assert_allclose(np.asarray(model.geom_friction[:, 0]), f[0])
 
 
 def test_terrain_curriculum_promote_demote_and_wrap(small_mixed_env):

@@ -168,7 +168,7 @@ class CommandConfig:
     """Velocity commands."""
 
     vx_range: tuple[float, float] = (-1.0, 1.0)
-    """Initial forward velocity range (m/s); the curriculum widens it."""
+    """Forward velocity range (m/s); the curriculum widens it for the high-velocity group only."""
     vy_range: tuple[float, float] = (-1.0, 1.0)
     """Lateral velocity range (m/s)."""
     wz_range: tuple[float, float] = (-1.0, 1.0)
@@ -180,9 +180,15 @@ class CommandConfig:
     zero_below: float = 0.2
     """|cmd_xy| at or below this is set to zero."""
     curriculum: bool = True
-    """Widen vx by 0.2 when linear tracking exceeds 80 % of its maximum."""
+    """HIMLoco's command curriculum: once per episode length, widen the high-velocity group's vx range
+    by 0.2 per side when the finished episodes' linear-tracking sum over the maximum episode length
+    exceeds 80 % of its maximum in both groups."""
     max_vx: float = 2.0
-    """Curriculum limit of |vx| (m/s)."""
+    """Curriculum limit of |vx| (m/s) (HIMLoco's Go1 max_curriculum)."""
+    high_vel_share: float = 0.2
+    """Share of robots in the high-velocity group, whose vx comes from the widened range and whose vy
+    is zeroed when |vx| >= 1 (HIMLoco: the first 20 % of robot indices; here each robot draws its
+    membership at its first reset and keeps it)."""
 
     def validate(self) -> None:
         for name in ("vx_range", "vy_range", "wz_range"):
@@ -190,6 +196,7 @@ class CommandConfig:
         require(self.resample_time > 0, "commands.resample_time must be > 0")
         require(self.zero_below >= 0, "commands.zero_below must be >= 0")
         require(self.max_vx >= max(abs(v) for v in self.vx_range), "commands.max_vx must cover vx_range")
+        require(0 <= self.high_vel_share <= 1, "commands.high_vel_share must be in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -198,8 +205,10 @@ class RandomizationConfig:
 
     enabled: bool = True
     """Master switch; off gives nominal parameters and no perturbations."""
-    friction: tuple[float, float] = (0.2, 1.25)
-    """Ground friction coefficient."""
+    friction: tuple[float, float] = (0.6, 1.125)
+    """Contact friction coefficient (robot and ground). HIMLoco draws the robot's in 0.2..1.25 and
+    PhysX averages it with the ground's 1.0, so its contacts see 0.6..1.125; MuJoCo takes the larger
+    of two geoms' frictions, so piploco sets this effective value on every geom."""
     payload: tuple[float, float] = (-1.0, 2.0)
     """Mass added to the trunk (kg)."""
     com_shift: tuple[float, float] = (-0.05, 0.05)
@@ -323,6 +332,8 @@ class EnvConfig:
 
 
 VARIANTS = ("none", "himloco", "nlm", "plm", "flm")
+TABLE_I_HISTORY = {"none": 1, "himloco": 6, "nlm": 1, "plm": 6}
+"""Observation history per variant, the paper's Table I (FLM's is its horizon H)."""
 
 
 @dataclass(frozen=True)
@@ -331,8 +342,8 @@ class PPOConfig:
 
     num_envs: int = 4096
     """Parallel robots."""
-    num_steps: int = 24
-    """Policy steps per robot per iteration."""
+    num_steps: int = 100
+    """Policy steps per robot per iteration (HIMLoco's num_steps_per_env; legged_gym's default is 24)."""
     num_epochs: int = 5
     """Passes over each rollout."""
     num_minibatches: int = 4
@@ -398,8 +409,9 @@ class ModelConfig:
     """'none' (plain asymmetric PPO), 'himloco', 'nlm', 'plm' or 'flm'."""
     horizon: int = 5
     """Dream horizon H."""
-    history: int = 6
-    """Observation history M for the estimator and PLM (FLM uses M = H)."""
+    history: int = 0
+    """Observation history M of the velocity estimator and the encoders (FLM uses M = H); 0 takes
+    the paper's Table I for the variant: NLM 1 (the current observation only), HIMLoco and PLM 6."""
     latent_dim: int = 16
     """Encoder latent size."""
     num_prototypes: int = 32
@@ -419,12 +431,15 @@ class ModelConfig:
 
     @property
     def history_len(self) -> int:
-        return self.horizon if self.variant == "flm" else self.history
+        """The observations the model reads: H for FLM, else ``history`` or Table I's."""
+        if self.variant == "flm":
+            return self.horizon
+        return self.history or TABLE_I_HISTORY[self.variant]
 
     def validate(self) -> None:
         require(self.variant in VARIANTS, f"model.variant must be one of {VARIANTS}, got {self.variant!r}")
         require(1 <= self.horizon <= 32, f"model.horizon must be in 1..32, got {self.horizon}")
-        require(1 <= self.history <= 64, f"model.history must be in 1..64, got {self.history}")
+        require(0 <= self.history <= 64, f"model.history must be in 0..64 (0: Table I's), got {self.history}")
         require(self.latent_dim >= 1 and self.num_prototypes >= 2, "model.latent_dim >= 1 and num_prototypes >= 2")
         require(self.sinkhorn_eps > 0 and self.sinkhorn_iters >= 1, "model sinkhorn eps > 0 and iters >= 1")
         require(self.max_grad_norm > 0 and self.swav_temperature > 0, "model grad norm and temperature must be > 0")

@@ -75,7 +75,8 @@ class TaskState:
     key: jax.Array
     command: jax.Array  # [3] vx, vy, wz
     heading_target: jax.Array  # []
-    vx_range: jax.Array  # [2] current command-curriculum range
+    vx_range: jax.Array  # [2] current command-curriculum range (the high-velocity group's)
+    high_vel: jax.Array  # [] bool: in the curriculum's high-velocity group (kept across resets)
     last_action: jax.Array  # [12]
     last_last_action: jax.Array  # [12]
     last_qd: jax.Array  # [12]
@@ -88,6 +89,10 @@ class TaskState:
     domain: DomainParams
     history: jax.Array  # [M, obs_size] newest first
     ep_return: jax.Array  # []
+    ep_tracking: jax.Array  # [] this episode's sum of the tracking_lin_vel reward term
+    curriculum: jax.Array  # [3] since the last curriculum check: finished episodes' tracking sums over
+    #                        (max episode length x the term's maximum), their count, policy steps
+    tracking_score: jax.Array  # [2] the last check's mean score (low group, high-velocity group)
 
 
 @struct.dataclass
@@ -214,7 +219,9 @@ class Go1Env:
             level = jax.random.randint(k_level, (), 0, terrain_cfg.max_init_level + 1)
             col = jax.random.randint(k_col, (), 0, terrain_cfg.num_cols)
         vx_range = jnp.asarray(self.config.commands.vx_range, jnp.float32)
-        data, task = self._spawn(k_spawn, level, col, vx_range)
+        k_spawn, k_group = jax.random.split(k_spawn)
+        high_vel = jax.random.bernoulli(k_group, self.config.commands.high_vel_share)
+        data, task = self._spawn(k_spawn, level, col, vx_range, high_vel)
         obs, task = self._observe(data, task, reset=jnp.ones((), bool))
         zero = jnp.zeros(())
         metrics = self._zero_metrics()
@@ -240,12 +247,19 @@ class Go1Env:
             delay=jax.random.randint(ks[6], (), 0, r.max_delay_substeps + 1),
         )
 
-    def sample_command(self, key: jax.Array, vx_range: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """(command [3], heading target []) with small xy commands zeroed."""
+    def sample_command(
+        self, key: jax.Array, vx_range: jax.Array, high_vel: jax.Array | bool = True
+    ) -> tuple[jax.Array, jax.Array]:
+        """(command [3], heading target []) with small xy commands zeroed. As HIMLoco's: vx comes from
+        the curriculum's ``vx_range`` in the high-velocity group, from ``commands.vx_range`` otherwise,
+        and the group's vy is zeroed when |vx| >= 1."""
         commands = self.config.commands
         k1, k2, k3 = jax.random.split(key, 3)
-        vx = jax.random.uniform(k1, minval=vx_range[0], maxval=vx_range[1])
+        lo = jnp.where(high_vel, vx_range[0], commands.vx_range[0])
+        hi = jnp.where(high_vel, vx_range[1], commands.vx_range[1])
+        vx = jax.random.uniform(k1, minval=lo, maxval=hi)
         vy = jax.random.uniform(k2, minval=commands.vy_range[0], maxval=commands.vy_range[1])
+        vy = jnp.where(high_vel & (jnp.abs(vx) >= 1.0), 0.0, vy)
         if commands.heading_command:
             heading = jax.random.uniform(k3, minval=-jnp.pi, maxval=jnp.pi)
             wz = jnp.zeros(())
@@ -255,7 +269,7 @@ class Go1Env:
         keep = jnp.hypot(vx, vy) > commands.zero_below
         return jnp.stack([vx * keep, vy * keep, wz]), heading
 
-    def _spawn(self, key, level, col, vx_range) -> tuple[mjx.Data, TaskState]:
+    def _spawn(self, key, level, col, vx_range, high_vel) -> tuple[mjx.Data, TaskState]:
         cfg = self.config
         k_xy, k_yaw, k_q, k_v, k_cmd, k_dom, k_next = jax.random.split(key, 7)
         origin = self.terrain.origins[level, col]
@@ -271,13 +285,14 @@ class Go1Env:
         qvel = jnp.concatenate([jax.random.uniform(k_v, (6,), minval=-v, maxval=v), jnp.zeros(C.NUM_JOINTS)])
         # Only the state is set: mjx.step recomputes every derived quantity from qpos/qvel.
         data = self._data0.replace(qpos=qpos, qvel=qvel)
-        command, heading = self.sample_command(k_cmd, vx_range)
+        command, heading = self.sample_command(k_cmd, vx_range, high_vel)
         zeros = jnp.zeros(C.NUM_JOINTS)
         task = TaskState(
             key=k_next,
             command=command,
             heading_target=heading,
             vx_range=vx_range,
+            high_vel=jnp.asarray(high_vel, bool),
             last_action=zeros,
             last_last_action=zeros,
             last_qd=zeros,
@@ -290,6 +305,9 @@ class Go1Env:
             domain=self.sample_domain(k_dom),
             history=jnp.zeros((cfg.history_len, cfg.obs_size)),
             ep_return=jnp.zeros(()),
+            ep_tracking=jnp.zeros(()),
+            curriculum=jnp.zeros(3),
+            tracking_score=jnp.zeros(2),
         )
         return data, task
 
@@ -395,13 +413,16 @@ class Go1Env:
 
         # Commands: resample on schedule, then track the heading.
         resample = (task.step + 1) % max(int(round(cfg.commands.resample_time / self.dt)), 1) == 0
-        new_cmd, new_heading = self.sample_command(k_cmd, task.vx_range)
+        new_cmd, new_heading = self.sample_command(k_cmd, task.vx_range, task.high_vel)
         command = jnp.where(resample, new_cmd, task.command)
         heading = jnp.where(resample, new_heading, task.heading_target)
         if cfg.commands.heading_command:
             command = command.at[2].set(control.heading_yaw_rate(heading, yaw_of(rot)))
 
         ep_return = task.ep_return + reward
+        ep_tracking = task.ep_tracking + terms.get("tracking_lin_vel", 0.0)
+        score = ep_tracking / (cfg.episode_steps * max(cfg.rewards.tracking_lin_vel * self.dt, 1e-12))
+        curriculum = task.curriculum + jnp.stack([score * done, done.astype(jnp.float32), jnp.ones(())])
         task = task.replace(
             key=key,
             command=command,
@@ -412,6 +433,8 @@ class Go1Env:
             last_feet_pos=kin["feet_pos"],
             step=task.step + 1,
             ep_return=ep_return,
+            ep_tracking=ep_tracking,
+            curriculum=curriculum,
         )
         metrics = {f"reward/{n}": v for n, v in terms.items()}
         metrics.update(
@@ -423,6 +446,8 @@ class Go1Env:
                 "nan_resets": bad.astype(jnp.float32),
                 "terrain_level": task.level.astype(jnp.float32),
                 "command_vx_max": task.vx_range[1],
+                "command_score_low": task.tracking_score[0],
+                "command_score_high": task.tracking_score[1],
             }
         )
         if cfg.auto_reset:
@@ -445,11 +470,9 @@ class Go1Env:
         )
 
     def update_curriculum(self, state: EnvState, rollout_metrics: dict) -> EnvState:
-        """The trainer's hook between PPO iterations (batched ``state``): widen the command curriculum
-        from the rollout's mean linear-velocity tracking reward (`command_curriculum`)."""
-        scale = self.config.rewards.tracking_lin_vel * self.dt
-        frac = jnp.mean(rollout_metrics["reward/tracking_lin_vel"]) / scale if scale else jnp.zeros(())
-        return state.replace(task=command_curriculum(state.task, frac, self.config))
+        """The trainer's hook between PPO iterations (batched ``state``): HIMLoco's command curriculum
+        (`command_curriculum`); the rollout's metrics are not needed, the tasks carry its statistics."""
+        return state.replace(task=command_curriculum(state.task, self.config))
 
     def _auto_reset(self, data, task, done, base_pos, key) -> tuple[mjx.Data, TaskState]:
         """Replace finished robots with freshly drawn ones, moving them on the terrain curriculum."""
@@ -465,8 +488,9 @@ class Go1Env:
                 level >= terrain_cfg.num_rows, jax.random.randint(k_lvl, (), 0, terrain_cfg.num_rows), level
             )
             level = jnp.maximum(level, 0)
-        new_data, new_task = self._spawn(key, level, task.col, task.vx_range)
-        new_task = new_task.replace(key=task.key)
+        new_data, new_task = self._spawn(key, level, task.col, task.vx_range, task.high_vel)
+        # What outlives an episode: the key stream, the group and the curriculum's statistics.
+        new_task = new_task.replace(key=task.key, curriculum=task.curriculum, tracking_score=task.tracking_score)
         pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
         return jax.tree.map(pick, new_data, data), jax.tree.map(pick, new_task, task)
 
@@ -537,20 +561,38 @@ class Go1Env:
             "nan_resets",
             "terrain_level",
             "command_vx_max",
+            "command_score_low",
+            "command_score_high",
         ]
         return {n: jnp.zeros(()) for n in names}
 
 
-def command_curriculum(task: TaskState, tracking_fraction: jax.Array, config: EnvConfig) -> TaskState:
-    """Widen every robot's vx range by 0.2 (up to max_vx) when mean linear tracking > 80 % of its max.
+def command_curriculum(task: TaskState, config: EnvConfig) -> TaskState:
+    """HIMLoco's command curriculum on a batched ``TaskState`` (fields [N, ...]).
 
-    ``tracking_fraction`` is the batch's mean tracking_lin_vel term over its maximum (1.0 per step).
-    Works on a batched ``TaskState`` (vx_range [..., 2]).
+    Once per episode length of policy steps, each group's score is the mean, over the episodes
+    finished since the last check, of the episode's tracking_lin_vel sum over (max episode length x
+    the term's per-step maximum). When both groups score above 0.8, the high-velocity group's vx range
+    widens by 0.2 per side, up to ``commands.max_vx``. HIMLoco takes the episodes that end on the
+    check's step only (a few robots); the ones since the last check are the same statistic, less noisy.
     """
     commands = config.commands
     if not commands.curriculum:
         return task
-    grow = tracking_fraction > 0.8
+    acc = task.curriculum  # [N, 3]
+    due = jnp.max(acc[:, 2]) >= config.episode_steps
+    scores, passed = [], []
+    for group in (~task.high_vel, task.high_vel):
+        n = jnp.sum(acc[:, 1] * group)
+        score = jnp.sum(acc[:, 0] * group) / jnp.maximum(n, 1.0)
+        scores.append(jnp.where(n > 0, score, 0.0))
+        passed.append((n > 0) & (score > 0.8))
+    grow = due & passed[0] & passed[1]
     lo = jnp.where(grow, jnp.maximum(task.vx_range[..., 0] - 0.2, -commands.max_vx), task.vx_range[..., 0])
     hi = jnp.where(grow, jnp.minimum(task.vx_range[..., 1] + 0.2, commands.max_vx), task.vx_range[..., 1])
-    return task.replace(vx_range=jnp.stack([lo, hi], -1))
+    score = jnp.where(due, jnp.stack(scores), task.tracking_score)  # [2] broadcast to [N, 2]
+    return task.replace(
+        vx_range=jnp.stack([lo, hi], -1),
+        curriculum=jnp.where(due, 0.0, acc),
+        tracking_score=jnp.broadcast_to(score, task.tracking_score.shape),
+    )

@@ -75,7 +75,7 @@ class InternalModel:
         feat = self.feature_size
         self.nets: dict[str, tuple[MLP, int]] = {}
         if v == "himloco":
-            self.nets["enc"] = (MLP(est, 3 + h), cfg.history * obs_size)
+            self.nets["enc"] = (MLP(est, 3 + h), cfg.history_len * obs_size)
         if v in ("nlm", "plm", "flm"):
             self.nets["vel"] = (MLP(est, 3), cfg.history_len * obs_size)
             self.nets["dyn"] = (MLP(hid, obs_size), feat + action_size)
@@ -117,7 +117,7 @@ class InternalModel:
     def velocity(self, params, history: jax.Array) -> jax.Array:
         """v_phi: history [M, obs] -> base linear velocity [3]."""
         if self.cfg.variant == "himloco":
-            return self._apply(params, "enc", history[: self.cfg.history].reshape(-1))[:3]
+            return self._apply(params, "enc", history[: self.cfg.history_len].reshape(-1))[:3]
         return self._apply(params, "vel", history[: self.cfg.history_len].reshape(-1))
 
     def encode(self, params, window: jax.Array) -> jax.Array:
@@ -174,7 +174,7 @@ class InternalModel:
         if v == "none":
             return jnp.zeros(0)
         if v == "himloco":
-            out = self._apply(params, "enc", history[: self.cfg.history].reshape(-1))
+            out = self._apply(params, "enc", history[: self.cfg.history_len].reshape(-1))
             return jnp.concatenate([out[:3], l2_normalize(out[3:])])
         window = obs[None] if v == "nlm" else history[: self.window]
         v_hat = self.velocity(params, history)
@@ -254,7 +254,7 @@ class InternalModel:
 
     def _himloco_loss(self, params, batch: ModelBatch, valid_next):
         T = batch.actions.shape[0]
-        out = jax.vmap(jax.vmap(lambda h: self._apply(params, "enc", h[: self.cfg.history].reshape(-1))))(
+        out = jax.vmap(jax.vmap(lambda h: self._apply(params, "enc", h[: self.cfg.history_len].reshape(-1))))(
             batch.history[:T]
         )
         vel, z_a = out[..., :3], l2_normalize(out[..., 3:])
