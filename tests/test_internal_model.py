@@ -9,7 +9,8 @@ import optax
 import pytest
 
 from piploco.config import EnvConfig, ModelConfig, PPOConfig, TerrainConfig, TrainConfig
-from piploco.internal_model import InternalModel, ModelBatch, sinkhorn
+from piploco.go1.obs import LIN_VEL_SCALE
+from piploco.internal_model import InternalModel, ModelBatch, sinkhorn, swav_loss
 from piploco.trainer import Trainer
 
 OBS, A, T, B, M = 45, 12, 8, 4, 6
@@ -92,6 +93,58 @@ def test_sinkhorn_marginals():
     qm = sinkhorn(scores, 0.05, 50, mask)
     np.testing.assert_allclose(qm[40:], 0.0)
     np.testing.assert_allclose(qm[:40].sum(1), 1.0, rtol=1e-4)
+
+
+def _himloco_swap_loss(z_s, z_t, protos, eps=0.05, iters=3, temperature=3.0):
+    """HIMLoco's HIMEstimator.update swap loss, line for line in numpy (float64)."""
+
+    def normalize(x):
+        return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+    def knopp(out):
+        q = np.exp(out / eps).T
+        k, b = q.shape
+        q = q / q.sum()
+        for _ in range(iters):
+            q = q / q.sum(1, keepdims=True) / k
+            q = q / q.sum(0, keepdims=True) / b
+        return (q * b).T
+
+    def log_softmax(x):
+        x = x - x.max(-1, keepdims=True)
+        return x - np.log(np.exp(x).sum(-1, keepdims=True))
+
+    w = normalize(protos)
+    s_s, s_t = normalize(z_s) @ w.T, normalize(z_t) @ w.T
+    q_s, q_t = knopp(s_s), knopp(s_t)
+    return -0.5 * np.mean(q_s * log_softmax(s_t / temperature) + q_t * log_softmax(s_s / temperature))
+
+
+def test_swap_loss_is_himlocos_mean_over_samples_and_prototypes():
+    ks = jax.random.split(jax.random.PRNGKey(7), 3)
+    z_s, z_t, protos = (np.asarray(jax.random.normal(k, (n, 16)), np.float64) for k, n in zip(ks, (64, 64, 32)))
+    cfg = ModelConfig(variant="himloco")
+    norm = lambda x: x / np.linalg.norm(x, axis=-1, keepdims=True)  # noqa: E731
+    got = swav_loss(jnp.asarray(norm(z_s)), jnp.asarray(norm(z_t)), jnp.asarray(protos), cfg, jnp.ones(64, bool))
+    np.testing.assert_allclose(float(got), _himloco_swap_loss(z_s, z_t, protos), rtol=2e-4)
+
+
+def test_himloco_targets_are_the_next_critic_slice_and_scaled_velocity():
+    im = _model("himloco")
+    b = _batch(jax.random.PRNGKey(4), dones=jnp.zeros((T, B)).at[3, 1].set(1.0))
+    target_in = np.asarray(im.target_input(b))
+    np.testing.assert_array_equal(target_in[..., :42], np.asarray(b.obs[1:, :, 3:]))  # no command
+    np.testing.assert_allclose(target_in[..., 42:], LIN_VEL_SCALE * np.asarray(b.velocity[1:]), rtol=1e-6)
+    # An encoder that outputs 0: the velocity term is HIMLoco's F.mse_loss(0, 2 v_{t+1}) over live steps.
+    p = im.init(jax.random.PRNGKey(0))
+    p["enc"] = jax.tree.map(jnp.zeros_like, p["enc"])
+    loss, m = im.loss(p, b)
+    live = 1.0 - np.asarray(b.dones)
+    per = np.mean((LIN_VEL_SCALE * np.asarray(b.velocity[1:], np.float64)) ** 2, -1)
+    np.testing.assert_allclose(float(loss - m["model/contrastive_loss"]), (per * live).sum() / live.sum(), rtol=1e-5)
+    # The reported error is in m/s against the current velocity.
+    rmse = np.sqrt(np.mean(np.square(np.asarray(b.velocity[:T], np.float64))))
+    np.testing.assert_allclose(float(m["model/velocity_rmse"]), rmse, rtol=1e-5)
 
 
 @pytest.mark.parametrize("variant", ["nlm", "himloco"])

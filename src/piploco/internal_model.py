@@ -16,7 +16,10 @@ import jax
 import jax.numpy as jnp
 
 from piploco.config import ModelConfig
+from piploco.go1.obs import LIN_VEL_SCALE
 from piploco.networks import MLP
+
+COMMAND_SIZE = 3  # o_t opens with the command (HIMLoco's order, piploco.go1.obs)
 
 
 def l2_normalize(x: jax.Array, axis: int = -1) -> jax.Array:
@@ -47,7 +50,8 @@ def swav_loss(z_a, z_b, protos, cfg: ModelConfig, mask) -> jax.Array:
     q_b = sinkhorn(s_b, cfg.sinkhorn_eps, cfg.sinkhorn_iters, mask)
     p_a = jax.nn.log_softmax(s_a / cfg.swav_temperature, -1)
     p_b = jax.nn.log_softmax(s_b / cfg.swav_temperature, -1)
-    per = -0.5 * jnp.sum(q_a * p_b + q_b * p_a, -1)
+    # HIMLoco's -0.5 * mean(q_s log p_t + q_t log p_s): a mean over the samples and the prototypes.
+    per = -0.5 * jnp.mean(q_a * p_b + q_b * p_a, -1)
     return jnp.sum(per * mask) / jnp.maximum(jnp.sum(mask), 1)
 
 
@@ -116,8 +120,8 @@ class InternalModel:
     # ---- the Dreamer's pure functions -----------------------------------------------------------
     def velocity(self, params, history: jax.Array) -> jax.Array:
         """v_phi: history [M, obs] -> base linear velocity [3]."""
-        if self.cfg.variant == "himloco":
-            return self._apply(params, "enc", history[: self.cfg.history_len].reshape(-1))[:3]
+        if self.cfg.variant == "himloco":  # its encoder predicts the scaled velocity of the critic's obs
+            return self._apply(params, "enc", history[: self.cfg.history_len].reshape(-1))[:3] / LIN_VEL_SCALE
         return self._apply(params, "vel", history[: self.cfg.history_len].reshape(-1))
 
     def encode(self, params, window: jax.Array) -> jax.Array:
@@ -242,7 +246,7 @@ class InternalModel:
 
         if v in ("plm", "flm"):
             z_a = jax.vmap(jax.vmap(lambda w: self.encode(params, w)))(wins)
-            z_b = l2_normalize(self._apply(params, "target", batch.obs[1 : T + 1]))
+            z_b = l2_normalize(self._apply(params, "target", self.target_input(batch)))
             mask = valid_next.reshape(-1) > 0
             c_loss = swav_loss(
                 z_a.reshape(-1, z_a.shape[-1]), z_b.reshape(-1, z_b.shape[-1]), params["protos"], self.cfg, mask
@@ -252,21 +256,31 @@ class InternalModel:
         metrics["model/loss"] = loss
         return loss, metrics
 
+    @staticmethod
+    def target_input(batch: ModelBatch) -> jax.Array:
+        """The target network's view of o_{t+1}, HIMLoco's ``next_critic_obs[:, 3:48]``: the next
+        observation without its command, then the next true base velocity scaled by LIN_VEL_SCALE."""
+        T = batch.actions.shape[0]
+        nxt = batch.obs[1 : T + 1, :, COMMAND_SIZE:]
+        return jnp.concatenate([nxt, LIN_VEL_SCALE * batch.velocity[1 : T + 1]], -1)
+
     def _himloco_loss(self, params, batch: ModelBatch, valid_next):
         T = batch.actions.shape[0]
         out = jax.vmap(jax.vmap(lambda h: self._apply(params, "enc", h[: self.cfg.history_len].reshape(-1))))(
             batch.history[:T]
         )
         vel, z_a = out[..., :3], l2_normalize(out[..., 3:])
-        z_b = l2_normalize(self._apply(params, "target", batch.obs[1 : T + 1]))
+        z_b = l2_normalize(self._apply(params, "target", self.target_input(batch)))
         mask = valid_next.reshape(-1) > 0
         c_loss = swav_loss(
             z_a.reshape(-1, z_a.shape[-1]), z_b.reshape(-1, z_b.shape[-1]), params["protos"], self.cfg, mask
         )
-        err = jnp.sum(jnp.square(vel - batch.velocity[1 : T + 1]), -1)
+        # HIMLoco: F.mse_loss (a mean over the 3 axes) against the next step's velocity as the critic
+        # sees it, scaled by LIN_VEL_SCALE.
+        err = jnp.mean(jnp.square(vel - LIN_VEL_SCALE * batch.velocity[1 : T + 1]), -1)
         vel_loss = jnp.sum(err * valid_next) / jnp.maximum(jnp.sum(valid_next), 1)
-        # Report against the current velocity, like the other variants.
-        cur = jnp.mean(jnp.sum(jnp.square(vel - batch.velocity[:T]), -1))
+        # Report in m/s against the current velocity, like the other variants.
+        cur = jnp.mean(jnp.sum(jnp.square(vel / LIN_VEL_SCALE - batch.velocity[:T]), -1))
         loss = vel_loss + c_loss
         return loss, {
             "model/velocity_rmse": jnp.sqrt(cur / 3),
