@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from piploco.checkpoint import CheckpointError, load_policy, read_config
-from piploco.config import ConfigError, RandomizationConfig, TerrainConfig
+from piploco.config import ConfigError, RandomizationConfig, TerrainConfig, run_path
 from piploco.deploy import (
     cloned_policy_controller,
     closed_loop,
@@ -118,7 +118,7 @@ def trained_commands(run_dir: str, cfg) -> dict:
     """What the model was trained on: the command ranges and the curriculum's final vx bound."""
     out = {k: list(getattr(cfg.env.commands, k)) for k in ("vx_range", "vy_range", "wz_range")}
     out["curriculum"] = cfg.env.commands.curriculum
-    summary = Path(run_dir, "summary.json")
+    summary = run_path(run_dir) / "summary.json"
     if summary.is_file():
         final = json.loads(summary.read_text()).get("final", {})
         if "command_vx_max" in final:
@@ -163,6 +163,7 @@ def main() -> None:
         help="fall back to the policy where the last one-step prediction's MSE exceeds this (0: off); 0.004 "
         "sits between the median (0.0016) and the 90th percentile (0.006) measured on the shared checkpoint",
     )
+    ap.add_argument("--feasible-only", action="store_true", help="apply only plans within the constraint budget")
     ap.add_argument("--max-roll-pitch", type=float, default=0.3, help="the roll / pitch constraint bound (rad)")
     ap.add_argument("--controllers", nargs="+", default=["planner", "cloned_policy", "expert"])
     ap.add_argument("--records", default="", help="also save every controller's per-step records (.npz)")
@@ -196,6 +197,7 @@ def run(args) -> None:
         init_std=args.init_std,
         action_prior=args.action_prior,
         model_error_gate=args.model_error_gate,
+        feasible_only=args.feasible_only,
         command_low=(-2.5, -2.5, -1.5),
         command_high=(2.5, 2.5, 1.5),
     )

@@ -26,6 +26,7 @@ import dataclasses
 import json
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -205,7 +206,9 @@ def plot(results: dict, path: Path, base_noise: str) -> None:
             continue
         its = np.asarray(r["curve_iterations"])
         ret = np.asarray(r["curve_return_per_seed"], float)  # None (no episode ended) -> nan
-        m, s = np.nanmean(ret, 1), np.nanstd(ret, 1)
+        with warnings.catch_warnings():  # chunks in which no seed's episode ended stay gaps
+            warnings.simplefilter("ignore", RuntimeWarning)
+            m, s = np.nanmean(ret, 1), np.nanstd(ret, 1)
         ax.plot(its, m, label=name)
         ax.fill_between(its, m - s, m + s, alpha=0.2)
     ax.set_xlabel("iteration")

@@ -1,4 +1,4 @@
-"""The notebooks run top to bottom (small settings): quick start first, then planning on its run."""
+"""The notebooks run top to bottom (small settings): quick start, then planning with the bundled policy."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def _outputs(nb) -> str:
     return "\n".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
 
 
-def test_quickstart_then_planning(tmp_path, monkeypatch, request):
+def test_quickstart_then_planning(tmp_path, monkeypatch):
     run_dir = tmp_path / "quick"
     monkeypatch.setenv("PIPLOCO_NB_ITERS", "4")
     monkeypatch.setenv("PIPLOCO_NB_RUN_DIR", str(run_dir))
@@ -31,11 +31,8 @@ def test_quickstart_then_planning(tmp_path, monkeypatch, request):
     assert (run_dir / "walk.gif").stat().st_size > 1000
     assert any(o.get("output_type") == "display_data" for c in quick.cells for o in c.get("outputs", []))
 
-    from tests.conftest import SHARED_POLICY
-
-    # Planning runs on the shared GPU-trained checkpoint where it is there (CI has it), else on the quick run.
-    plan_run = request.getfixturevalue("shared_run") if SHARED_POLICY.is_file() else run_dir
-    monkeypatch.setenv("PIPLOCO_RUN", str(plan_run))
+    # Planning runs on the bundled pretrained policy (its default without PIPLOCO_RUN).
+    monkeypatch.delenv("PIPLOCO_RUN", raising=False)
     monkeypatch.setenv("PIPLOCO_NB_STEPS", "12")
     plan = _execute("planning.ipynb", tmp_path)
     assert "mean roll/pitch violation" in _outputs(plan)

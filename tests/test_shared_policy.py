@@ -10,8 +10,10 @@ from pathlib import Path
 import chex
 import jax
 import numpy as np
+import pytest
 
 from piploco.checkpoint import load_policy
+from piploco.config import PRETRAINED, PRETRAINED_RUN, ConfigError, TrainConfig
 from piploco.evaluate import EvalConfig, evaluate
 
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "extreme_command.py"
@@ -26,6 +28,19 @@ def test_gpu_checkpoint_loads_and_evaluates_on_the_cpu(shared_run):
     assert weights["params"]["im"]["dyn"]["params"]["Dense_0"]["kernel"].shape[-1] == 512
     out = evaluate(EvalConfig(run_dir=str(shared_run), num_envs=2, seconds=0.4, settle_s=0.0))
     assert np.isfinite(out["mjx"]["lin_rmse"]) and out["mjx"]["robots"] == 2
+
+
+def test_the_bundled_policy_walks_on_the_cpu():
+    """The policy that ships with the package: 1 robot, flat ground, nominal dynamics, 5 s, no fall."""
+    assert (PRETRAINED_RUN / "TRAINED.md").is_file()
+    _, weights = load_policy(PRETRAINED)
+    chex.assert_tree_all_finite(weights)
+    ev = EvalConfig(run_dir=PRETRAINED, num_envs=1, seconds=5.0, settle_s=1.0, randomization="off")
+    out = evaluate(ev)["mjx"]
+    assert out["fall_rate"] == 0.0 and out["robots"] == 1
+    assert out["lin_rmse"] < 0.5, out  # it tracks its commands: it walks, not merely stands
+    with pytest.raises(ConfigError, match="bundled pretrained"):  # nothing trains into the package
+        TrainConfig(run_dir=PRETRAINED).validate()
 
 
 def test_extreme_command_script_runs_the_planner_on_one_robot(shared_run, tmp_path):

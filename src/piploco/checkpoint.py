@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
-from piploco.config import TrainConfig, resumable_names
+from piploco.config import TrainConfig, resumable_names, run_path
 from piploco.policy import Policy
 from piploco.trainer import Trainer
 
@@ -50,7 +50,7 @@ def config_from_dict(cls, data: dict):
 
 
 def read_config(run_dir: str | Path) -> TrainConfig:
-    path = Path(run_dir) / "config.json"
+    path = run_path(run_dir) / "config.json"
     if not path.is_file():
         raise CheckpointError(f"no config.json in {run_dir}: not a piploco run directory")
     try:
@@ -95,7 +95,7 @@ class Checkpointer:
     """Saves and restores `TrainState`s of one run directory."""
 
     def __init__(self, run_dir: str | Path, max_to_keep: int = 3):
-        self.run_dir = Path(run_dir).absolute()
+        self.run_dir = run_path(run_dir).absolute()
         self.max_to_keep = max_to_keep
         self._manager = None
 

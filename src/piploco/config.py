@@ -25,6 +25,17 @@ class ConfigError(ValueError):
     """A config value is invalid. The message is one line naming the field."""
 
 
+PRETRAINED = "pretrained"
+"""The run directory name of the Go1 policy that ships with piploco (`run_path`)."""
+PRETRAINED_RUN = Path(__file__).resolve().parent / "pretrained" / "go1_nlm"
+
+
+def run_path(run_dir: str | Path) -> Path:
+    """A run directory's path; ``"pretrained"`` names the bundled Go1 NLM policy
+    (``piploco/pretrained/go1_nlm``, see its TRAINED.md)."""
+    return PRETRAINED_RUN if str(run_dir) == PRETRAINED else Path(run_dir)
+
+
 def require(cond: bool, msg: str) -> None:
     """The config checks' one helper: raise `ConfigError` with the one-line ``msg`` unless ``cond``."""
     if not cond:
@@ -494,6 +505,10 @@ class TrainConfig:
         require(self.log_every >= 1, f"log_every must be >= 1, got {self.log_every}")
         require(self.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         require(bool(self.run_dir), "run_dir must be a path")
+        require(
+            self.run_dir != PRETRAINED and run_path(self.run_dir).resolve() != PRETRAINED_RUN,
+            "run_dir names the bundled pretrained policy: train into another directory",
+        )
         require(self.num_devices >= 0, f"num_devices must be >= 0, got {self.num_devices}")
         if self.num_devices > 1:
             per_mb = self.ppo.num_envs // self.ppo.num_minibatches
@@ -563,6 +578,10 @@ class PlannerConfig:
     """Apply the plan only if its objective R - lambda C beats the noise-free cloned-policy plan's
     (under the target) by more than this and it violates the constraints no more than that plan
     (or the budget); otherwise apply the policy's action and the target. Negative turns it off."""
+    feasible_only: bool = False
+    """Apply the plan only if its predicted violation is within the budget (C <= b); otherwise apply
+    the policy's action and the target (the fallback): where the model sees no safe plan, the
+    least-violating one is the model's most exploited, so the policy acts."""
     model_error_gate: float = 0.0
     """If > 0: apply the policy's action and the target (the fallback) whenever the model's last
     one-step prediction missed the observed o_t by more than this (mean squared error over o_t, the
@@ -651,11 +670,11 @@ class EvalConfig:
         require(self.num_envs >= 1, f"num_envs must be >= 1, got {self.num_envs}")
         require(self.seconds > 0 and self.video_seconds > 0, "seconds and video_seconds must be > 0")
         require(self.settle_s >= 0, f"settle_s must be >= 0, got {self.settle_s}")
-        require(1 <= self.video_robots <= self.num_envs, "video_robots must be in 1..num_envs")
         require(self.sim2sim_episodes >= 1, "sim2sim_episodes must be >= 1")
         if self.video:
+            require(1 <= self.video_robots <= self.num_envs, "video_robots must be in 1..num_envs")
             require(
                 Path(self.video).suffix.lower() in (".mp4", ".gif"), f"video must end in .mp4 or .gif: {self.video}"
             )
             require(Path(self.video).absolute().parent.is_dir(), f"folder of {self.video} does not exist")
-        require(Path(self.run_dir).is_dir(), f"run directory {self.run_dir} does not exist")
+        require(run_path(self.run_dir).is_dir(), f"run directory {self.run_dir} does not exist")

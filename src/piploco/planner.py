@@ -335,6 +335,8 @@ class Planner:
         if cfg.fallback_margin >= 0:  # beat the policy on R - lambda C, and violate no more than it
             no_worse = viol[0] <= jnp.maximum(viol[1], cfg.constraint_budget)
             use_plan = no_worse & (ret[0] > ret[1] + cfg.fallback_margin)
+        if cfg.feasible_only:  # no plan the model deems safe: the policy acts
+            use_plan = use_plan & (viol[0] <= cfg.constraint_budget)
         if cfg.model_error_gate > 0:  # plan only where the model has just been right
             use_plan = use_plan & (model_error <= cfg.model_error_gate)
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]

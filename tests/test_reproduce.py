@@ -1,0 +1,41 @@
+"""The reproduction driver (experiments/reproduce.py): one tiny Table II cell on the CPU end to end."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import reproduce  # noqa: E402
+
+TINY = ["--preset", "cpu", "--robots", "4", "--iterations", "2", "--seeds", "2", "--log-every", "1"]
+
+
+def test_reproduce_writes_the_tables_and_curves_and_reuses_finished_cells(tmp_path):
+    args = TINY + ["--what", "table2", "--variants", "nlm", "--horizons", "1", "--out", str(tmp_path)]
+    assert reproduce.main(args) == 0
+    out = json.loads((tmp_path / "reproduce.json").read_text())
+    p = out["protocol"]
+    assert (p["kind"], p["robots"], p["iterations"], p["seeds"], p["steps"]) == ("reduced", 4, 2, 2, 24)
+    cell = out["cells"]["nlm_h1_low"]
+    assert cell["paper_table2"] == [9.52, 0.38] and cell["iterations_done"] == 2
+    assert len(cell["final_return_per_seed"]) == 2 and cell["curve_iterations"] == [1, 2]
+    assert (
+        "| nlm | " in (tmp_path / "reproduce.md").read_text()
+        and "9.52 ± 0.38" in (tmp_path / "reproduce.md").read_text()
+    )
+    assert (tmp_path / "fig3.png").stat().st_size > 1000
+    summary = tmp_path / "cells" / "nlm_h1_low" / "summary.json"
+    stamp = summary.stat().st_mtime_ns
+    assert reproduce.main(args) == 0  # an interrupted driver picks up: the finished cell is not retrained
+    assert summary.stat().st_mtime_ns == stamp
+    assert json.loads((tmp_path / "reproduce.json").read_text())["cells"]["nlm_h1_low"] == cell
+
+
+def test_reproduce_refuses_bad_arguments_before_any_cell_runs(tmp_path, capsys):
+    for bad in (["--horizons", "0"], ["--robots", "0"], ["--seeds", "0"]):
+        assert reproduce.main(TINY + bad + ["--out", str(tmp_path / "r")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error:"), err
+    assert not (tmp_path / "r").exists()
