@@ -4,7 +4,7 @@
 #   bash experiments/gpu_planner.sh RUN_TGZ [RUN_TGZ ...]
 # Each RUN_TGZ is a packed run directory (config, summary, history, the last checkpoint's policy item),
 # e.g. .cache/nlm_paper_840it.tgz (the shared one) or gpu_train.sh's nlm_policy.tgz. For each, in order:
-# extreme command (2, 2, 0.5) for 10 s, nominal command (1, 0, 0) for 10 s, the 0.45 m step-down for 6 s;
+# extreme command (2, 2, 0.5) for 10 s, the 0.45 m step-down for 6 s, nominal command (1, 0, 0) for 10 s;
 # ROBOTS (16) robots each; planner vs cloned policy vs expert (experiments/extreme_command.py). Outputs
 # are named <tgz name>_<experiment>. EVAL=1 first runs piploco.evaluate on flat ground for each.
 # Then, on the first run only, planner-only variants (VARIANTS=0 skips them): plans applied only when
@@ -21,7 +21,7 @@ for TGZ in "$@"; do
       --seconds ${EVAL_S:-20} --json "$OUT/${NAME}_eval_flat.json" 2>&1 | grep -v -i warp | tail -8; pack
   fi
   X="python3 experiments/extreme_command.py $RUN --robots ${ROBOTS:-16} --out $OUT"
-  for exp in "extreme" "nominal --target 1 0 0" "step_down --terrain step_down --target 1 0 0 --seconds 6"; do
+  for exp in "extreme" "step_down --terrain step_down --target 1 0 0 --seconds 6" "nominal --target 1 0 0"; do
     set -- $exp; T=$1; shift
     echo "== $NAME $T"; timeout ${XT:-170} $X "$@" --tag "${NAME}_$T" 2>&1 | grep -v -i warp | tail -7; pack
   done

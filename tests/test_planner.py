@@ -370,3 +370,18 @@ def test_model_error_gate_falls_back_where_the_model_was_just_wrong():
     action, _, _, info = plan(None, state, surprise, jnp.zeros(3), key)
     assert not bool(info["used_plan"]) and float(info["model_error"]) == pytest.approx(18 / 8, rel=1e-5)
     np.testing.assert_array_equal(np.asarray(action), 0.0)
+
+
+def test_feasible_only_applies_the_policy_where_no_plan_is_safe():
+    cap = lambda o, a, nu: a[0] - 0.5  # a0 <= 0.5: feasible plans exist  # noqa: E731
+    never = lambda o, a, nu: jnp.ones(()) + jnp.sum(a**2)  # noqa: E731
+    cfg = PlannerConfig(num_samples=256, num_elites=16, feasible_only=True, fallback_margin=-1.0, **SMALL)
+    action, _, _, info = _plan(Planner(QUAD, 2, cfg, constraints=[cap], set_command=ident))
+    assert bool(info["used_plan"]) and 0.3 < float(action[0]) <= 0.53  # a safe plan is applied
+    action, cmd, _, info = _plan(Planner(QUAD, 2, cfg, constraints=[never], set_command=ident))
+    assert not bool(info["used_plan"]) and float(info["violation"]) > 0
+    np.testing.assert_array_equal(np.asarray(action), 0.0)  # the (zero) policy action and the target
+    np.testing.assert_array_equal(np.asarray(cmd), 0.0)
+    off = dataclasses.replace(cfg, feasible_only=False)
+    _, _, _, info = _plan(Planner(QUAD, 2, off, constraints=[never], set_command=ident))
+    assert bool(info["used_plan"])  # without it the least-violating plan is applied
