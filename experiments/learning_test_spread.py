@@ -4,8 +4,9 @@
 
 Trains the test's tiny config (tests/test_training.py::tiny) for several seeds at once (one
 vmapped program) and, as the control that must fail the test, the same seeds with the learning
-rate held at 0 (nothing learns). For each seed it prints the gain of the per-step reward
-("reward/total") between the mean of the first and the last ``window`` iterations, and the range
+rate held at 0 (nothing learns). For each seed it reports the gain of the per-step reward
+("reward/total") and of its two tracking terms between the mean of the first and the last ``window``
+iterations, and the range
 of that gain averaged over every ``group`` of seeds: the test trains ``group`` vmapped seeds and
 checks their mean gain. A different CPU changes the floating point and so the trajectory, much as a
 different seed does; so the test's threshold is set from this across-seed spread.
@@ -42,7 +43,11 @@ def cpu_name() -> str:
     return platform.processor() or "unknown"
 
 
-def gains(trainer: Trainer, keys, iterations: int, window: int, frozen: bool) -> np.ndarray:
+METRICS = ("reward/total", "reward/tracking_lin_vel", "reward/tracking_ang_vel")
+
+
+def gains(trainer: Trainer, keys, iterations: int, window: int, frozen: bool) -> dict[str, tuple]:
+    """Per metric: (gain per seed [seeds], curves [seeds, iterations])."""
     fixed = dataclasses.replace(trainer.config.ppo, schedule="fixed")
     if frozen:
         trainer = Trainer(dataclasses.replace(trainer.config, ppo=fixed))
@@ -51,10 +56,14 @@ def gains(trainer: Trainer, keys, iterations: int, window: int, frozen: bool) ->
         ts = trainer.init(key)
         if frozen:
             ts = ts.replace(lr=jnp.zeros_like(ts.lr))
-        return trainer.run_chunk(ts, iterations)[1]["reward/total"]
+        metrics = trainer.run_chunk(ts, iterations)[1]
+        return {m: metrics[m] for m in METRICS}
 
-    r = np.asarray(jax.jit(jax.vmap(run))(keys))  # [seeds, iterations]
-    return r[:, -window:].mean(1) - r[:, :window].mean(1), r
+    out = {}
+    for m, r in jax.jit(jax.vmap(run))(keys).items():
+        r = np.asarray(r)  # [seeds, iterations]
+        out[m] = (r[:, -window:].mean(1) - r[:, :window].mean(1), r)
+    return out
 
 
 def group_range(g: np.ndarray, k: int) -> list[float]:
@@ -78,18 +87,19 @@ def main() -> None:
     out["window"] = args.window
     for name, frozen in (("learning", False), ("frozen_lr0", True)):
         t0 = time.perf_counter()
-        g, curves = gains(trainer, keys, args.iterations, args.window, frozen)
-        out[name] = {
-            "gain_per_seed": g.round(5).tolist(),
-            "gain_min": float(g.min()),
-            "gain_mean": float(g.mean()),
-            "gain_max": float(g.max()),
-            f"gain_of_{args.group}_seed_means_min_max": group_range(g, args.group),
-            "first_window_mean": curves[:, : args.window].mean(1).round(5).tolist(),
-            "last_window_mean": curves[:, -args.window :].mean(1).round(5).tolist(),
-            "wall_s": time.perf_counter() - t0,
-        }
-        print(name, json.dumps(out[name]), flush=True)
+        per_metric = gains(trainer, keys, args.iterations, args.window, frozen)
+        out[name] = {"wall_s": time.perf_counter() - t0}
+        for metric, (g, curves) in per_metric.items():
+            out[name][metric] = {
+                "gain_per_seed": g.round(5).tolist(),
+                "gain_min": float(g.min()),
+                "gain_mean": float(g.mean()),
+                "gain_max": float(g.max()),
+                f"gain_of_{args.group}_seed_means_min_max": group_range(g, args.group),
+                "first_window_mean": curves[:, : args.window].mean(1).round(5).tolist(),
+                "last_window_mean": curves[:, -args.window :].mean(1).round(5).tolist(),
+            }
+            print(name, metric, json.dumps(out[name][metric][f"gain_of_{args.group}_seed_means_min_max"]), flush=True)
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=2))
 

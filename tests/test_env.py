@@ -399,3 +399,53 @@ def test_import_sets_no_gl_backend_and_a_bad_one_is_one_line(monkeypatch):
     with pytest.raises(RenderError, match="MUJOCO_GL must be egl, osmesa or glfw") as e:
         render_frames(m, np.zeros((1, m.nq)))
     assert "\n" not in str(e.value)
+
+
+def test_action_delay_is_redrawn_every_step(randomized):
+    s = randomized.fresh(seed=9)
+    a = jnp.zeros((NUM, 12))
+    delays = []
+    for _ in range(8):
+        s = randomized.step(s, a)
+        delays.append(np.asarray(s.task.domain.delay))
+    delays = np.stack(delays)  # [8, NUM]
+    assert delays.min() >= 0 and delays.max() <= 3
+    assert all(len(set(delays[:, i])) > 1 for i in range(NUM))  # HIMLoco draws it at every step
+
+
+def test_foot_clearance_uses_foot_velocity_relative_to_the_base(nominal):
+    # A robot high in the air, translating at 1.2 m/s without rotating: its feet move with the base, so
+    # HIMLoco's foot-clearance term (relative foot speed x height error) stays near 0.
+    s = nominal.fresh(seed=1)
+    ps = s.pipeline_state
+    qpos = ps.qpos.at[:, 2].set(2.0).at[:, 3:7].set(jnp.array([1.0, 0.0, 0.0, 0.0])).at[:, 7:].set(C.NOMINAL_Q)
+    qvel = jnp.zeros_like(ps.qvel).at[:, 0].set(1.2)
+    s = s.replace(pipeline_state=ps.replace(qpos=qpos, qvel=qvel))
+    a = jnp.zeros((NUM, 12))  # PD holds the nominal pose
+    s = nominal.step(nominal.step(s, a), a)
+    term = np.asarray(s.metrics["reward/foot_clearance"])
+    cfg = nominal.env.config
+    feet_z = np.asarray(s.pipeline_state.geom_xpos[:, nominal.env._feet, 2] - s.pipeline_state.qpos[:, 2:3])
+    world_speed = cfg.rewards.foot_clearance * nominal.env.dt * 1.2 * np.sum((feet_z + 0.20) ** 2, -1)
+    assert np.all(np.abs(term) < 0.05 * np.abs(world_speed)), (term, world_speed)
+
+
+def test_base_height_reads_himlocos_region_under_the_trunk():
+    from piploco.terrain import BASE_HEIGHT_POINTS
+
+    assert BASE_HEIGHT_POINTS.shape == (63, 2)
+    np.testing.assert_allclose(BASE_HEIGHT_POINTS.min(0), [-0.15, -0.2], atol=1e-6)
+    np.testing.assert_allclose(BASE_HEIGHT_POINTS.max(0), [0.15, 0.2], atol=1e-6)
+    cfg = EnvConfig(
+        terrain=TerrainConfig(kind="step_down", step_height=0.45, step_distance=1.0, curriculum=False),
+        randomization=RandomizationConfig(enabled=False),
+    )
+    env = Go1Env(cfg)
+    s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    # 0.5 m before the edge: the 1.6 m scan reaches over the drop, the 0.3 x 0.4 m region does not.
+    origin = np.asarray(env.terrain.origins[0, 0])
+    qpos = s.pipeline_state.qpos.at[0].set(origin[0] + 0.5).at[1].set(origin[1]).at[2].set(0.45 + 0.3)
+    qpos = qpos.at[3:7].set(jnp.array([1.0, 0.0, 0.0, 0.0]))
+    kin = env._kinematics(s.pipeline_state.replace(qpos=qpos), s.task)
+    assert float(kin["base_height"]) == pytest.approx(0.3, abs=1e-4)
+    assert float(qpos[2] - jnp.mean(kin["scan"])) > 0.35  # the scan's mean sees the lower ground

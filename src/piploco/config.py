@@ -231,7 +231,7 @@ class RandomizationConfig:
     motor_strength: tuple[float, float] = (0.9, 1.1)
     """Multiplier of the PD torque, per joint (HIMLoco samples it but never applies it; we apply it)."""
     max_delay_substeps: int = 3
-    """Action delay drawn from 0..max physics substeps (0 disables)."""
+    """Action delay drawn from 0..max physics substeps at every policy step, as HIMLoco's (0 disables)."""
     base_force: float = 30.0
     """Random force on the trunk, U(-f, f) N per axis, drawn every ``force_interval`` policy steps and
     applied for one physics substep (a kick, as HIMLoco's one-simulate() force tensor)."""

@@ -65,7 +65,7 @@ class DomainParams:
     kp_factor: jax.Array  # [12]
     kd_factor: jax.Array  # [12]
     motor_strength: jax.Array  # [12]
-    delay: jax.Array  # [] int32 substeps of action delay
+    delay: jax.Array  # [] int32 substeps of action delay, redrawn every policy step (`_perturb`)
 
 
 @struct.dataclass
@@ -345,18 +345,20 @@ class Go1Env:
 
     def _perturb(self, data: mjx.Data, task: TaskState, key: jax.Array) -> tuple[mjx.Data, TaskState]:
         """A random base force drawn every ``force_interval`` steps (`physics` applies it as a one-substep
-        kick) and velocity pushes every ``push_interval_s``."""
+        kick), velocity pushes every ``push_interval_s``, and this step's action delay (HIMLoco draws it
+        in 0..decimation-1 substeps at every step)."""
         r = self.config.randomization
         if not r.enabled:
             return data, task
-        k_force, k_push = jax.random.split(key)
+        k_force, k_push, k_delay = jax.random.split(key, 3)
+        delay = jax.random.randint(k_delay, (), 0, r.max_delay_substeps + 1)
         new_force = jax.random.uniform(k_force, (3,), minval=-r.base_force, maxval=r.base_force)
         force = jnp.where(self._kick_step(task), new_force, task.force)
         push_every = max(int(round(r.push_interval_s / self.dt)), 1)
         push = (task.step > 0) & (task.step % push_every == 0)
         push_v = jax.random.uniform(k_push, (2,), minval=-r.push_vel, maxval=r.push_vel)
         qvel = data.qvel.at[:2].set(jnp.where(push, push_v, data.qvel[:2]))
-        return data.replace(qvel=qvel), task.replace(force=force)
+        return data.replace(qvel=qvel), task.replace(force=force, domain=task.domain.replace(delay=delay))
 
     def _kick_step(self, task: TaskState) -> jax.Array:
         return task.step % self.config.randomization.force_interval == 0
@@ -397,7 +399,7 @@ class Go1Env:
             last_last_action=task.last_last_action,
             base_height=kin["base_height"],
             feet_pos_b=(kin["feet_pos"] - data.qpos[:3]) @ rot,
-            feet_vel_b=feet_vel_w @ rot,
+            feet_vel_b=jnp.where(first, 0.0, feet_vel_w - data.qvel[:3]) @ rot,  # relative to the base (HIMLoco)
             collisions=self._count_contacts(data, self._penalty_geoms),
             fell=(fallen & ~bad).astype(jnp.float32),
             dt=self.dt,
@@ -509,7 +511,10 @@ class Go1Env:
             "qd": data.qvel[6:],
             "feet_pos": data.geom_xpos[self._feet],
             "scan": scan,
-            "base_height": base_pos[2] - jnp.mean(scan),
+            # HIMLoco's _get_base_heights: the mean over its 7 x 9 region under the trunk (bilinear heights
+            # here; HIMLoco takes the lowest of three neighbouring cells).
+            "base_height": base_pos[2]
+            - jnp.mean(terrain_lib.height_scan(self.terrain, base_pos, yaw_of(rot), terrain_lib.BASE_HEIGHT_POINTS)),
         }
 
     def _count_contacts(self, data: mjx.Data, geoms: np.ndarray) -> jax.Array:

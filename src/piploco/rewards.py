@@ -36,7 +36,7 @@ class StepQuantities:
     last_last_action: jax.Array  # [12]
     base_height: jax.Array  # [] above the mean terrain height under the trunk
     feet_pos_b: jax.Array  # [4, 3] foot positions in the base frame (relative to the base)
-    feet_vel_b: jax.Array  # [4, 3] foot velocities in the base frame
+    feet_vel_b: jax.Array  # [4, 3] foot velocities relative to the base's, in the base frame
     collisions: jax.Array  # [] number of thigh/calf terrain contacts
     fell: jax.Array  # [] 1.0 when this step ends the episode by a fall (not a time-out)
     dt: float = struct.field(pytree_node=False, default=0.02)

@@ -28,6 +28,12 @@ STAIR_WIDTH = 0.30
 _SCAN_X = np.linspace(-0.8, 0.8, 17)
 _SCAN_Y = np.linspace(-0.5, 0.5, 11)
 SCAN_POINTS = np.stack(np.meshgrid(_SCAN_X, _SCAN_Y, indexing="ij"), -1).reshape(-1, 2).astype(np.float32)
+# HIMLoco's base-height region (_init_base_height_points): 7 x 9 points, x in -0.15..0.15, y in -0.2..0.2.
+BASE_HEIGHT_POINTS = (
+    np.stack(np.meshgrid(np.linspace(-0.15, 0.15, 7), np.linspace(-0.2, 0.2, 9), indexing="ij"), -1)
+    .reshape(-1, 2)
+    .astype(np.float32)
+)
 
 
 @struct.dataclass
@@ -166,9 +172,9 @@ def height_at(terrain: Terrain, xy: jax.Array) -> jax.Array:
     return (1 - fy) * ((1 - fx) * h00 + fx * h01) + fy * ((1 - fx) * h10 + fx * h11)
 
 
-def height_scan(terrain: Terrain, base_pos: jax.Array, yaw: jax.Array) -> jax.Array:
-    """Heights [187] under the scan grid around the base, rotated by the base yaw."""
+def height_scan(terrain: Terrain, base_pos: jax.Array, yaw: jax.Array, points: np.ndarray = SCAN_POINTS) -> jax.Array:
+    """Heights [P] under ``points`` [P, 2] (base yaw frame; default the 187-point scan) around the base."""
     c, s = jnp.cos(yaw), jnp.sin(yaw)
-    pts = jnp.asarray(SCAN_POINTS)
+    pts = jnp.asarray(points)
     world = base_pos[:2] + jnp.stack([c * pts[:, 0] - s * pts[:, 1], s * pts[:, 0] + c * pts[:, 1]], -1)
     return height_at(terrain, world)

@@ -44,7 +44,8 @@ PRESETS = {
     "cpu": TrainConfig(
         env=EnvConfig(
             terrain=TerrainConfig(kind="flat"),
-            randomization=RandomizationConfig(base_force=0.0, push_vel=0.0),
+            # No kicks, pushes or action delay: the small run learns to walk in minutes.
+            randomization=RandomizationConfig(base_force=0.0, push_vel=0.0, max_delay_substeps=0),
             noise_level="low",
             # A fall penalty: with 64 robots, negative per-step totals otherwise teach falling early.
             rewards=RewardScales(termination=-200.0),
