@@ -3,10 +3,12 @@
     python experiments/bench_env.py [--envs 1024 4096 8192 32768] [--terrain flat mixed]
                                     [--randomization on off] [--steps 20] [--repeats 5] [--out FILE]
                                     [--solver-iterations 4] [--physics-only]
-                                    [--no-frictionloss] [--no-joint-limits]
+                                    [--no-frictionloss] [--no-joint-limits] [--collision feet full]
 
 Random actions in U(-1, 1); each timed call is one jitted ``lax.scan`` of ``--steps`` policy steps
 (4 physics substeps each) of every robot. Warm-up runs twice before timing; medians are reported.
+``--collision feet full`` also times the full-collision model (trunk, hips, thighs and calves against
+the ground and the heightfield; legs then cannot pass through stair risers) against the feet-only one.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ def bench(
     physics_only: bool = False,
     frictionloss: bool = True,
     joint_limits: bool = True,
+    collision: str = "feet",
 ) -> dict:
     cfg = EnvConfig(
         terrain=TerrainConfig(kind=terrain),
@@ -40,6 +43,7 @@ def bench(
         solver_iterations=solver_iterations,
         joint_frictionloss=frictionloss,
         joint_limits=joint_limits,
+        collision=collision,
     )
     env = Go1Env(cfg)
     reset = jax.jit(jax.vmap(env.reset))
@@ -84,6 +88,7 @@ def bench(
         "physics_only": physics_only,
         "joint_frictionloss": frictionloss,
         "joint_limits": joint_limits,
+        "collision": collision,
         "constraint_rows": int(env._data0._impl.efc_J.shape[0]) if hasattr(env._data0, "_impl") else None,
         "randomization": randomization,
         "steps_per_s": num_envs * steps / med,
@@ -105,30 +110,32 @@ def main() -> None:
     p.add_argument("--physics-only", action="store_true", help="time PD + mjx.step alone (where the time goes)")
     p.add_argument("--no-frictionloss", action="store_true", help="drop the joints' dry friction rows")
     p.add_argument("--no-joint-limits", action="store_true", help="drop the joints' hard limit rows")
+    p.add_argument("--collision", nargs="+", default=["feet"], choices=["feet", "full"])
     p.add_argument("--out", default=None)
     args = p.parse_args()
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")
     rows = []
-    for terrain in args.terrain:
-        for rand in args.randomization:
-            for n in args.envs:
-                r = bench(
-                    n, terrain, rand == "on", args.steps, args.repeats, args.solver_iterations, args.physics_only,
-                    not args.no_frictionloss, not args.no_joint_limits,
-                )  # fmt: skip
-                rows.append(r)
-                print(json.dumps(r), flush=True)
-                save(args.out, rows)  # after every row: a run cut short keeps what it measured
+    for collision in args.collision:
+        for terrain in args.terrain:
+            for rand in args.randomization:
+                for n in args.envs:
+                    r = bench(
+                        n, terrain, rand == "on", args.steps, args.repeats, args.solver_iterations,
+                        args.physics_only, not args.no_frictionloss, not args.no_joint_limits, collision,
+                    )  # fmt: skip
+                    rows.append(r)
+                    print(json.dumps(r), flush=True)
+                    save(args.out, rows)  # after every row: a run cut short keeps what it measured
     mode = "physics only" if args.physics_only else "full env step"
     print(
         f"\n{mode}, solver iterations {args.solver_iterations}, frictionloss {not args.no_frictionloss}, "
         f"joint limits {not args.no_joint_limits}"
     )
-    print(f"{'envs':>7} {'terrain':>7} {'rand':>5} {'steps/s':>12} {'peak GiB':>9} {'warmup s':>9}")
+    print(f"{'collision':>9} {'envs':>7} {'terrain':>7} {'rand':>5} {'steps/s':>12} {'peak GiB':>9} {'warmup s':>9}")
     for r in rows:
         print(
-            f"{r['num_envs']:>7} {r['terrain']:>7} {str(r['randomization']):>5} {r['steps_per_s']:>12,.0f} "
-            f"{r['peak_mem_gib']:>9.2f} {r['warmup_s']:>9.1f}"
+            f"{r['collision']:>9} {r['num_envs']:>7} {r['terrain']:>7} {str(r['randomization']):>5} "
+            f"{r['steps_per_s']:>12,.0f} {r['peak_mem_gib']:>9.2f} {r['warmup_s']:>9.1f}"
         )
 
 

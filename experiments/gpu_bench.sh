@@ -18,6 +18,7 @@ env)
   # ENV_N runs only the first N configurations (a short call).
   B="timeout 120 python3 experiments/bench_env.py --steps 20 --repeats 3"; i=0
   for args in "--envs 8192 --terrain flat mixed --randomization on --out $OUT/bench_env_8k.json" \
+              "--envs 8192 --terrain mixed --randomization on --collision full --out $OUT/bench_env_full_collision.json" \
               "--envs 8192 --terrain flat --randomization on --physics-only --out $OUT/bench_env_physics.json" \
               "--envs 8192 --terrain flat mixed --randomization on --no-frictionloss --out $OUT/bench_env_nofl.json" \
               "--envs 8192 --terrain flat --randomization on --solver-iterations 2 --out $OUT/bench_env_solver2.json" \

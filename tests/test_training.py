@@ -284,3 +284,17 @@ def test_the_cli_parses_while_another_thread_parses(tmp_path, monkeypatch):
         gc.callbacks.remove(yield_mid_collection)
         stop.set()
         thread.join()
+
+
+def test_chunk_summary_logs_the_mean_over_seeds_with_per_seed_values_and_std():
+    from piploco.train import chunk_summary
+
+    # 3 seeds x 2 iterations of a chunk: seed means 1, 2 and 6 (the last seed's alone would be 6).
+    metrics = {"reward/total": np.array([[0.5, 1.5], [2.0, 2.0], [5.0, 7.0]]), "x": np.ones((3, 2))}
+    entry = chunk_summary(metrics, num_seeds=3)
+    assert entry["reward/total"] == pytest.approx(3.0)
+    assert entry["per_seed"]["reward/total"] == pytest.approx([1.0, 2.0, 6.0])
+    assert entry["reward/total/seed_std"] == pytest.approx(np.std([1.0, 2.0, 6.0]))
+    assert entry["x"] == 1.0 and entry["x/seed_std"] == 0.0
+    single = chunk_summary({"reward/total": np.array([1.0, 3.0])}, num_seeds=1)
+    assert single == {"reward/total": 2.0}
