@@ -64,6 +64,11 @@ REDUCED = {"robots": 4096, "iterations": 200, "seeds": 3}
 RETURN = "episode/mean_return"
 
 
+def table3_horizon(variant: str) -> int:
+    """Table III's horizon: HIMLoco's latent predicts one step, the Dreamers dream H = 5."""
+    return 1 if variant == "himloco" else TABLE3_HORIZON
+
+
 @dataclasses.dataclass(frozen=True)
 class Cell:
     variant: str
@@ -86,7 +91,7 @@ def cells_for(what: list[str], variants: list[str], horizons: list[int], noises:
     if "table3" in what:
         for v in [v for v in variants if v in ("himloco", "nlm", "plm")]:
             for n in noises:
-                cells.append(Cell(v, 1 if v == "himloco" else TABLE3_HORIZON, n))
+                cells.append(Cell(v, table3_horizon(v), n))
     return list(dict.fromkeys(cells))
 
 
@@ -152,6 +157,12 @@ def fmt(mean: float | None, std: float | None) -> str:
     return "no episode ended" if mean is None else f"{mean:.2f} ± {std:.2f}"
 
 
+def table_cell(result: dict | None, paper: tuple[float, float] | None) -> str:
+    """One table cell: ours / the paper's."""
+    ours = fmt(result["final_return_mean"], result["final_return_std"]) if result else "not run"
+    return f"{ours} / {fmt(*paper) if paper else 'not in the paper'}"
+
+
 def tables(results: dict, protocol: dict, horizons: list[int], noises: list[str]) -> str:
     by = {(r["variant"], r["horizon"], r["noise"]): r for r in results.values()}
     base_noise = protocol["table2_noise"]
@@ -171,25 +182,15 @@ def tables(results: dict, protocol: dict, horizons: list[int], noises: list[str]
         ]
         lines.append("|---|" + "---|" * len(horizons))
         for v in variants:
-            row = []
-            for h in horizons:
-                r = by.get((v, h, base_noise))
-                paper = PAPER_TABLE2.get((v, h))
-                ours = fmt(r["final_return_mean"], r["final_return_std"]) if r else "not run"
-                row.append(f"{ours} / {fmt(*paper) if paper else 'not in the paper'}")
+            row = [table_cell(by.get((v, h, base_noise)), PAPER_TABLE2.get((v, h))) for h in horizons]
             lines.append(f"| {v} | " + " | ".join(row) + " |")
         lines.append("")
-    t3 = [(v, n) for v in variants for n in noises if (v, 1 if v == "himloco" else TABLE3_HORIZON, n) in by]
+    t3 = [(v, n) for v in variants for n in noises if (v, table3_horizon(v), n) in by]
     if t3 and any(n != base_noise for _, n in t3):
         lines += [f"Table III (NLM, PLM at H = {TABLE3_HORIZON})", "", "| model | " + " | ".join(noises) + " |"]
         lines.append("|---|" + "---|" * len(noises))
         for v in dict.fromkeys(v for v, _ in t3):
-            row = []
-            for n in noises:
-                r = by.get((v, 1 if v == "himloco" else TABLE3_HORIZON, n))
-                paper = PAPER_TABLE3.get((v, n))
-                ours = fmt(r["final_return_mean"], r["final_return_std"]) if r else "not run"
-                row.append(f"{ours} / {fmt(*paper) if paper else 'not in the paper'}")
+            row = [table_cell(by.get((v, table3_horizon(v), n)), PAPER_TABLE3.get((v, n))) for n in noises]
             lines.append(f"| {v} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 

@@ -500,7 +500,8 @@ class Go1Env:
     def _kinematics(self, data: mjx.Data, task: TaskState) -> dict[str, jax.Array]:
         rot = quat_to_mat(data.qpos[3:7] / jnp.linalg.norm(data.qpos[3:7]))
         base_pos = data.qpos[:3]
-        scan = terrain_lib.height_scan(self.terrain, base_pos, yaw_of(rot))
+        yaw = yaw_of(rot)
+        scan = terrain_lib.height_scan(self.terrain, base_pos, yaw)
         return {
             "rot": rot,
             "base_pos": base_pos,
@@ -514,7 +515,7 @@ class Go1Env:
             # HIMLoco's _get_base_heights: the mean over its 7 x 9 region under the trunk (bilinear heights
             # here; HIMLoco takes the lowest of three neighbouring cells).
             "base_height": base_pos[2]
-            - jnp.mean(terrain_lib.height_scan(self.terrain, base_pos, yaw_of(rot), terrain_lib.BASE_HEIGHT_POINTS)),
+            - jnp.mean(terrain_lib.height_scan(self.terrain, base_pos, yaw, terrain_lib.BASE_HEIGHT_POINTS)),
         }
 
     def _count_contacts(self, data: mjx.Data, geoms: np.ndarray) -> jax.Array:

@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 
 from piploco.checkpoint import Checkpointer, CheckpointError, load_policy, read_config, restore_abstract
-from piploco.config import ConfigError, EvalConfig, RandomizationConfig, TerrainConfig, TrainConfig, cli, run_path
+from piploco.config import ConfigError, EvalConfig, RandomizationConfig, TerrainConfig, TrainConfig, cli
 from piploco.env import Go1Env, quat_to_mat, yaw_of
 from piploco.go1 import constants as C
 from piploco.go1 import control
@@ -182,8 +182,8 @@ def training_terrain_level(run_dir: str, config: TrainConfig) -> float | None:
         return None
     with Checkpointer(run_dir) as ckpt:
         step = ckpt.latest_step()
-        if step is not None and not Path(run_path(run_dir), "checkpoints", str(step), "state").exists():
-            summary = Path(run_path(run_dir), "summary.json")
+        if step is not None and not (ckpt.run_dir / "checkpoints" / str(step) / "state").exists():
+            summary = ckpt.run_dir / "summary.json"
             final = json.loads(summary.read_text()).get("final", {}) if summary.exists() else {}
             return final.get("terrain_level")
         trainer = Trainer(config)

@@ -16,10 +16,10 @@ import jax
 import jax.numpy as jnp
 
 from piploco.config import ModelConfig
-from piploco.go1.obs import LIN_VEL_SCALE
+from piploco.go1.obs import LIN_VEL_SCALE, ObsLayout
 from piploco.networks import MLP
 
-COMMAND_SIZE = 3  # o_t opens with the command (HIMLoco's order, piploco.go1.obs)
+_AFTER_COMMAND = ObsLayout().command.stop  # o_t opens with the command (HIMLoco's order)
 
 
 def l2_normalize(x: jax.Array, axis: int = -1) -> jax.Array:
@@ -261,7 +261,7 @@ class InternalModel:
         """The target network's view of o_{t+1}, HIMLoco's ``next_critic_obs[:, 3:48]``: the next
         observation without its command, then the next true base velocity scaled by LIN_VEL_SCALE."""
         T = batch.actions.shape[0]
-        nxt = batch.obs[1 : T + 1, :, COMMAND_SIZE:]
+        nxt = batch.obs[1 : T + 1, :, _AFTER_COMMAND:]
         return jnp.concatenate([nxt, LIN_VEL_SCALE * batch.velocity[1 : T + 1]], -1)
 
     def _himloco_loss(self, params, batch: ModelBatch, valid_next):
