@@ -164,7 +164,21 @@ def main() -> None:
         "sits between the median (0.0016) and the 90th percentile (0.006) measured on the shared checkpoint",
     )
     ap.add_argument("--feasible-only", action="store_true", help="apply only plans within the constraint budget")
+    ap.add_argument(
+        "--constraint-offset",
+        type=float,
+        default=1.0,
+        help="offset-free constraints: add this times the last one-step prediction error to every dreamed state "
+        "(0: off); 1 is the offset-free MPC estimate, measured on the shared checkpoint in docs/planner.md",
+    )
     ap.add_argument("--max-roll-pitch", type=float, default=0.3, help="the roll / pitch constraint bound (rad)")
+    ap.add_argument(
+        "--constraints",
+        nargs="*",
+        choices=["joint_limits", "roll_pitch"],
+        default=["joint_limits", "roll_pitch"],
+        help="the planner's constraints (every one is still measured on the real robot)",
+    )
     ap.add_argument("--controllers", nargs="+", default=["planner", "cloned_policy", "expert"])
     ap.add_argument("--records", default="", help="also save every controller's per-step records (.npz)")
     ap.add_argument("--tag", default="", help="output name (default: extreme_command / nominal_command / step_down)")
@@ -198,6 +212,7 @@ def run(args) -> None:
         action_prior=args.action_prior,
         model_error_gate=args.model_error_gate,
         feasible_only=args.feasible_only,
+        constraint_offset=args.constraint_offset,
         command_low=(-2.5, -2.5, -1.5),
         command_high=(2.5, 2.5, 1.5),
     )
@@ -222,7 +237,7 @@ def run(args) -> None:
         "joint_limits": joint_position_limits(layout, margin=0.1),
         "roll_pitch": roll_pitch_bounds(layout, args.max_roll_pitch, args.max_roll_pitch),
     }
-    planner = make_planner(policy, pcfg, list(cons.values()))
+    planner = make_planner(policy, pcfg, [cons[name] for name in args.constraints])
     im = weights["params"]["im"]
     builders = {
         "planner": lambda: planner_controller(planner, im),

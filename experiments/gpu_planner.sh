@@ -7,8 +7,8 @@
 # extreme command (2, 2, 0.5) for 10 s, the 0.45 m step-down for 6 s, nominal command (1, 0, 0) for 10 s;
 # ROBOTS (16) robots each; planner vs cloned policy vs expert (experiments/extreme_command.py). Outputs
 # are named <tgz name>_<experiment>. EVAL=1 first runs piploco.evaluate on flat ground for each.
-# Then, on the first run only, planner-only variants (VARIANTS=0 skips them): plans applied only when
-# feasible (extreme and step-down), the model-error gate
+# Then, on the first run only, planner-only variants (VARIANTS=0 skips them): offset-free constraints
+# off (extreme and step-down), plans applied only when feasible (extreme and step-down), the model-error gate
 # off (extreme and step-down), a stronger action prior, a tighter roll/pitch bound, a fallback margin,
 # the paper's shift warm start.
 TAG=planner; source experiments/gpu_common.sh
@@ -28,7 +28,9 @@ for TGZ in "$@"; do
 done
 if [ "${VARIANTS:-1}" = 1 ]; then
   X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --controllers planner"
-  for v in "extreme_feasible_only --feasible-only" \
+  for v in "extreme_offset_0 --constraint-offset 0" \
+           "step_down_offset_0 --terrain step_down --target 1 0 0 --seconds 6 --constraint-offset 0" \
+           "extreme_feasible_only --feasible-only" \
            "step_down_feasible_only --terrain step_down --target 1 0 0 --seconds 6 --feasible-only" \
            "extreme_gate_off --model-error-gate 0" \
            "step_down_gate_off --terrain step_down --target 1 0 0 --seconds 6 --model-error-gate 0" \

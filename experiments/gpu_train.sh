@@ -3,7 +3,8 @@
 # side on the one GPU, same seed and overrides: the equal-budget comparison), then, where NLM is
 # among them, run the extreme-command experiment (the planner needs the GPU). Each run's latest
 # policy (params + normalizers, config, summary, history) comes back as VARIANT_policy.tgz for
-# `piploco.evaluate` anywhere. EVAL=1 also runs piploco.evaluate (flat, MJX + sim2sim) here; XC=0
+# `piploco.evaluate` anywhere. EVAL=1 also runs piploco.evaluate (flat, MJX + sim2sim; SIM2SIM=0: MJX
+# only) here; XC=0
 # skips the extreme-command run (gpu_planner.sh runs the closed-loop experiments).
 # Usage (device machine): bash experiments/gpu_train.sh "VARIANT [VARIANT...]" [piploco.train overrides...]
 #   e.g. bash experiments/gpu_train.sh "nlm himloco" --num-iterations 350
@@ -32,7 +33,7 @@ ls -la "$FINAL"; pack
 for V in $VARIANTS; do
   if [ "${EVAL:-0}" = 1 ]; then
     timeout 150 python3 -m piploco.evaluate "runs/$V" --num-envs ${EVAL_ENVS:-1024} --seconds ${EVAL_S:-20} \
-      --sim2sim --sim2sim-episodes 2 --json "$OUT/eval_${V}_flat.json" 2>&1 | grep -v -i warp | tail -4
+      $([ "${SIM2SIM:-1}" = 1 ] && echo --sim2sim --sim2sim-episodes 2) --json "$OUT/eval_${V}_flat.json" 2>&1 | grep -v -i warp | tail -4
     pack
   fi
   if [ "$V" = nlm ] && [ "${XC:-1}" = 1 ]; then

@@ -144,6 +144,8 @@ def test_on_the_nlm_dreamer_with_deployment_constraints_and_export():
 def test_bad_planner_config():
     with pytest.raises(ConfigError, match="num_elites"):
         Planner(QUAD, 2, PlannerConfig(num_samples=4, num_policy_samples=0, num_elites=10))
+    with pytest.raises(ConfigError, match="constraint_offset must be >= 0"):
+        Planner(QUAD, 2, PlannerConfig(constraint_offset=-1.0), obs_size=8)
 
 
 def test_unrolled_horizon_gives_the_same_plan():
@@ -385,3 +387,21 @@ def test_feasible_only_applies_the_policy_where_no_plan_is_safe():
     off = dataclasses.replace(cfg, feasible_only=False)
     _, _, _, info = _plan(Planner(QUAD, 2, off, constraints=[never], set_command=ident))
     assert bool(info["used_plan"])  # without it the least-violating plan is applied
+
+
+def test_constraint_offset_tightens_the_bounds_by_the_last_prediction_error():
+    cap = lambda o, a, nu: o[3] - 0.5  # the dreamed state o[3] (the action written there) <= 0.5  # noqa: E731
+    cfg = PlannerConfig(num_samples=512, num_elites=16, constraint_offset=1.0, **SMALL)
+    with pytest.raises(ConfigError, match="obs_size"):
+        Planner(QUAD, 2, cfg, constraints=[cap], set_command=ident)
+    pl = Planner(QUAD, 2, cfg, constraints=[cap], set_command=ident, obs_size=8)
+    plan = jax.jit(pl.plan)
+    key = jax.random.PRNGKey(0)
+    action, _, state, _ = plan(None, pl.init_state(), jnp.zeros(8), jnp.zeros(3), key)
+    assert 0.35 < float(action[0]) <= 0.53  # nothing predicted yet: the plain bound
+    # The world ran 0.3 ahead of the dream in o[3]: the bound binds 0.3 earlier (a0 <= 0.2).
+    action, _, _, info = plan(None, state, state.predicted.at[3].add(0.3), jnp.zeros(3), key)
+    assert 0.05 < float(action[0]) <= 0.23 and int(info["n_feasible"]) > 0
+    off = Planner(QUAD, 2, dataclasses.replace(cfg, constraint_offset=0.0), constraints=[cap], set_command=ident)
+    action, _, _, _ = jax.jit(off.plan)(None, state, state.predicted.at[3].add(0.3), jnp.zeros(3), key)
+    assert float(action[0]) > 0.35  # without it the dream alone decides

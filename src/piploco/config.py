@@ -587,6 +587,12 @@ class PlannerConfig:
     one-step prediction missed the observed o_t by more than this (mean squared error over o_t, the
     command slots aside): plan only where the model has just been right. 0 turns it off; the error
     is reported (``model_error``) either way."""
+    constraint_offset: float = 0.0
+    """Offset-free constraints: if > 0, every constraint is evaluated on the dreamed o_{t+k} plus this
+    times the last call's one-step prediction error d = o_t - o^_t (command slots aside), the
+    standard disturbance estimate of offset-free MPC: where the model has just under-predicted a
+    roll or a joint angle, the bounds bind that much earlier. The dynamics, reward and value still
+    see the plain dream. 0 turns it off; it needs the Planner's ``obs_size``."""
     sample_output: bool = False
     """Return an action sampled from N(mu, sigma) (the paper); False (default) returns the mean."""
     unroll: bool = False
@@ -612,8 +618,9 @@ class PlannerConfig:
             self.command_weight >= 0
             and self.trust_region >= 0
             and self.action_prior >= 0
-            and self.model_error_gate >= 0,
-            "planner.command_weight, action_prior, trust_region and model_error_gate must be >= 0",
+            and self.model_error_gate >= 0
+            and self.constraint_offset >= 0,
+            "planner.command_weight, action_prior, trust_region, model_error_gate and constraint_offset must be >= 0",
         )
         require(
             len(self.command_low) == 3 and len(self.command_high) == 3,

@@ -134,8 +134,9 @@ class Planner:
     ):
         config = config or PlannerConfig()
         config.validate()
-        if config.model_error_gate > 0 and obs_size is None:
-            raise ConfigError("planner.model_error_gate needs the Planner's obs_size (make_planner passes it)")
+        for name in ("model_error_gate", "constraint_offset"):
+            if getattr(config, name) > 0 and obs_size is None:
+                raise ConfigError(f"planner.{name} needs the Planner's obs_size (make_planner passes it)")
         self.obs_size = obs_size
         if not np.isfinite(reward_weight) or not np.all(np.isfinite(tracking_scales)):
             raise ConfigError("planner reward_weight and tracking_scales must be finite")
@@ -163,14 +164,21 @@ class Planner:
             predicted=jnp.zeros(self.obs_size or 0),
         )
 
+    def prediction_error(self, state: PlanState, obs: jax.Array) -> jax.Array:
+        """d = o_t - o^_t: the observed o_t minus the last call's dreamed o_{t+1}, the command slots
+        zeroed ([obs] zeros before the first plan; [0] without an ``obs_size``)."""
+        if self.obs_size is None:
+            return jnp.zeros(0)
+        zero = jnp.zeros(3)
+        err = self.set_command(obs, zero) - self.set_command(state.predicted, zero)
+        return jnp.where(state.started, err, 0.0)
+
     def model_error(self, state: PlanState, obs: jax.Array) -> jax.Array:
         """Mean squared error of the last call's dreamed o_{t+1} against the observed o_t, the command
         slots aside (0 before the first plan or without an ``obs_size``)."""
         if self.obs_size is None:
             return jnp.zeros(())
-        zero = jnp.zeros(3)
-        err = jnp.mean(jnp.square(self.set_command(obs, zero) - self.set_command(state.predicted, zero)))
-        return jnp.where(state.started, err, 0.0)
+        return jnp.mean(jnp.square(self.prediction_error(state, obs)))
 
     def policy_rollout(self, params, obs, nu, noise):
         """Actions [H, A] of the cloned policy dreamed through the dynamics from ``obs`` under ``nu``."""
@@ -201,7 +209,7 @@ class Planner:
             return jnp.zeros(nu.shape[:-1])
         return jnp.sum(jnp.maximum(jnp.abs(nu - target) - self.cfg.trust_region, 0.0), -1)
 
-    def evaluate_batch(self, params, obs, acts, cmds, p_cmds, noise, target=None, prior=None):
+    def evaluate_batch(self, params, obs, acts, cmds, p_cmds, noise, target=None, prior=None, offset=None):
         """(returns [M+P], violations [M+P], actions [M+P, H, A], dreams [M+P, H+1, obs]) of M given
         candidates ``acts`` [M, H, A] under ``cmds`` [M, 3] and P cloned-policy candidates (commands
         ``p_cmds`` [P, 3], action noise [P, H, A]), dreamed together in one scan over the horizon.
@@ -213,8 +221,9 @@ class Planner:
         predicted observations o_{t+1..t+H} (the current one is the same for every candidate), the
         dream's previous-action slot holds the action taken, with a ``target`` the return includes
         the command governor and the violation the trust region, and with a ``prior`` [H, A] (the
-        policy plan) the return pays ``action_prior`` for the distance from it. Equal to `evaluate`
-        on each row.
+        policy plan) the return pays ``action_prior`` for the distance from it, and with an
+        ``offset`` [obs] the constraints see each dreamed observation plus it (offset-free
+        constraints). Equal to `evaluate` on each row.
         """
         cfg = self.cfg
         lo, hi = self.action_bounds
@@ -236,7 +245,7 @@ class Planner:
             if self.extra_reward is not None:
                 r = r + jax.vmap(self.extra_reward)(o, a, nus)
             o_next = set_cmd(jax.vmap(self.set_last_action)(dynamics(params, o, a), a), nus)
-            c = violation(o_next, a, nus)
+            c = violation(o_next if offset is None else o_next + offset, a, nus)
             return (o_next, disc * cfg.gamma), (disc * r, disc * c, a_pol, o)
 
         o0 = jnp.broadcast_to(obs, (M + p_cmds.shape[0], obs.shape[-1]))
@@ -290,7 +299,9 @@ class Planner:
         c_lo, c_hi = jnp.asarray(cfg.command_low, jnp.float32), jnp.asarray(cfg.command_high, jnp.float32)
         target = jnp.asarray(target_command, jnp.float32)
         anchor = self.policy_rollout(params, obs, target, jnp.zeros((H, A)))
+        error = self.prediction_error(state, obs)
         model_error = self.model_error(state, obs)
+        offset = cfg.constraint_offset * error if cfg.constraint_offset > 0 else None
         state = self._warm_start(state, target, anchor)
 
         def iteration(carry, k):
@@ -300,7 +311,7 @@ class Planner:
             cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_c, (M, 3)), c_lo, c_hi)
             p_cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_pc, (P, 3)), c_lo, c_hi).at[0].set(cmd_mean)
             noise = (cfg.policy_noise * jax.random.normal(k_p, (P, H, A))).at[0].set(0.0)
-            ret, viol, acts, _ = self.evaluate_batch(params, obs, acts, cmds, p_cmds, noise, target, anchor)
+            ret, viol, acts, _ = self.evaluate_batch(params, obs, acts, cmds, p_cmds, noise, target, anchor, offset)
             cmds = jnp.concatenate([cmds, p_cmds])
             ret = jnp.where(jnp.isfinite(ret), ret, -1e30)
             viol = jnp.where(jnp.isfinite(viol), viol, 1e30)
@@ -328,8 +339,9 @@ class Planner:
             unroll=cfg.iterations if cfg.unroll else 1,
         )
         # The optimized plan against the noise-free policy plan under the target, in one dream.
+        both, both_cmds = jnp.stack([mean, anchor]), jnp.stack([cmd_mean, target])
         ret, viol, _, dreams = self.evaluate_batch(
-            params, obs, jnp.stack([mean, anchor]), jnp.stack([cmd_mean, target]), *self._no_policy(), target, anchor
+            params, obs, both, both_cmds, *self._no_policy(), target, anchor, offset
         )
         use_plan = jnp.ones((), bool)
         if cfg.fallback_margin >= 0:  # beat the policy on R - lambda C, and violate no more than it
