@@ -14,6 +14,7 @@ the ground and the heightfield; legs then cannot pass through stair risers) agai
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import time
 
@@ -115,17 +116,14 @@ def main() -> None:
     args = p.parse_args()
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")
     rows = []
-    for collision in args.collision:
-        for terrain in args.terrain:
-            for rand in args.randomization:
-                for n in args.envs:
-                    r = bench(
-                        n, terrain, rand == "on", args.steps, args.repeats, args.solver_iterations,
-                        args.physics_only, not args.no_frictionloss, not args.no_joint_limits, collision,
-                    )  # fmt: skip
-                    rows.append(r)
-                    print(json.dumps(r), flush=True)
-                    save(args.out, rows)  # after every row: a run cut short keeps what it measured
+    for collision, terrain, rand, n in itertools.product(args.collision, args.terrain, args.randomization, args.envs):
+        r = bench(
+            n, terrain, rand == "on", args.steps, args.repeats, args.solver_iterations, args.physics_only,
+            not args.no_frictionloss, not args.no_joint_limits, collision,
+        )  # fmt: skip
+        rows.append(r)
+        print(json.dumps(r), flush=True)
+        save(args.out, rows)  # after every row: a run cut short keeps what it measured
     mode = "physics only" if args.physics_only else "full env step"
     print(
         f"\n{mode}, solver iterations {args.solver_iterations}, frictionloss {not args.no_frictionloss}, "

@@ -173,13 +173,6 @@ class Planner:
         err = self.set_command(obs, zero) - self.set_command(state.predicted, zero)
         return jnp.where(state.started, err, 0.0)
 
-    def model_error(self, state: PlanState, obs: jax.Array) -> jax.Array:
-        """Mean squared error of the last call's dreamed o_{t+1} against the observed o_t, the command
-        slots aside (0 before the first plan or without an ``obs_size``)."""
-        if self.obs_size is None:
-            return jnp.zeros(())
-        return jnp.mean(jnp.square(self.prediction_error(state, obs)))
-
     def policy_rollout(self, params, obs, nu, noise):
         """Actions [H, A] of the cloned policy dreamed through the dynamics from ``obs`` under ``nu``."""
         lo, hi = self.action_bounds
@@ -300,7 +293,8 @@ class Planner:
         target = jnp.asarray(target_command, jnp.float32)
         anchor = self.policy_rollout(params, obs, target, jnp.zeros((H, A)))
         error = self.prediction_error(state, obs)
-        model_error = self.model_error(state, obs)
+        # Its mean square, the command slots aside (0 before the first plan or without an ``obs_size``).
+        model_error = jnp.mean(jnp.square(error)) if self.obs_size is not None else jnp.zeros(())
         offset = cfg.constraint_offset * error if cfg.constraint_offset > 0 else None
         state = self._warm_start(state, target, anchor)
 
