@@ -64,6 +64,9 @@ def summarize(rec: dict, dt: float) -> dict:
         "command_mean": rec["command"].reshape(-1, 3).mean(0).tolist(),
         "max_abs_roll": float(np.abs(rec["roll"]).max()),
         "max_abs_pitch": float(np.abs(rec["pitch"]).max()),
+        # Each robot's peak over the run, then the median over robots: the peak without one robot's outlier.
+        "median_robot_max_abs_roll": float(np.median(np.abs(rec["roll"]).max(0))),
+        "median_robot_max_abs_pitch": float(np.median(np.abs(rec["pitch"]).max(0))),
         "rms_roll": float(np.sqrt(np.mean(rec["roll"] ** 2))),
         "rms_pitch": float(np.sqrt(np.mean(rec["pitch"] ** 2))),
         "min_joint_margin_rad": float(margin.min()),
@@ -173,6 +176,9 @@ def main() -> None:
     )
     ap.add_argument("--max-roll-pitch", type=float, default=0.3, help="the roll / pitch constraint bound (rad)")
     ap.add_argument(
+        "--max-pitch", type=float, default=None, help="a separate pitch bound (rad; default: --max-roll-pitch)"
+    )
+    ap.add_argument(
         "--constraints",
         nargs="*",
         choices=["joint_limits", "roll_pitch"],
@@ -181,6 +187,7 @@ def main() -> None:
     )
     ap.add_argument("--controllers", nargs="+", default=["planner", "cloned_policy", "expert"])
     ap.add_argument("--records", default="", help="also save every controller's per-step records (.npz)")
+    ap.add_argument("--seed", type=int, default=0, help="spawns, noise and the planner's samples")
     ap.add_argument("--tag", default="", help="output name (default: extreme_command / nominal_command / step_down)")
     ap.add_argument("--out", default=".")
     args = ap.parse_args()
@@ -235,7 +242,9 @@ def run(args) -> None:
     layout = layout_of(policy)
     cons = {
         "joint_limits": joint_position_limits(layout, margin=0.1),
-        "roll_pitch": roll_pitch_bounds(layout, args.max_roll_pitch, args.max_roll_pitch),
+        "roll_pitch": roll_pitch_bounds(
+            layout, args.max_roll_pitch, args.max_roll_pitch if args.max_pitch is None else args.max_pitch
+        ),
     }
     planner = make_planner(policy, pcfg, [cons[name] for name in args.constraints])
     im = weights["params"]["im"]
@@ -257,7 +266,7 @@ def run(args) -> None:
     for name, ctrl in controllers.items():
         fn = jax.jit(lambda key, c=ctrl: closed_loop(env, c, jnp.asarray(target), key, steps, args.robots, cons))
         t0 = time.perf_counter()
-        rec = jax.block_until_ready(fn(jax.random.PRNGKey(0)))
+        rec = jax.block_until_ready(fn(jax.random.PRNGKey(args.seed)))
         wall = time.perf_counter() - t0
         if args.records:
             saved.update({f"{name}/{k}": np.asarray(v) for k, v in rec.items() if k != "qpos"})

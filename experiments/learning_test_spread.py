@@ -84,7 +84,8 @@ def main() -> None:
     trainer = Trainer(cfg)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(args.seeds))
     out = {"cpu": cpu_name(), "jax": jax.__version__, "seeds": args.seeds, "iterations": args.iterations}
-    out["window"] = args.window
+    out["window"], out["group"] = args.window, args.group
+    out["command"] = " ".join(["python", *sys.argv])
     for name, frozen in (("learning", False), ("frozen_lr0", True)):
         t0 = time.perf_counter()
         per_metric = gains(trainer, keys, args.iterations, args.window, frozen)

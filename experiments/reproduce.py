@@ -9,7 +9,8 @@ Every cell is one `piploco.train` run of the preset with that cell's variant, ho
 its seeds are vmapped in one program (`num_seeds`). The paper's protocol is 4096 robots, 2000 iterations
 (HIMLoco's 100 steps each) and 5 seeds: ``--full``. Without it the protocol is reduced and recorded as
 such (default 4096 robots, 200 iterations, 3 seeds). A cell's "return" is the mean episode return
-(``episode/mean_return``) of its last logged chunk, per seed (none where no episode ended in it); the
+(``episode/mean_return``; ``--return task``: ``episode/mean_task_return``, without the barrier term) of
+its last logged chunk, per seed (none where no episode ended in it); the
 table gives mean +- std over seeds.
 
 Writes into ``--out`` (default runs/reproduce): ``cells/<cell>/`` (each run directory; a cell whose
@@ -61,7 +62,9 @@ PAPER_TABLE3 = {  # (variant, noise) -> (mean, std); the paper's Table III (NLM 
 TABLE3_HORIZON = 5
 FULL = {"robots": 4096, "iterations": 2000, "seeds": 5}
 REDUCED = {"robots": 4096, "iterations": 200, "seeds": 3}
-RETURN = "episode/mean_return"
+RETURNS = {"full": "episode/mean_return", "task": "episode/mean_task_return"}
+"""``--return``: the whole episode return, or the return without the barrier term (what the barrier
+paper's code logs as its return)."""
 
 
 def table3_horizon(variant: str) -> int:
@@ -119,27 +122,27 @@ def cell_config(base: TrainConfig, cell: Cell, protocol: dict, out: Path, args) 
     return cfg
 
 
-def seed_returns(run_dir: Path, seeds: int) -> tuple[list[int], np.ndarray]:
+def seed_returns(run_dir: Path, seeds: int, metric: str = RETURNS["full"]) -> tuple[list[int], np.ndarray]:
     """(iterations [C], returns [C, seeds]) of a finished cell's history."""
     history = json.loads((run_dir / "history.json").read_text())
     its = [h["iteration"] for h in history]
     if seeds > 1:
-        returns = np.array([h["per_seed"][RETURN] for h in history])
+        returns = np.array([h["per_seed"][metric] for h in history])
         ended = np.array([h["per_seed"]["episode/count"] for h in history])
     else:
-        returns = np.array([[h[RETURN]] for h in history])
+        returns = np.array([[h[metric]] for h in history])
         ended = np.array([[h["episode/count"]] for h in history])
     return its, np.where(ended > 0, returns, np.nan)  # no episode ended in a chunk: no return
 
 
-def run_cell(cfg: TrainConfig) -> dict:
+def run_cell(cfg: TrainConfig, metric: str = RETURNS["full"]) -> dict:
     run_dir = Path(cfg.run_dir)
     if not (run_dir / "summary.json").is_file():
         t0 = time.time()
         Run(cfg)()
         print(f"  trained in {time.time() - t0:.0f} s", flush=True)
     summary = json.loads((run_dir / "summary.json").read_text())
-    its, returns = seed_returns(run_dir, cfg.num_seeds)
+    its, returns = seed_returns(run_dir, cfg.num_seeds, metric)
     final = returns[-1]
     return {
         "run_dir": str(run_dir),
@@ -170,7 +173,7 @@ def tables(results: dict, protocol: dict, horizons: list[int], noises: list[str]
         f"Protocol: {protocol['robots']} robots, {protocol['iterations']} iterations of {protocol['steps']} steps, "
         f"{protocol['seeds']} seeds ({protocol['kind']}; the paper: 4096 robots, 2000 iterations, 5 seeds), "
         f"preset {protocol['preset']}, on {protocol['device']}. Each cell: ours / the paper's (final return, "
-        "mean ± std over seeds).",
+        f"`{protocol.get('return_metric', RETURNS['full'])}`, mean ± std over seeds).",
         "",
     ]
     variants = list(dict.fromkeys(r["variant"] for r in results.values()))
@@ -239,6 +242,13 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--time-limit-s", type=float, default=0.0, help="per cell (0: none); the protocol records it")
+    ap.add_argument(
+        "--return",
+        dest="return_kind",
+        choices=sorted(RETURNS),
+        default="full",
+        help="the episode return (full) or the return without the barrier term (task)",
+    )
     ap.add_argument("--out", default="runs/reproduce")
     return ap.parse_args(argv)
 
@@ -260,6 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         time_limit_s_per_cell=args.time_limit_s,
         device=str(jax.devices()[0].device_kind),
         seed=args.seed,
+        return_metric=RETURNS[args.return_kind],
     )
     out = Path(args.out)
     cells = cells_for(args.what, args.variants, args.horizons, args.noise, base.env.noise_level)
@@ -272,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
         results: dict = {}
         for cell, cfg in configs:
             print(f"== {cell.name}: {protocol['seeds']} seeds x {protocol['robots']} robots", flush=True)
-            r = run_cell(cfg)
+            r = run_cell(cfg, protocol["return_metric"])
             paper = PAPER_TABLE2.get((cell.variant, cell.horizon)) if cell.noise == base.env.noise_level else None
             paper3 = PAPER_TABLE3.get((cell.variant, cell.noise))
             results[cell.name] = dataclasses.asdict(cell) | r | {"paper_table2": paper, "paper_table3": paper3}

@@ -282,6 +282,7 @@ def test_terrain_curriculum_promote_demote_and_wrap(small_mixed_env):
         (EnvConfig(noise_level="loud"), "noise_level"),
         (EnvConfig(substeps=0), "substeps"),
         (EnvConfig(collision="mesh"), "collision"),
+        (EnvConfig(barrier_bounds="limits"), "barrier_bounds"),
         (EnvConfig(terrain=TerrainConfig(kind="lava")), "terrain.kind"),
         (EnvConfig(terrain=TerrainConfig(proportions=(0.1, -0.2, 0.3, 0.3, 0.1))), "proportions"),
         (EnvConfig(terrain=TerrainConfig(num_rows=-1)), "num_rows"),

@@ -25,6 +25,7 @@ def test_gpu_checkpoint_loads_and_evaluates_on_the_cpu(shared_run):
     chex.assert_tree_all_finite(weights)
     assert {x.devices().pop().platform for x in leaves} == {jax.devices()[0].platform}
     assert policy.config.model.variant == "nlm"
+    assert policy.config.env.barrier_bounds == "urdf"  # its config predates the field: what it trained with
     assert weights["params"]["im"]["dyn"]["params"]["Dense_0"]["kernel"].shape[-1] == 512
     out = evaluate(EvalConfig(run_dir=str(shared_run), num_envs=2, seconds=0.4, settle_s=0.0))
     assert np.isfinite(out["mjx"]["lin_rmse"]) and out["mjx"]["robots"] == 2

@@ -139,3 +139,32 @@ def test_barrier_reward_shape():
     assert np.all(np.asarray(beyond) < -0.5)
     _, t = compute_rewards(_q(), RewardScales())
     assert t["barrier"] > 0
+
+
+def test_barrier_reward_near_and_far_from_nominal():
+    """The URDF bounds make the barrier a near-constant bonus over most of the walking range; the
+    data-fitted bounds (the barrier paper's) pay the full bonus only near the nominal pose."""
+    from piploco.rewards import BARRIER_BOUNDS
+
+    low, high = BARRIER_BOUNDS["data"]
+    assert np.all(low < 0) and np.all(high > 0)  # the nominal pose is inside the fitted range
+    ulow, uhigh = BARRIER_BOUNDS["urdf"]
+    assert np.all(low >= ulow) and np.all(high <= uhigh)  # and the range inside the joint limits
+    # Poses from the nominal one (0) out to the fitted bounds and beyond, on the high side of every joint.
+    fractions = [0.0, 0.5, 0.8, 0.9, 1.0, 1.2]
+    poses = [jnp.asarray(f * high) for f in fractions]
+    phi = {b: np.array([float(jnp.sum(barrier_phi(q, b))) for q in poses]) for b in ("urdf", "data")}
+    full = 12 * BARRIER_A
+    assert np.all(np.diff(phi["data"]) < 0) and np.all(np.diff(phi["urdf"]) <= 1e-6)
+    # Near nominal both pay about the full bonus.
+    assert phi["urdf"][0] > 0.95 * full and phi["data"][0] > 0.95 * full
+    # Halfway out, URDF bounds still pay within 2 % of it, and at 90 % of the walking range over 75 %
+    # (only the calves, which walk up to their limit, lose theirs).
+    assert phi["urdf"][1] > 0.98 * full and phi["urdf"][3] > 0.75 * full
+    # Data bounds: under 60 % of that at 90 % of the range, none at the fitted bound, a penalty beyond.
+    assert phi["data"][3] < 0.6 * phi["urdf"][3]
+    assert abs(phi["data"][4]) < 1e-3 and phi["data"][5] < -0.5
+    # The env's term follows the config's bounds.
+    s = _q(q=jnp.asarray(NOMINAL_Q + 0.9 * high))
+    term = {b: compute_rewards(s.replace(barrier_bounds=b), RewardScales())[1]["barrier"] for b in ("urdf", "data")}
+    assert float(term["data"]) < 0.6 * float(term["urdf"])

@@ -22,15 +22,15 @@ from piploco.evaluate import EvalConfig, evaluate
 from piploco.train import PRESETS, Run, main, programs
 
 ITERS = 40
-SEEDS = 3  # the learning test averages vmapped seeds: one seed's gain spans the frozen policy's
+SEEDS = 4  # the learning test averages vmapped seeds: one seed's gain spans the frozen policy's
 # The gain of the per-step reward, mean of iterations 31-40 minus mean of 1-10, averaged over SEEDS
-# seeds must exceed this. `python experiments/learning_test_spread.py` measured, over 8 seeds on a
-# 2-core Intel Xeon (experiments/results/learning_test_spread_cpu2.json, the env with HIMLoco's
-# friction, command groups, foot clearance and base-height region; the cpu preset has no action
-# delay), single-seed gains of 0.0051..0.0098 learning and -0.0011..0.0041 with the learning rate
-# frozen at 0; averaged over 3 seeds (every choice of 3 of the 8), 0.0056..0.0091 learning and
-# -0.0002..0.0037 frozen. The threshold sits mid-gap.
-MIN_GAIN = 0.0046
+# seeds must exceed this. `python experiments/learning_test_spread.py --seeds 12 --group 4` measured,
+# over 12 seeds on a 2-core Intel Xeon (experiments/results/learning_test_spread_cpu2.json, the env
+# with the data-fitted barrier bounds), single-seed gains of 0.0020..0.0111 learning and
+# 0.0001..0.0039 with the learning rate frozen at 0; averaged over 4 seeds (every choice of 4 of the
+# 12), 0.0046..0.0099 learning and 0.0005..0.0034 frozen. A different CPU's floating point moves the
+# trajectory as a different seed does. The threshold sits mid-gap.
+MIN_GAIN = 0.0040
 
 
 def tiny(run_dir, **kw):

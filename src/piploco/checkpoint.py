@@ -54,8 +54,12 @@ def read_config(run_dir: str | Path) -> TrainConfig:
     if not path.is_file():
         raise CheckpointError(f"no config.json in {run_dir}: not a piploco run directory")
     try:
-        return config_from_dict(TrainConfig, json.loads(path.read_text()))
-    except (json.JSONDecodeError, TypeError) as e:
+        saved = json.loads(path.read_text())
+        if isinstance(saved.get("env"), dict):
+            # Runs written before env.barrier_bounds existed trained with the URDF bounds.
+            saved["env"].setdefault("barrier_bounds", "urdf")
+        return config_from_dict(TrainConfig, saved)
+    except (json.JSONDecodeError, TypeError, AttributeError) as e:
         raise CheckpointError(f"unreadable {path}: {e}") from None
 
 

@@ -117,7 +117,8 @@ class RewardScales:
     smoothness: float = -0.01
     """sum (a_t - 2 a_{t-1} + a_{t-2})^2."""
     barrier: float = 0.1
-    """Joint-limit control-barrier reward (paper; A=0.1269, B=11). Scale is ours: the paper gives none."""
+    """Joint control-barrier reward (paper; A=0.1269, B=11; bounds: `EnvConfig.barrier_bounds`). Scale is
+    ours: the paper gives none; the barrier paper's code adds it undiscounted by dt, i.e. 50 here."""
     collision: float = -1.0
     """Number of thigh/calf contacts with the terrain (only with collision='full')."""
     termination: float = 0.0
@@ -304,6 +305,10 @@ class EnvConfig:
     """Reset base xy offset U(-d, d) from the tile origin (m)."""
     reset_yaw: float = 3.141592653589793
     """Reset heading U(-y, y) (rad); 0 faces every robot along +x."""
+    barrier_bounds: str = "data"
+    """The barrier reward's joint bounds: 'data' (fitted from a trained policy's walking, as the barrier
+    paper's code does; go1/barrier_bounds.json) or 'urdf' (the joint ranges around the nominal pose,
+    piploco's bounds before session 10; a run directory whose config predates this field reads as 'urdf')."""
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
     commands: CommandConfig = field(default_factory=CommandConfig)
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
@@ -323,6 +328,10 @@ class EnvConfig:
 
     def validate(self) -> None:
         require(self.collision in ("feet", "full"), f"env.collision must be 'feet' or 'full', got {self.collision!r}")
+        require(
+            self.barrier_bounds in ("urdf", "data"),
+            f"env.barrier_bounds must be 'urdf' or 'data', got {self.barrier_bounds!r}",
+        )
         require(
             self.noise_level in NOISE_LEVELS,
             f"env.noise_level must be one of {tuple(NOISE_LEVELS)}, got {self.noise_level!r}",

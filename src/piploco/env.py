@@ -89,6 +89,7 @@ class TaskState:
     domain: DomainParams
     history: jax.Array  # [M, obs_size] newest first
     ep_return: jax.Array  # []
+    ep_barrier: jax.Array  # [] this episode's sum of the barrier reward term
     ep_tracking: jax.Array  # [] this episode's sum of the tracking_lin_vel reward term
     curriculum: jax.Array  # [3] since the last curriculum check: finished episodes' tracking sums over
     #                        (max episode length x the term's maximum), their count, policy steps
@@ -305,6 +306,7 @@ class Go1Env:
             domain=self.sample_domain(k_dom),
             history=jnp.zeros((cfg.history_len, cfg.obs_size)),
             ep_return=jnp.zeros(()),
+            ep_barrier=jnp.zeros(()),
             ep_tracking=jnp.zeros(()),
             curriculum=jnp.zeros(3),
             tracking_score=jnp.zeros(2),
@@ -403,6 +405,7 @@ class Go1Env:
             collisions=self._count_contacts(data, self._penalty_geoms),
             fell=(fallen & ~bad).astype(jnp.float32),
             dt=self.dt,
+            barrier_bounds=cfg.barrier_bounds,
         )
         reward, terms = compute_rewards(quantities, cfg.rewards)
         if cfg.only_positive_rewards:
@@ -422,6 +425,7 @@ class Go1Env:
             command = command.at[2].set(control.heading_yaw_rate(heading, yaw_of(rot)))
 
         ep_return = task.ep_return + reward
+        ep_barrier = task.ep_barrier + jnp.where(bad, 0.0, terms.get("barrier", 0.0))
         ep_tracking = task.ep_tracking + terms.get("tracking_lin_vel", 0.0)
         score = ep_tracking / (cfg.episode_steps * max(cfg.rewards.tracking_lin_vel * self.dt, 1e-12))
         curriculum = task.curriculum + jnp.stack([score * done, done.astype(jnp.float32), jnp.ones(())])
@@ -435,6 +439,7 @@ class Go1Env:
             last_feet_pos=kin["feet_pos"],
             step=task.step + 1,
             ep_return=ep_return,
+            ep_barrier=ep_barrier,
             ep_tracking=ep_tracking,
             curriculum=curriculum,
         )
@@ -442,6 +447,8 @@ class Go1Env:
         metrics.update(
             {
                 "episode/return": ep_return * done,
+                # The return without the barrier term: the barrier paper's code logs this one.
+                "episode/task_return": (ep_return - ep_barrier) * done,
                 "episode/length": (task.step * done).astype(jnp.float32),
                 "episode/done": done.astype(jnp.float32),
                 "episode/fall": (terminated & ~bad).astype(jnp.float32),
@@ -561,6 +568,7 @@ class Go1Env:
         names = [f"reward/{n}" for n in self.config.rewards.names() if getattr(self.config.rewards, n) != 0.0]
         names += [
             "episode/return",
+            "episode/task_return",
             "episode/length",
             "episode/done",
             "episode/fall",

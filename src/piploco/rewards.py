@@ -10,13 +10,17 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from piploco.go1.constants import JOINT_RANGE, NOMINAL_Q
+from piploco.go1.constants import BARRIER_DATA_BOUNDS, JOINT_RANGE, NOMINAL_Q
 
 BARRIER_A = 0.1269
 BARRIER_B = 11.0
-# Bounds of the joint deviation from nominal, l < q - q_nom < h.
-BARRIER_LOW = JOINT_RANGE[:, 0] - NOMINAL_Q
-BARRIER_HIGH = JOINT_RANGE[:, 1] - NOMINAL_Q
+# Bounds of the joint deviation from nominal, l < q - q_nom < h: the URDF ranges, or ranges fitted from
+# a trained policy's walking data as the barrier paper's code does (go1/barrier_bounds.json).
+BARRIER_BOUNDS = {
+    "urdf": (JOINT_RANGE[:, 0] - NOMINAL_Q, JOINT_RANGE[:, 1] - NOMINAL_Q),
+    "data": BARRIER_DATA_BOUNDS,
+}
+BARRIER_LOW, BARRIER_HIGH = BARRIER_BOUNDS["urdf"]
 
 
 @struct.dataclass
@@ -40,6 +44,7 @@ class StepQuantities:
     collisions: jax.Array  # [] number of thigh/calf terrain contacts
     fell: jax.Array  # [] 1.0 when this step ends the episode by a fall (not a time-out)
     dt: float = struct.field(pytree_node=False, default=0.02)
+    barrier_bounds: str = struct.field(pytree_node=False, default="urdf")  # a key of BARRIER_BOUNDS
 
 
 TRACKING_SIGMA = 0.25
@@ -99,15 +104,17 @@ def _reward_smoothness(s: StepQuantities) -> jax.Array:
     return jnp.sum(jnp.square(s.action - 2 * s.last_action + s.last_last_action))
 
 
-def barrier_phi(dq: jax.Array) -> jax.Array:
+def barrier_phi(dq: jax.Array, bounds: str = "urdf") -> jax.Array:
     """phi(q) = A (1 - e^{B (q - h)} - e^{B (l - q)}) per joint, q the deviation from nominal."""
-    return BARRIER_A * (1 - jnp.exp(BARRIER_B * (dq - BARRIER_HIGH)) - jnp.exp(BARRIER_B * (BARRIER_LOW - dq)))
+    low, high = BARRIER_BOUNDS[bounds]
+    return BARRIER_A * (1 - jnp.exp(BARRIER_B * (dq - high)) - jnp.exp(BARRIER_B * (low - dq)))
 
 
 def _reward_barrier(s: StepQuantities) -> jax.Array:
+    low, high = BARRIER_BOUNDS[s.barrier_bounds]
     dq = s.q - NOMINAL_Q
-    dphi = BARRIER_A * BARRIER_B * (-jnp.exp(BARRIER_B * (dq - BARRIER_HIGH)) + jnp.exp(BARRIER_B * (BARRIER_LOW - dq)))
-    return jnp.sum(barrier_phi(dq) + dphi * s.qd * 0.05)
+    dphi = BARRIER_A * BARRIER_B * (-jnp.exp(BARRIER_B * (dq - high)) + jnp.exp(BARRIER_B * (low - dq)))
+    return jnp.sum(barrier_phi(dq, s.barrier_bounds) + dphi * s.qd * 0.05)
 
 
 def _reward_collision(s: StepQuantities) -> jax.Array:

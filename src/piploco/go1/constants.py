@@ -34,3 +34,9 @@ _NOMINAL_LEG = {
 NOMINAL_Q = np.array([v for leg in LEGS for v in _NOMINAL_LEG[leg]], np.float32)
 START_HEIGHT = 0.42
 TOTAL_MASS = float(FACTS["total_mass"])
+
+# The barrier reward's 'data' bounds of q - q_nominal, fitted from a trained policy's walking by
+# experiments/fit_barrier_bounds.py (the file records the command and checkpoint).
+BARRIER_BOUNDS_PATH = Path(__file__).with_name("barrier_bounds.json")
+_BARRIER_FIT: dict = json.loads(BARRIER_BOUNDS_PATH.read_text())
+BARRIER_DATA_BOUNDS = (np.array(_BARRIER_FIT["low"], np.float32), np.array(_BARRIER_FIT["high"], np.float32))
