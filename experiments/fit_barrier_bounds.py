@@ -27,7 +27,8 @@ from piploco.checkpoint import CheckpointError, load_policy
 from piploco.config import ConfigError, EvalConfig
 from piploco.env import Go1Env
 from piploco.evaluate import eval_train_config
-from piploco.go1.constants import JOINT_RANGE, NOMINAL_Q
+from piploco.go1.constants import NOMINAL_Q
+from piploco.rewards import BARRIER_BOUNDS
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "src/piploco/go1/barrier_bounds.json"
 
@@ -77,7 +78,7 @@ def main() -> None:
     dq = q[since_reset >= int(round(args.skip_s / env.dt))] - NOMINAL_Q
     if dq.shape[0] < 100:
         raise SystemExit(f"error: only {dq.shape[0]} samples after --skip-s; run longer")
-    urdf_low, urdf_high = JOINT_RANGE[:, 0] - NOMINAL_Q, JOINT_RANGE[:, 1] - NOMINAL_Q
+    urdf_low, urdf_high = BARRIER_BOUNDS["urdf"]
     low = np.maximum(np.percentile(dq, args.low_pct, axis=0), urdf_low)
     high = np.minimum(np.percentile(dq, args.high_pct, axis=0), urdf_high)
     out = {

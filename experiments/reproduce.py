@@ -173,7 +173,7 @@ def tables(results: dict, protocol: dict, horizons: list[int], noises: list[str]
         f"Protocol: {protocol['robots']} robots, {protocol['iterations']} iterations of {protocol['steps']} steps, "
         f"{protocol['seeds']} seeds ({protocol['kind']}; the paper: 4096 robots, 2000 iterations, 5 seeds), "
         f"preset {protocol['preset']}, on {protocol['device']}. Each cell: ours / the paper's (final return, "
-        f"`{protocol.get('return_metric', RETURNS['full'])}`, mean ± std over seeds).",
+        f"`{protocol['return_metric']}`, mean ± std over seeds).",
         "",
     ]
     variants = list(dict.fromkeys(r["variant"] for r in results.values()))

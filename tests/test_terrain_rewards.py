@@ -131,11 +131,12 @@ def test_barrier_reward_shape():
     # near the middle of the range phi ~ A; at a bound phi ~ -A * e^0 = 0 - ...; outside it is strongly negative
     mid = barrier_phi(jnp.zeros(12))
     assert np.all(np.asarray(mid) > 0.9 * BARRIER_A)
-    from piploco.rewards import BARRIER_HIGH
+    from piploco.rewards import BARRIER_BOUNDS
 
-    at_bound = barrier_phi(jnp.asarray(BARRIER_HIGH))
+    high = BARRIER_BOUNDS["urdf"][1]
+    at_bound = barrier_phi(jnp.asarray(high))
     np.testing.assert_allclose(at_bound, 0.0, atol=1e-3)
-    beyond = barrier_phi(jnp.asarray(BARRIER_HIGH) + 0.2)
+    beyond = barrier_phi(jnp.asarray(high) + 0.2)
     assert np.all(np.asarray(beyond) < -0.5)
     _, t = compute_rewards(_q(), RewardScales())
     assert t["barrier"] > 0

@@ -20,7 +20,6 @@ BARRIER_BOUNDS = {
     "urdf": (JOINT_RANGE[:, 0] - NOMINAL_Q, JOINT_RANGE[:, 1] - NOMINAL_Q),
     "data": BARRIER_DATA_BOUNDS,
 }
-BARRIER_LOW, BARRIER_HIGH = BARRIER_BOUNDS["urdf"]
 
 
 @struct.dataclass
