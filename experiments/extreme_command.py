@@ -6,7 +6,10 @@
 * extreme command (default): target vx = 2, vy = 2 m/s, wz = 0.5 rad/s for 10 s on flat ground;
 * nominal command: ``--target 1 0 0``;
 * step-down (the paper's Fig. 5, in simulation): ``--terrain step_down --target 1 0 0 --seconds 6``,
-  a 0.45 m drop 1 m ahead of every robot (all face +x).
+  a 0.45 m drop 1 m ahead of every robot (all face +x);
+* ``--command-ramp R``: every controller gets the target through a slew-rate limit of R per second
+  and axis from rest (`deploy.rate_limited`), a command filter in front of each, so that the
+  controllers still compare under equal commands.
 
 Runs a trained NLM run's robots in closed loop (nominal dynamics, the run's noise) under the
 constrained MPPI planner (Table I sizes; joint limits with a 0.1 rad margin and |roll|, |pitch|
@@ -41,6 +44,7 @@ from piploco.deploy import (
     layout_of,
     make_planner,
     planner_controller,
+    rate_limited,
 )
 from piploco.env import Go1Env
 from piploco.go1.constants import JOINT_RANGE
@@ -174,6 +178,12 @@ def main() -> None:
         help="offset-free constraints: add this times the last one-step prediction error to every dreamed state "
         "(0: off); 1 is the offset-free MPC estimate, measured on the shared checkpoint in docs/planner.md",
     )
+    ap.add_argument(
+        "--command-ramp",
+        type=float,
+        default=0.0,
+        help="ramp every controller's target from rest at this rate (command units per second: m/s^2, rad/s^2); 0: off",
+    )
     ap.add_argument("--max-roll-pitch", type=float, default=0.3, help="the roll / pitch constraint bound (rad)")
     ap.add_argument(
         "--max-pitch", type=float, default=None, help="a separate pitch bound (rad; default: --max-roll-pitch)"
@@ -206,6 +216,8 @@ def run(args) -> None:
     unknown = set(args.controllers) - {"planner", "cloned_policy", "expert"}
     if unknown:
         raise ConfigError(f"unknown controllers {sorted(unknown)}")
+    if not args.command_ramp >= 0:
+        raise ConfigError(f"--command-ramp must be >= 0, got {args.command_ramp}")
     pcfg = PlannerConfig(
         horizon=args.horizon,
         iterations=args.iterations,
@@ -254,6 +266,8 @@ def run(args) -> None:
         "expert": lambda: expert_controller(policy, weights),
     }
     controllers = {name: builders[name]() for name in args.controllers}
+    if args.command_ramp > 0:  # the same command filter in front of every controller
+        controllers = {n: rate_limited(c, args.command_ramp * env.dt) for n, c in controllers.items()}
     steps = int(round(args.seconds / env.dt))
     records, saved = {}, {}
     result = {"target": target, "robots": args.robots, "seconds": args.seconds, "terrain": args.terrain}
@@ -263,6 +277,7 @@ def run(args) -> None:
     result["planner"] = dataclasses.asdict(pcfg)
     result["trained_commands"] = trained_commands(args.run_dir, read_config(args.run_dir))
     result["command"] = " ".join(["python", *sys.argv])
+    result["command_ramp_per_s"] = args.command_ramp
     for name, ctrl in controllers.items():
         fn = jax.jit(lambda key, c=ctrl: closed_loop(env, c, jnp.asarray(target), key, steps, args.robots, cons))
         t0 = time.perf_counter()

@@ -1,9 +1,13 @@
 #!/usr/bin/env bash
 # GPU benchmarks, by stage: planner (bench_planner), env (bench_env sweep and the physics-only
-# split), train (bench_train: piploco none/nlm against brax ppo.train).
-# Usage (device machine): bash experiments/gpu_bench.sh [planner] [env] [train]
+# split), train (bench_train: piploco none/nlm against brax ppo.train), profile (experiments/profile.py:
+# top ops and the split by scope of env.step at 8192 robots, a paper-preset NLM iteration, one plan).
+# Usage (device machine): bash experiments/gpu_bench.sh [profile] [planner] [env] [train]
 TAG=bench_${1:-all}; source experiments/gpu_common.sh
 for stage in "$@"; do case $stage in
+profile)
+  timeout ${PROFILE_T:-240} python3 experiments/profile.py ${PROFILE_ARGS:-} --out "$OUT/profile.json" 2>&1 | grep -v -i warp > "$OUT/profile.log"
+  grep -E "^==|by scope" "$OUT/profile.log"; pack ;;
 planner)
   # PLANNER_ARGS / PLANNER_T shorten the run for a call that also trains.
   timeout ${PLANNER_T:-240} python3 experiments/bench_planner.py ${PLANNER_ARGS:---batches 1 64 256 1024 4096 \

@@ -7,11 +7,14 @@
 # extreme command (2, 2, 0.5) for 10 s, the 0.45 m step-down for 6 s, nominal command (1, 0, 0) for 10 s;
 # ROBOTS (16) robots each; planner vs cloned policy vs expert (experiments/extreme_command.py). Outputs
 # are named <tgz name>_<experiment>. EVAL=1 first runs piploco.evaluate on flat ground for each.
-# Then, on the first run only, planner-only variants (VARIANTS=0 skips them): offset-free constraints
+# Then, on the first run only, variants (VARIANTS=0 skips them): every controller's target ramped from
+# rest at 2 per second (--command-ramp 2; planner, cloned policy and expert), then planner-only: offset-free constraints
 # off (extreme and step-down), plans applied only when feasible (extreme and step-down), the model-error gate
 # off (extreme and step-down), a stronger action prior, a tighter roll/pitch bound, a fallback margin,
-# the paper's shift warm start.
-TAG=planner; source experiments/gpu_common.sh
+# the paper's shift warm start. VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names
+# the packed results (results_$PTAG.tgz, default planner), for two runs of this script in one call;
+# EXPS="extreme nominal" runs only those of the three experiments.
+TAG=${PTAG:-planner}; source experiments/gpu_common.sh
 FIRST=""
 for TGZ in "$@"; do
   NAME=$(basename "$TGZ" .tgz); mkdir -p "runs/$NAME" && tar xzf "$TGZ" -C "runs/$NAME"
@@ -23,12 +26,15 @@ for TGZ in "$@"; do
   X="python3 experiments/extreme_command.py $RUN --robots ${ROBOTS:-16} --out $OUT"
   for exp in "extreme" "step_down --terrain step_down --target 1 0 0 --seconds 6" "nominal --target 1 0 0"; do
     set -- $exp; T=$1; shift
+    [[ " ${EXPS:-extreme step_down nominal} " == *" $T "* ]] || continue
     echo "== $NAME $T"; timeout ${XT:-170} $X "$@" --tag "${NAME}_$T" 2>&1 | grep -v -i warp | tail -7; pack
   done
 done
-if [ "${VARIANTS:-1}" = 1 ]; then
+VARIANTS=${VARIANTS:-all}; [ "$VARIANTS" = 1 ] && VARIANTS=all
+if [ "$VARIANTS" != 0 ]; then
   X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --controllers planner"
-  for v in "extreme_offset_0 --constraint-offset 0" \
+  for v in "extreme_ramp_2 --command-ramp 2 --controllers planner cloned_policy expert" \
+           "extreme_offset_0 --constraint-offset 0" \
            "step_down_offset_0 --terrain step_down --target 1 0 0 --seconds 6 --constraint-offset 0" \
            "extreme_feasible_only --feasible-only" \
            "step_down_feasible_only --terrain step_down --target 1 0 0 --seconds 6 --feasible-only" \
@@ -39,6 +45,7 @@ if [ "${VARIANTS:-1}" = 1 ]; then
            "extreme_margin_0.1 --fallback-margin 0.1" \
            "extreme_shift --warm-start shift"; do
     set -- $v; T=$1; shift
+    [ "$VARIANTS" = all ] || [[ " $VARIANTS " == *" $T "* ]] || continue
     echo "== $N $T"; timeout ${XT:-170} $X "$@" --tag "${N}_$T" 2>&1 | grep -v -i warp | tail -4; pack
   done
 fi

@@ -244,6 +244,21 @@ def test_velocity_lag_keeps_the_command_at_the_target_and_tracks_it():
     assert float(jnp.max(jnp.abs(cmds_free - target))) > 0.1
 
 
+def test_rate_limited_controller_ramps_the_target_from_rest():
+    from piploco.deploy import Controller, rate_limited
+
+    echo = Controller(lambda n: jnp.zeros(()), lambda c, obs, target, key: (target, target, c, {}))
+    ctrl = rate_limited(echo, 0.5)
+    carry, target, seen = ctrl.init(2), jnp.array([[2.0, -1.0, 0.2], [0.0, 0.0, 0.0]]), []
+    for _ in range(5):
+        _, cmd, carry, _ = ctrl.act(carry, None, target, None)
+        seen.append(cmd)
+    np.testing.assert_allclose(
+        np.stack(seen)[:, 0], [[0.5, -0.5, 0.2], [1, -1, 0.2], [1.5, -1, 0.2], [2, -1, 0.2], [2, -1, 0.2]]
+    )
+    np.testing.assert_allclose(np.stack(seen)[:, 1], 0.0)
+
+
 FLAT = ModelFns(
     dynamics=lambda p, o, a: o,
     reward=lambda p, o, a: jnp.zeros(()),

@@ -75,7 +75,12 @@ def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path):
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "config.json").write_text((shared_run / "config.json").read_text())  # no checkpoints
-    for args in ([str(broken)], [str(shared_run), "--target", "2.5", "0", "0"], [str(tmp_path / "missing")]):
+    for args in (
+        [str(broken)],
+        [str(shared_run), "--target", "2.5", "0", "0"],
+        [str(tmp_path / "missing")],
+        [str(shared_run), "--command-ramp", "-1"],
+    ):
         res = subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=300)
         lines = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]
         assert res.returncode == 2 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr[-1500:]

@@ -13,7 +13,8 @@ the plan or the policy fallback acted), recorded as ``plan/<name>``:
 
 * `planner_controller`: constrained MPPI over the NLM Dreamer (the same functions training uses);
 * `cloned_policy_controller`: the Dreamer's cloned policy pi_theta alone (the planner's warm start);
-* `expert_controller`: the trained PPO actor.
+* `expert_controller`: the trained PPO actor;
+* `rate_limited(controller, rate)`: any of them given the target through a slew-rate limit.
 """
 
 from __future__ import annotations
@@ -115,6 +116,23 @@ def expert_controller(policy: Policy, weights: dict) -> Controller:
         return actor(obs, key), target, carry, {"dream": obs["state"][:, None]}
 
     return Controller(lambda n: jnp.zeros(()), act)
+
+
+def rate_limited(controller: Controller, rate: float) -> Controller:
+    """``controller`` given the target through a slew-rate limit: from zeros (a robot at rest), each
+    step's target moves at most ``rate`` per axis towards the real one: a command filter in front
+    of the planner or a policy, the same for each so that they compare under equal commands."""
+
+    def init(n):
+        return (controller.init(n), jnp.zeros((n, 3)))
+
+    def act(carry, obs, target, key):
+        inner, last = carry
+        ramped = last + jnp.clip(target - last, -rate, rate)
+        action, command, inner, extras = controller.act(inner, obs, ramped, key)
+        return action, command, (inner, ramped), extras
+
+    return Controller(init, act)
 
 
 def closed_loop(

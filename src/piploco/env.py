@@ -322,6 +322,7 @@ class Go1Env:
         ipos = m.body_ipos.at[self._trunk].add(domain.com_shift)
         return m.replace(geom_friction=friction, body_mass=mass, body_ipos=ipos)
 
+    @jax.named_scope("physics")
     def physics(self, data: mjx.Data, action: jax.Array, task: TaskState) -> tuple[mjx.Data, jax.Array]:
         """Run ``substeps`` PD-controlled physics steps; returns (data, last torque [12])."""
         cfg = self.config
@@ -345,6 +346,7 @@ class Go1Env:
         data, taus = jax.lax.scan(substep, data, jnp.arange(cfg.substeps))
         return data, taus[-1]
 
+    @jax.named_scope("perturb")
     def _perturb(self, data: mjx.Data, task: TaskState, key: jax.Array) -> tuple[mjx.Data, TaskState]:
         """A random base force drawn every ``force_interval`` steps (`physics` applies it as a one-substep
         kick), velocity pushes every ``push_interval_s``, and this step's action delay (HIMLoco draws it
@@ -483,6 +485,7 @@ class Go1Env:
         (`command_curriculum`); the rollout's metrics are not needed, the tasks carry its statistics."""
         return state.replace(task=command_curriculum(state.task, self.config))
 
+    @jax.named_scope("auto_reset")
     def _auto_reset(self, data, task, done, base_pos, key) -> tuple[mjx.Data, TaskState]:
         """Replace finished robots with freshly drawn ones, moving them on the terrain curriculum."""
         terrain_cfg = self.config.terrain
@@ -504,6 +507,7 @@ class Go1Env:
         return jax.tree.map(pick, new_data, data), jax.tree.map(pick, new_task, task)
 
     # ---- measurements ---------------------------------------------------------------------------
+    @jax.named_scope("kinematics")
     def _kinematics(self, data: mjx.Data, task: TaskState) -> dict[str, jax.Array]:
         rot = quat_to_mat(data.qpos[3:7] / jnp.linalg.norm(data.qpos[3:7]))
         base_pos = data.qpos[:3]
@@ -532,6 +536,7 @@ class Go1Env:
         hit = jnp.isin(con.geom1, geoms) | jnp.isin(con.geom2, geoms)
         return jnp.sum(hit & (con.dist < 0)).astype(jnp.float32)
 
+    @jax.named_scope("observe")
     def _observe(self, data, task: TaskState, reset, kin=None) -> tuple[dict, TaskState]:
         """(obs dict, task with updated history) for the current state."""
         kin = kin if kin is not None else self._kinematics(data, task)

@@ -232,20 +232,25 @@ class Planner:
             o, disc = carry
             a_given, eps = xs
             o = set_cmd(o, nus)
-            a_pol = jnp.clip(policy(params, o[M:]) + eps, lo, hi)
+            with jax.named_scope("policy"):
+                a_pol = jnp.clip(policy(params, o[M:]) + eps, lo, hi)
             a = jnp.concatenate([a_given, a_pol])
-            r = self.reward_weight * reward(params, o, a)
-            if self.extra_reward is not None:
-                r = r + jax.vmap(self.extra_reward)(o, a, nus)
-            o_next = set_cmd(jax.vmap(self.set_last_action)(dynamics(params, o, a), a), nus)
-            c = violation(o_next if offset is None else o_next + offset, a, nus)
+            with jax.named_scope("reward"):
+                r = self.reward_weight * reward(params, o, a)
+                if self.extra_reward is not None:
+                    r = r + jax.vmap(self.extra_reward)(o, a, nus)
+            with jax.named_scope("dynamics"):
+                o_next = set_cmd(jax.vmap(self.set_last_action)(dynamics(params, o, a), a), nus)
+            with jax.named_scope("constraints"):
+                c = violation(o_next if offset is None else o_next + offset, a, nus)
             return (o_next, disc * cfg.gamma), (disc * r, disc * c, a_pol, o)
 
         o0 = jnp.broadcast_to(obs, (M + p_cmds.shape[0], obs.shape[-1]))
         xs = (jnp.swapaxes(acts, 0, 1), jnp.swapaxes(noise, 0, 1))
         (o_h, disc), (rs, cs, a_pol, traj) = jax.lax.scan(step, (o0, jnp.ones(())), xs, unroll=self._unroll)
         viol = jnp.sum(cs, axis=0)
-        ret = jnp.sum(rs, axis=0) + disc * jax.vmap(self.fns.value, in_axes=(None, 0))(params, o_h)
+        with jax.named_scope("value"):
+            ret = jnp.sum(rs, axis=0) + disc * jax.vmap(self.fns.value, in_axes=(None, 0))(params, o_h)
         all_acts = jnp.concatenate([acts, jnp.swapaxes(a_pol, 0, 1)])
         if target is not None:
             viol = viol + self.command_violation(nus, target)
@@ -309,7 +314,8 @@ class Planner:
             cmds = jnp.concatenate([cmds, p_cmds])
             ret = jnp.where(jnp.isfinite(ret), ret, -1e30)
             viol = jnp.where(jnp.isfinite(viol), viol, 1e30)
-            idx, feasible = rank_elites(ret, viol, cfg.num_elites, cfg.constraint_budget)
+            with jax.named_scope("elites"):
+                idx, feasible = rank_elites(ret, viol, cfg.num_elites, cfg.constraint_budget)
             e_ret, e_acts, e_cmds = ret[idx], acts[idx], cmds[idx]
             scale = cfg.temperature * (jnp.std(e_ret) + 1e-6 * (1.0 + jnp.abs(e_ret[0])))
             w = jax.nn.softmax((e_ret - jnp.max(e_ret)) / scale)

@@ -129,6 +129,7 @@ REWARD_FUNCTIONS = {
 }
 
 
+@jax.named_scope("rewards")
 def compute_rewards(s: StepQuantities, scales) -> tuple[jax.Array, dict[str, jax.Array]]:
     """(total reward, {name: scale * term * dt}) for the nonzero scales of a `RewardScales`."""
     terms = {}

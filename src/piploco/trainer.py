@@ -108,10 +108,12 @@ class Trainer:
         def step(carry, _):
             env_state, key = carry
             key, k_act = jax.random.split(key)
-            actor_in, critic_in = self.policy.inputs(ts.params, ts.norm_state, ts.norm_priv, env_state.obs)
-            (mean, std), value = self.ac.apply(ts.params["ac"], actor_in, critic_in)
-            action = mean + std * jax.random.normal(k_act, mean.shape)
-            nxt = self._constrain(self._vstep(env_state, action))
+            with jax.named_scope("act"):
+                actor_in, critic_in = self.policy.inputs(ts.params, ts.norm_state, ts.norm_priv, env_state.obs)
+                (mean, std), value = self.ac.apply(ts.params["ac"], actor_in, critic_in)
+                action = mean + std * jax.random.normal(k_act, mean.shape)
+            with jax.named_scope("env_step"):
+                nxt = self._constrain(self._vstep(env_state, action))
             s, hist, priv, vel = split_obs(env_state.obs)
             std_b = jnp.broadcast_to(std, mean.shape)
             tr = Transition(
@@ -146,24 +148,27 @@ class Trainer:
     # ---- update ---------------------------------------------------------------------------------
     def _losses(self, params, mb: PPOBatch, model_batch: ModelBatch):
         """PPO loss on the actor-critic and the internal-model loss, with their metrics."""
-        (mean, std), value = self.ac.apply(params["ac"], mb.actor_in, mb.critic_in)
-        loss_ac, metrics = ppo_loss((mean, std), value, mb, self.config.ppo)
+        with jax.named_scope("ppo"):
+            (mean, std), value = self.ac.apply(params["ac"], mb.actor_in, mb.critic_in)
+            loss_ac, metrics = ppo_loss((mean, std), value, mb, self.config.ppo)
         seq = model_batch.actions.shape[:2]  # minibatch rows are time-major [T * B]
         targets = model_batch._replace(
             expert_mean=jax.lax.stop_gradient(mean.reshape(seq + mean.shape[-1:])),
             critic_value=jax.lax.stop_gradient(value.reshape(seq)),
         )
-        loss_im, im_metrics = self.im.loss(params["im"], targets)
+        with jax.named_scope("internal_model"):
+            loss_im, im_metrics = self.im.loss(params["im"], targets)
         metrics.update(im_metrics)
         return loss_ac + loss_im, metrics
 
     def update_minibatch(self, ts: TrainState, mb: PPOBatch, model_batch: ModelBatch):
         grads, metrics = jax.grad(self._losses, has_aux=True)(ts.params, mb, model_batch)
         lr = ts.lr
-        up_ac, opt_ac = self.tx_ac.update(grads["ac"], ts.opt_ac, ts.params["ac"])
-        up_im, opt_im = self.tx_im.update(grads["im"], ts.opt_im, ts.params["im"])
-        apply = lambda p, u: jax.tree.map(lambda a, b: a - lr * b, p, u)  # noqa: E731
-        params = {"ac": apply(ts.params["ac"], up_ac), "im": apply(ts.params["im"], up_im)}
+        with jax.named_scope("optimizer"):
+            up_ac, opt_ac = self.tx_ac.update(grads["ac"], ts.opt_ac, ts.params["ac"])
+            up_im, opt_im = self.tx_im.update(grads["im"], ts.opt_im, ts.params["im"])
+            apply = lambda p, u: jax.tree.map(lambda a, b: a - lr * b, p, u)  # noqa: E731
+            params = {"ac": apply(ts.params["ac"], up_ac), "im": apply(ts.params["im"], up_im)}
         metrics["train/grad_norm"] = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads["ac"])))
         new_lr = adapt_learning_rate(lr, metrics["train/kl"], self.config.ppo)
         return ts.replace(params=params, opt_ac=opt_ac, opt_im=opt_im, lr=new_lr), metrics
@@ -177,7 +182,8 @@ class Trainer:
         del last_actor_in
         # Time-outs are not failures: bootstrap them with the critic (rsl_rl's approximation).
         rewards = traj.reward + p.gamma * traj.value * traj.truncation
-        adv, returns = compute_gae(rewards, traj.value, traj.done, last_value, p.gamma, p.gae_lambda)
+        with jax.named_scope("gae"):
+            adv, returns = compute_gae(rewards, traj.value, traj.done, last_value, p.gamma, p.gae_lambda)
 
         s_last, h_last, _, v_last = split_obs(env_state.obs)
         model_full = ModelBatch(

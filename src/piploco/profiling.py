@@ -1,0 +1,139 @@
+"""Where a jitted program spends its time: a ``jax.profiler`` trace of a few calls, read back per op.
+
+    report = profile(fn, args, repeats=3, scopes=("env_step", "internal_model", "ppo"))
+
+``report["ops"]`` lists the compiled program's ops (fusions, library calls) by device time per call,
+each with its named-scope path from the HLO metadata; ``report["scopes"]`` sums them by the first of
+``scopes`` on that path (``jax.named_scope`` in the code; the backward pass keeps the scope inside
+``transpose(jvp(...))``; a fusion carries the scope of its root op). The trace is the Chrome-format ``*.trace.json.gz`` that ``jax.profiler``
+writes beside its xplane, so nothing beyond jax is needed to read it. On a GPU the ops are the device
+plane's "XLA Ops" line (kernel time); on a CPU they are the host thunks, which run on several threads
+at once, so their sum can exceed the wall time.
+"""
+
+from __future__ import annotations
+
+import collections
+import glob
+import gzip
+import json
+import re
+import tempfile
+import time
+from collections.abc import Sequence
+
+import jax
+
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s.*?\s([a-z][a-z0-9\-]*)\(")
+_OP_NAME = re.compile(r'op_name="([^"]*)"')
+# Ops that only run other ops: their events span their bodies' and would count them twice.
+CONTAINERS = frozenset({"while", "conditional", "call", "async-start", "async-done"})
+
+
+def op_names(hlo_text: str) -> dict[str, tuple[str, str]]:
+    """HLO instruction name -> (opcode, ``op_name`` metadata: the JAX scope path), from compiled HLO text."""
+    out = {}
+    for line in hlo_text.splitlines():
+        m = _INSTR.match(line)
+        if m:
+            name = _OP_NAME.search(line)
+            out[m.group(1)] = (m.group(2), name.group(1) if name else "")
+    return out
+
+
+def scope_of(op_name: str, scopes: Sequence[str]) -> str:
+    """The first of ``scopes`` that is a component of ``op_name`` (also inside jvp(...) / transpose(...))."""
+    parts = set(re.split(r"[/()]", op_name))
+    return next((s for s in scopes if s in parts), "other")
+
+
+def read_trace(trace_dir: str, module: str | None = None) -> tuple[dict[str, float], str]:
+    """(total microseconds per HLO op, which events were read) from the trace under ``trace_dir``."""
+    paths = sorted(glob.glob(f"{trace_dir}/**/*.trace.json.gz", recursive=True))
+    if not paths:
+        raise FileNotFoundError(f"no *.trace.json.gz under {trace_dir}")
+    events = json.load(gzip.open(paths[-1]))["traceEvents"]
+    procs = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
+    threads = {
+        (e["pid"], e["tid"]): e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "thread_name"
+    }
+    timed = [e for e in events if e.get("ph") == "X" and "dur" in e]
+    device = {pid for pid, name in procs.items() if name.startswith("/device:")}
+
+    def pick(pred):
+        return [e for e in timed if pred(e)]
+
+    chosen = pick(lambda e: e["pid"] in device and threads.get((e["pid"], e["tid"])) == "XLA Ops")
+    source = "device XLA Ops"
+    if not chosen:
+        chosen = pick(lambda e: e["pid"] in device and "hlo_op" in e.get("args", {}))
+        source = "device kernels"
+    if not chosen:
+        chosen = pick(lambda e: "hlo_op" in e.get("args", {}))
+        source = "host thunks"
+    totals: dict[str, float] = collections.defaultdict(float)
+    for e in chosen:
+        args = e.get("args", {})
+        if module and args.get("hlo_module", module) != module:
+            continue
+        totals[args.get("hlo_op", e["name"])] += float(e["dur"])
+    return dict(totals), source
+
+
+def profile(fn, args: tuple, repeats: int = 3, scopes: Sequence[str] = (), top: int = 25) -> dict:
+    """Trace ``repeats`` calls of ``jax.jit(fn)(*args)`` (after two warm-ups) and report per op and scope."""
+    compiled = jax.jit(fn).lower(*args).compile()
+    text = compiled.as_text()
+    module = re.match(r"HloModule\s+([\w.\-]+)", text)
+    names = op_names(text)
+    for _ in range(2):
+        jax.block_until_ready(compiled(*args))
+    with tempfile.TemporaryDirectory() as tmp:
+        jax.profiler.start_trace(tmp)
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            jax.block_until_ready(compiled(*args))
+        wall = (time.perf_counter() - t0) / repeats
+        jax.profiler.stop_trace()
+        totals, source = read_trace(tmp, module.group(1) if module else None)
+    per_call = {op: us / repeats for op, us in totals.items() if names.get(op, ("",))[0] not in CONTAINERS}
+    total = sum(per_call.values())
+    by_scope: dict[str, float] = collections.defaultdict(float)
+    for op, us in per_call.items():
+        by_scope[scope_of(names.get(op, ("", ""))[1], scopes)] += us
+    ranked = sorted(per_call.items(), key=lambda kv: -kv[1])
+    return {
+        "device": jax.devices()[0].device_kind,
+        "source": source,
+        "wall_us_per_call": wall * 1e6,
+        "op_us_per_call": total,
+        "num_ops_timed": len(per_call),
+        "scopes": {
+            s: {"us": us, "share": us / max(total, 1e-9)} for s, us in sorted(by_scope.items(), key=lambda kv: -kv[1])
+        },
+        "ops": [
+            {
+                "op": op,
+                "opcode": names.get(op, ("", ""))[0],
+                "us": us,
+                "share": us / max(total, 1e-9),
+                "scope": scope_of(names.get(op, ("", ""))[1], scopes),
+                "op_name": names.get(op, ("", ""))[1],
+            }
+            for op, us in ranked[:top]
+        ],
+    }
+
+
+def format_report(name: str, report: dict, top: int = 12) -> str:
+    wall, ops = report["wall_us_per_call"] / 1e3, report["op_us_per_call"] / 1e3
+    head = f"== {name} on {report['device']} ({report['source']}): wall {wall:.2f} ms per call"
+    lines = [
+        f"{head}, ops {ops:.2f} ms over {report['num_ops_timed']} ops",
+        "   by scope: " + ", ".join(f"{s} {v['share']:.0%}" for s, v in report["scopes"].items()),
+    ]
+    for o in report["ops"][:top]:
+        lines.append(
+            f"   {o['us'] / 1e3:9.3f} ms {o['share']:6.1%}  {o['op']:<32} {o['scope']:<14} {o['op_name'][-70:]}"
+        )
+    return "\n".join(lines)
