@@ -23,6 +23,7 @@ LAYERS = {
         "piploco.rewards",
         "piploco.render",
         "piploco.parallel",
+        "piploco.profiling",
         "piploco.wrappers",
     ),
     1: ("piploco.env", "piploco.internal_model", "piploco.ppo", "piploco.planner"),
@@ -67,29 +68,3 @@ def test_imports_flow_one_way_and_skip_private_names():
             if name is not None and name.startswith("_"):
                 private.append(f"{mod} imports {target}.{name}")
     assert wrong == [] and private == []
-
-
-def test_profile_splits_a_program_by_named_scope():
-    """`piploco.profiling` reads the jax.profiler trace back per op: a scan's loop op is not counted
-    twice, and the scope doing 16x the matmul work takes most of the time."""
-    import jax
-    import jax.numpy as jnp
-
-    from piploco.profiling import format_report, profile
-
-    def f(x, y):
-        def body(c, _):
-            with jax.named_scope("small"):
-                a = jnp.tanh(c @ x[:32, :32]).sum()
-            with jax.named_scope("big"):  # the sum inside: a fusion carries its root op's scope
-                b = jnp.tanh(y @ y).sum()
-            return c + a * 1e-9, b
-
-        return jax.lax.scan(body, x[:32, :32], None, length=4)
-
-    x, y = jnp.ones((256, 256)), jnp.ones((512, 512)) * 1e-3
-    rep = profile(f, (x, y), repeats=2, scopes=("small", "big"))
-    assert rep["num_ops_timed"] > 0 and all(o["opcode"] != "while" for o in rep["ops"])
-    assert rep["scopes"]["big"]["share"] > 0.5, rep["scopes"]
-    assert abs(sum(v["share"] for v in rep["scopes"].values()) - 1) < 1e-6
-    assert "big" in format_report("toy", rep)

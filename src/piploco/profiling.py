@@ -3,12 +3,14 @@
     report = profile(fn, args, repeats=3, scopes=("env_step", "internal_model", "ppo"))
 
 ``report["ops"]`` lists the compiled program's ops (fusions, library calls) by device time per call,
-each with its named-scope path from the HLO metadata; ``report["scopes"]`` sums them by the first of
-``scopes`` on that path (``jax.named_scope`` in the code; the backward pass keeps the scope inside
-``transpose(jvp(...))``; a fusion carries the scope of its root op). The trace is the Chrome-format ``*.trace.json.gz`` that ``jax.profiler``
-writes beside its xplane, so nothing beyond jax is needed to read it. On a GPU the ops are the device
-plane's "XLA Ops" line (kernel time); on a CPU they are the host thunks, which run on several threads
-at once, so their sum can exceed the wall time.
+each with its named-scope path from the HLO metadata. ``report["scopes"]`` sums them by the first of
+``scopes`` on that path (``jax.named_scope`` in the code). The backward pass keeps the scope inside
+``transpose(jvp(...))``, and a fusion carries the scope of its root op.
+
+The trace is the Chrome-format ``*.trace.json.gz`` that ``jax.profiler`` writes beside its xplane, so
+nothing beyond jax is needed to read it. On a GPU the ops are the device plane's "XLA Ops" line
+(kernel time). On a CPU they are the host thunks, which run on several threads at once, so their sum
+can exceed the wall time.
 """
 
 from __future__ import annotations
