@@ -18,17 +18,17 @@ and writes them all to ``--out`` as JSON. See `piploco.profiling` for how the tr
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 
 from piploco.config import EnvConfig, PlannerConfig, RandomizationConfig, TerrainConfig
 from piploco.env import Go1Env
 from piploco.profiling import format_report, profile
+
+sys.path.insert(0, str(Path(__file__).parent))  # the benchmark scripts beside this one build the targets
 
 ENV_SCOPES = ("physics", "perturb", "kinematics", "rewards", "auto_reset", "observe")
 TRAIN_SCOPES = ("env_step", "act", "gae", "internal_model", "ppo", "optimizer")
@@ -50,22 +50,16 @@ def env_target(envs: int, terrain: str, steps: int):
 
 
 def train_target(envs: int, steps: int, variant: str):
-    from piploco.train import PRESETS
+    from bench_train import config  # the paper preset at these sizes, as the training benchmark builds it
+
     from piploco.trainer import Trainer
 
-    cfg = PRESETS["paper"]
-    cfg = dataclasses.replace(
-        cfg,
-        ppo=dataclasses.replace(cfg.ppo, num_envs=envs, num_steps=steps),
-        model=dataclasses.replace(cfg.model, variant=variant),
-    )
-    trainer = Trainer(cfg)
+    trainer = Trainer(config(envs, steps, variant))
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-    return (lambda ts: trainer.iteration(ts)), (ts,), TRAIN_SCOPES
+    return trainer.iteration, (ts,), TRAIN_SCOPES
 
 
 def planner_target(batch: int):
-    sys.path.insert(0, str(Path(__file__).parent))
     from bench_planner import inputs, make
 
     planner, params, _ = make(PlannerConfig())
@@ -109,7 +103,6 @@ def main() -> None:
             Path(args.out).write_text(json.dumps(out, indent=2))
         jax.clear_caches()
         del fn, fargs
-        jnp.zeros(()).block_until_ready()
 
 
 if __name__ == "__main__":
