@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import sys
 import time
 
 import jax
@@ -140,7 +141,12 @@ def main() -> None:
 def save(path, rows) -> None:
     if path:
         with open(path, "w") as f:
-            json.dump({"device": jax.devices()[0].device_kind, "jax": jax.__version__, "rows": rows}, f, indent=2)
+            meta = {
+                "device": jax.devices()[0].device_kind,
+                "jax": jax.__version__,
+                "command": " ".join(["python", *sys.argv]),
+            }
+            json.dump(meta | {"rows": rows}, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import json
 import re
+import sys
 import time
 from collections.abc import Sequence
 
@@ -181,6 +182,7 @@ def main() -> None:
         if args.out:
             with open(args.out, "w") as f:
                 out = {"device": dev.device_kind, "backend": jax.default_backend(), "jax": jax.__version__}
+                out["command"] = " ".join(["python", *sys.argv])
                 out.update(matmul_tflops={k: v / 1e12 for k, v in peaks.items()}, precision_error=errors, rows=rows)
                 json.dump(out, f, indent=2)
 

@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import sys
 import time
 
 import jax
@@ -185,7 +186,15 @@ def main() -> None:
         if args.out:
             with open(args.out, "w") as f:
                 json.dump(
-                    {"device": dev.device_kind, "jax": jax.__version__, "envs": args.envs, "rows": rows}, f, indent=2
+                    {
+                        "device": dev.device_kind,
+                        "jax": jax.__version__,
+                        "command": " ".join(["python", *sys.argv]),
+                        "envs": args.envs,
+                    }
+                    | {"rows": rows},
+                    f,
+                    indent=2,
                 )
 
     if not args.no_brax:  # brax first: a run cut short still has the baseline every ratio needs

@@ -17,8 +17,8 @@ constrained MPPI planner (Table I sizes; joint limits with a 0.1 rad margin and 
 target), the Dreamer's cloned policy alone, and the PPO expert actor. Writes ``<tag>.json`` (per
 controller: achieved velocities over the last half, optimized commands, roll/pitch extremes,
 steps near a joint limit, falls, survival for the step-down, the planner's diagnostics, and the
-commands the model was trained on) and ``<tag>.png``. A bad run directory or checkpoint gives one
-line and exit code 2.
+commands the model was trained on; the planner's settings as ``planner_config``) and ``<tag>.png``.
+A bad run directory or checkpoint gives one line and exit code 2.
 """
 
 from __future__ import annotations
@@ -184,6 +184,13 @@ def main() -> None:
         default=0.0,
         help="ramp every controller's target from rest at this rate (command units per second: m/s^2, rad/s^2); 0: off",
     )
+    ap.add_argument(
+        "--tilt-guard",
+        type=float,
+        default=-1.0,
+        help="apply a plan only if its dreamed peak abs roll and pitch exceed the policy plan's by at most this "
+        "(rad; negative: off)",
+    )
     ap.add_argument("--max-roll-pitch", type=float, default=0.3, help="the roll / pitch constraint bound (rad)")
     ap.add_argument(
         "--max-pitch", type=float, default=None, help="a separate pitch bound (rad; default: --max-roll-pitch)"
@@ -232,6 +239,7 @@ def run(args) -> None:
         model_error_gate=args.model_error_gate,
         feasible_only=args.feasible_only,
         constraint_offset=args.constraint_offset,
+        tilt_guard=args.tilt_guard,
         command_low=(-2.5, -2.5, -1.5),
         command_high=(2.5, 2.5, 1.5),
     )
@@ -274,7 +282,7 @@ def run(args) -> None:
     if args.terrain == "step_down":
         result["step_height"] = args.step_height
     result["device"] = jax.devices()[0].device_kind
-    result["planner"] = dataclasses.asdict(pcfg)
+    result["planner_config"] = dataclasses.asdict(pcfg)  # "planner" is the planner controller's results
     result["trained_commands"] = trained_commands(args.run_dir, read_config(args.run_dir))
     result["command"] = " ".join(["python", *sys.argv])
     result["command_ramp_per_s"] = args.command_ramp

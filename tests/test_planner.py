@@ -23,6 +23,7 @@ from piploco.planner import (
     load_exported,
     rank_elites,
     roll_pitch_bounds,
+    tilt,
 )
 
 A_STAR = jnp.array([1.0, -0.5])
@@ -420,3 +421,24 @@ def test_constraint_offset_tightens_the_bounds_by_the_last_prediction_error():
     off = Planner(QUAD, 2, dataclasses.replace(cfg, constraint_offset=0.0), constraints=[cap], set_command=ident)
     action, _, _, _ = jax.jit(off.plan)(None, state, state.predicted.at[3].add(0.3), jnp.zeros(3), key)
     assert float(action[0]) > 0.35  # without it the dream alone decides
+
+
+def test_tilt_guard_applies_only_plans_that_dream_no_higher_peak_than_the_policy():
+    """QUAD's plan writes a* = (1, -0.5) into o[3:5]; the zero policy plan writes 0 there."""
+    cfg = PlannerConfig(num_samples=256, num_elites=16, tilt_guard=0.0, **SMALL)
+    with pytest.raises(ConfigError, match="guard"):
+        Planner(QUAD, 2, cfg, set_command=ident)
+    guard = lambda o: jnp.abs(o[3:4])  # noqa: E731
+    action, cmd, _, info = _plan(Planner(QUAD, 2, cfg, set_command=ident, guard=guard))
+    assert not bool(info["used_plan"])  # the plan's dreamed peak ~1 > the policy's 0: the policy acts
+    np.testing.assert_array_equal(np.asarray(action), 0.0)
+    np.testing.assert_array_equal(np.asarray(cmd), 0.0)
+    loose = Planner(QUAD, 2, dataclasses.replace(cfg, tilt_guard=1.5), set_command=ident, guard=guard)
+    action, _, _, info = _plan(loose)
+    assert bool(info["used_plan"]) and float(action[0]) > 0.8  # within the margin: the plan acts
+    untouched = Planner(QUAD, 2, cfg, set_command=ident, guard=lambda o: jnp.abs(o[5:6]))
+    assert bool(_plan(untouched)[3]["used_plan"])  # a quantity the plan does not raise
+    # The Go1 guard: abs roll and pitch from the projected gravity.
+    layout = ObsLayout()
+    o = jnp.zeros(layout.size).at[layout.gravity].set(jnp.array([-np.sin(0.2), np.sin(0.1), -1.0]))
+    np.testing.assert_allclose(tilt(layout)(o), [np.arctan(np.sin(0.1)), np.arctan(np.sin(0.2))], rtol=1e-5)

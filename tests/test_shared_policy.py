@@ -68,6 +68,7 @@ def test_extreme_command_script_runs_the_planner_on_one_robot(shared_run, tmp_pa
     assert p["falls"] == 0 and 0 <= p["used_plan_mean"] <= 1 and p["n_feasible_mean"] >= 0
     assert {"elite_policy_share_mean", "policy_gap_mean", "advantage_mean"} <= set(p)
     assert out["trained_commands"]["vx_range"] == [-1.0, 1.0]
+    assert out["planner_config"]["num_samples"] > 0 and "tilt_guard" in out["planner_config"]
     assert "plan used" in res.stdout and "trained on" in res.stdout
 
 

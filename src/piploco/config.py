@@ -602,6 +602,13 @@ class PlannerConfig:
     standard disturbance estimate of offset-free MPC: where the model has just under-predicted a
     roll or a joint angle, the bounds bind that much earlier. The dynamics, reward and value still
     see the plain dream. 0 turns it off; it needs the Planner's ``obs_size``."""
+    tilt_guard: float = -1.0
+    """If >= 0: apply the plan only if the peak of each guarded quantity over its dream (the
+    Planner's ``guard``; `deploy.make_planner` guards abs(roll) and abs(pitch)) exceeds the
+    noise-free policy plan's peak by at most this; otherwise the policy acts (the fallback). A
+    relative test between two dreams of one model, so a bias the model has in both cancels: the
+    planner may trade tracking and joint margins for nothing the model sees as a worse tilt than
+    the policy's. Negative (default) turns it off."""
     sample_output: bool = False
     """Return an action sampled from N(mu, sigma) (the paper); False (default) returns the mean."""
     unroll: bool = False
@@ -631,6 +638,7 @@ class PlannerConfig:
             and self.constraint_offset >= 0,
             "planner.command_weight, action_prior, trust_region, model_error_gate and constraint_offset must be >= 0",
         )
+        require(math.isfinite(self.tilt_guard), f"planner.tilt_guard must be finite, got {self.tilt_guard}")
         require(
             len(self.command_low) == 3 and len(self.command_high) == 3,
             "planner.command_low / command_high need 3 values (vx, vy, wz)",

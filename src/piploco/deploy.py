@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from piploco.config import EnvConfig
 from piploco.env import Go1Env
 from piploco.go1.obs import ObsLayout, roll_pitch
-from piploco.planner import Constraint, ModelFns, Planner, PlannerConfig
+from piploco.planner import Constraint, ModelFns, Planner, PlannerConfig, tilt
 from piploco.policy import Policy
 
 
@@ -70,6 +70,7 @@ def make_planner(policy: Policy, config: PlannerConfig | None = None, constraint
     kw = {"set_command": layout.set_command, "set_last_action": layout.set_last_action} | kw
     kw.setdefault("tracking_scales", tracking_scales(policy))
     kw.setdefault("obs_size", policy.obs_size)
+    kw.setdefault("guard", tilt(layout))
     return Planner(dreamer_fns(policy), policy.action_size, config, constraints=constraints, **kw)
 
 

@@ -70,12 +70,22 @@ def joint_velocity_limits(layout: ObsLayout, max_qd: float = 20.0) -> Constraint
     return c
 
 
+def tilt(layout: ObsLayout) -> Callable[[jax.Array], jax.Array]:
+    """o -> [abs(roll), abs(pitch)] from the projected gravity: the default ``guard``."""
+
+    def g(o):
+        return jnp.abs(jnp.stack(roll_pitch(o[layout.gravity])))
+
+    return g
+
+
 def roll_pitch_bounds(layout: ObsLayout, max_roll: float = 0.3, max_pitch: float = 0.3) -> Constraint:
     """|roll| <= max_roll and |pitch| <= max_pitch (rad), from the projected gravity."""
 
+    abs_tilt, bound = tilt(layout), jnp.asarray([max_roll, max_pitch], jnp.float32)
+
     def c(o, a, nu):
-        roll, pitch = roll_pitch(o[layout.gravity])
-        return jnp.stack([jnp.abs(roll) - max_roll, jnp.abs(pitch) - max_pitch])
+        return abs_tilt(o) - bound
 
     return c
 
@@ -116,6 +126,8 @@ class Planner:
     action taken into a dreamed next observation (`ObsLayout` has both; None leaves o as it is).
     ``tracking_scales`` (lin, ang) are the per-step weights of the env's two tracking rewards, in
     the model's reward units (the run's reward scales times dt); the command governor uses them.
+    ``guard(o) -> [G]``: quantities whose dreamed peak the plan may not raise above the policy
+    plan's by more than ``tilt_guard`` (`tilt` gives abs roll and pitch).
     """
 
     def __init__(
@@ -131,9 +143,13 @@ class Planner:
         set_last_action: Callable[[jax.Array, jax.Array], jax.Array] | None = None,
         tracking_scales: tuple[float, float] = (0.0, 0.0),
         obs_size: int | None = None,
+        guard: Callable[[jax.Array], jax.Array] | None = None,
     ):
         config = config or PlannerConfig()
         config.validate()
+        if config.tilt_guard >= 0 and guard is None:
+            raise ConfigError("planner.tilt_guard needs the Planner's guard (make_planner passes abs roll and pitch)")
+        self.guard = guard
         for name in ("model_error_gate", "constraint_offset"):
             if getattr(config, name) > 0 and obs_size is None:
                 raise ConfigError(f"planner.{name} needs the Planner's obs_size (make_planner passes it)")
@@ -349,6 +365,9 @@ class Planner:
             use_plan = no_worse & (ret[0] > ret[1] + cfg.fallback_margin)
         if cfg.feasible_only:  # no plan the model deems safe: the policy acts
             use_plan = use_plan & (viol[0] <= cfg.constraint_budget)
+        if cfg.tilt_guard >= 0:  # no higher dreamed peak of a guarded quantity than the policy plan's
+            peaks = jnp.max(jax.vmap(jax.vmap(self.guard))(dreams[:, 1:]), axis=1)  # [2, G]
+            use_plan = use_plan & jnp.all(peaks[0] <= peaks[1] + cfg.tilt_guard)
         if cfg.model_error_gate > 0:  # plan only where the model has just been right
             use_plan = use_plan & (model_error <= cfg.model_error_gate)
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]
