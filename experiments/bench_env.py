@@ -141,12 +141,8 @@ def main() -> None:
 def save(path, rows) -> None:
     if path:
         with open(path, "w") as f:
-            meta = {
-                "device": jax.devices()[0].device_kind,
-                "jax": jax.__version__,
-                "command": " ".join(["python", *sys.argv]),
-            }
-            json.dump(meta | {"rows": rows}, f, indent=2)
+            device, command = jax.devices()[0].device_kind, " ".join(["python", *sys.argv])
+            json.dump({"device": device, "jax": jax.__version__, "command": command, "rows": rows}, f, indent=2)
 
 
 if __name__ == "__main__":

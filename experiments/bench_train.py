@@ -191,8 +191,8 @@ def main() -> None:
                         "jax": jax.__version__,
                         "command": " ".join(["python", *sys.argv]),
                         "envs": args.envs,
-                    }
-                    | {"rows": rows},
+                        "rows": rows,
+                    },
                     f,
                     indent=2,
                 )
