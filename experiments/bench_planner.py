@@ -1,6 +1,6 @@
 """Planner benchmark: latency (median, p99) and plans/s of the jitted constrained MPPI.
 
-    python experiments/bench_planner.py [--batches 1 64 256 1024 4096] [--precision default highest]
+    python experiments/bench_planner.py [--batches 1 64 256 1024 4096] [--precision default highest bfloat16]
                                         [--other-batches 1 4096] [--sweep] [--unroll] [--repeats 30]
                                         [--out FILE]
 
@@ -73,11 +73,24 @@ def timed(fn, *args, repeats: int, warm: list | None = None) -> np.ndarray:
     return np.asarray(out)
 
 
+BF16 = "bfloat16"
+"""``--precision bfloat16``: the planner's ``compute_dtype='bfloat16'`` (weights and activations),
+against the bfloat16 matmul peak; 'default' and 'highest' are float32 matmul precisions."""
+
+
+def _setting(cfg: PlannerConfig, precision: str) -> tuple[PlannerConfig, str]:
+    """(planner config, matmul precision) of a ``--precision`` value."""
+    if precision == BF16:
+        return dataclasses.replace(cfg, compute_dtype=BF16), "default"
+    return cfg, precision
+
+
 def matmul_rate(precision: str, n: int = 8192) -> float:
-    """Measured dense float32 matmul FLOP/s at ``precision`` (n x n times n x n)."""
-    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
-    b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32)
-    with jax.default_matmul_precision(precision):
+    """Measured dense matmul FLOP/s at ``precision`` (n x n times n x n; float32, bfloat16 for 'bfloat16')."""
+    dtype = jnp.bfloat16 if precision == BF16 else jnp.float32
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), dtype)
+    b = jax.random.normal(jax.random.PRNGKey(1), (n, n), dtype)
+    with jax.default_matmul_precision(_setting(PlannerConfig(), precision)[1]):
         f = jax.jit(lambda x, y: x @ y)
         t = timed(f, a, b, repeats=10)
     return 2 * n**3 / float(np.median(t))
@@ -115,11 +128,12 @@ def kernel_count(plan, *args) -> int:
 
 
 def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: float) -> dict:
+    cfg, matmul = _setting(cfg, precision)
     planner, params, flops = make(cfg)
     plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))
     args = inputs(planner, batch)
     warm: list = []
-    with jax.default_matmul_precision(precision):
+    with jax.default_matmul_precision(matmul):
         t = timed(plan, params, *args, repeats=repeats, warm=warm)
         kernels = kernel_count(plan, params, *args)
     med = float(np.median(t))
@@ -145,11 +159,12 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
 def precision_error(cfg: PlannerConfig, precision: str, batch: int = 64) -> float:
     """Max |first action| difference between ``precision`` and float32 ('highest') plans, same keys."""
     planner, params, _ = make(cfg)
-    plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))
     args = inputs(planner, batch)
     with jax.default_matmul_precision("highest"):
-        ref = plan(params, *args)[0]
-    with jax.default_matmul_precision(precision):
+        ref = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))(params, *args)[0]
+    cfg, matmul = _setting(cfg, precision)
+    planner = make(cfg)[0]
+    with jax.default_matmul_precision(matmul):
         got = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))(params, *args)[0]
     return float(jnp.max(jnp.abs(ref - got)))
 
@@ -157,7 +172,7 @@ def precision_error(cfg: PlannerConfig, precision: str, batch: int = 64) -> floa
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 256, 1024, 4096])
-    p.add_argument("--precision", nargs="+", default=["default", "highest"])
+    p.add_argument("--precision", nargs="+", default=["default", "highest"], choices=["default", "highest", BF16])
     p.add_argument("--other-batches", type=int, nargs="+", default=None, help="batches for the 2nd+ precision")
     p.add_argument("--sweep", action="store_true")
     p.add_argument("--unroll", action="store_true", help="also time PlannerConfig(unroll=True)")

@@ -191,6 +191,12 @@ def main() -> None:
         help="apply a plan only if its dreamed peak abs roll and pitch exceed the policy plan's by at most this "
         "(rad; negative: off)",
     )
+    ap.add_argument(
+        "--planner-dtype",
+        choices=["float32", "bfloat16"],
+        default="float32",
+        help="the planner's networks' weights and activations (PlannerConfig.compute_dtype)",
+    )
     ap.add_argument("--max-roll-pitch", type=float, default=0.3, help="the roll / pitch constraint bound (rad)")
     ap.add_argument(
         "--max-pitch", type=float, default=None, help="a separate pitch bound (rad; default: --max-roll-pitch)"
@@ -240,6 +246,7 @@ def run(args) -> None:
         feasible_only=args.feasible_only,
         constraint_offset=args.constraint_offset,
         tilt_guard=args.tilt_guard,
+        compute_dtype=args.planner_dtype,
         command_low=(-2.5, -2.5, -1.5),
         command_high=(2.5, 2.5, 1.5),
     )

@@ -11,7 +11,7 @@ profile)
 planner)
   # PLANNER_ARGS / PLANNER_T shorten the run for a call that also trains.
   timeout ${PLANNER_T:-240} python3 experiments/bench_planner.py ${PLANNER_ARGS:---batches 1 64 256 1024 4096 \
-    --precision default highest --other-batches 1 4096 --unroll} --repeats 20 --out "$OUT/bench_planner.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner.log"
+    --precision default highest bfloat16 --other-batches 1 4096 --unroll} --repeats 20 --out "$OUT/bench_planner.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner.log"
   tail -12 "$OUT/bench_planner.log"; pack
   # Batch-1 latency with XLA's CUDA-graph command buffers extended to loops.
   [ "${CMDBUF:-1}" = 1 ] && XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL timeout 90 python3 experiments/bench_planner.py \

@@ -615,6 +615,10 @@ class PlannerConfig:
     """Unroll the horizon and iteration loops (lax.scan unroll=H and N): one straight-line program
     with no device loop (a GPU while loop reads its condition back to the host every trip) and more
     fusion for XLA, at a longer compile; same numbers. For latency-bound single-robot planning."""
+    compute_dtype: str = "float32"
+    """The networks' weights and activations while planning: 'float32' or 'bfloat16' (the weights
+    cast once per call; every network's input cast to it and its output back to float32, so the
+    dreamed state, the residual dynamics update, returns and sampling stay float32)."""
 
     def validate(self) -> None:
         require(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
@@ -629,6 +633,10 @@ class PlannerConfig:
         require(self.init_std > 0 and self.command_std >= 0 and self.policy_noise >= 0, "planner stds must be >= 0")
         require(
             self.warm_start in ("policy", "shift"), f"planner.warm_start: 'policy' or 'shift', not {self.warm_start!r}"
+        )
+        require(
+            self.compute_dtype in ("float32", "bfloat16"),
+            f"planner.compute_dtype: 'float32' or 'bfloat16', not {self.compute_dtype!r}",
         )
         require(
             self.command_weight >= 0

@@ -115,7 +115,11 @@ class InternalModel:
         return params
 
     def _apply(self, params, name, x):
-        return self.nets[name][0].apply(params[name], x)
+        """One network on x, computed in its weights' dtype (float32, or bfloat16 where a planner
+        casts them) and returned in x's."""
+        p = params[name]
+        dtype = jax.tree.leaves(p)[0].dtype
+        return self.nets[name][0].apply(p, x.astype(dtype)).astype(x.dtype)
 
     # ---- the Dreamer's pure functions -----------------------------------------------------------
     def velocity(self, params, history: jax.Array) -> jax.Array:

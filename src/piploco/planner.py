@@ -312,6 +312,7 @@ class Planner:
         lo, hi = self.action_bounds
         c_lo, c_hi = jnp.asarray(cfg.command_low, jnp.float32), jnp.asarray(cfg.command_high, jnp.float32)
         target = jnp.asarray(target_command, jnp.float32)
+        params = self.cast_params(params)
         anchor = self.policy_rollout(params, obs, target, jnp.zeros((H, A)))
         error = self.prediction_error(state, obs)
         # Its mean square, the command slots aside (0 before the first plan or without an ``obs_size``).
@@ -393,6 +394,13 @@ class Planner:
         predicted = info["dream"][1] if self.obs_size is not None else state.predicted
         new_state = PlanState(shift(mean), shift(std), cmd_mean, cmd_std, jnp.ones((), bool), predicted)
         return action, command, new_state, info
+
+    def cast_params(self, params):
+        """The model's floating-point parameters in ``compute_dtype`` (unchanged for float32)."""
+        if self.cfg.compute_dtype == "float32":
+            return params
+        dtype = jnp.dtype(self.cfg.compute_dtype)
+        return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
 
     def _no_policy(self):
         return jnp.zeros((0, 3)), jnp.zeros((0, self.cfg.horizon, self.action_size))
