@@ -138,6 +138,7 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
         kernels = kernel_count(plan, params, *args)
     med = float(np.median(t))
     rate = flops * batch / med
+    stats = jax.devices()[0].memory_stats() or {}  # None on the CPU
     return {
         "batch": batch,
         "samples": cfg.num_samples,
@@ -153,6 +154,8 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
         "us_per_model_step": 1e6 * med / (cfg.iterations * cfg.horizon),
         "hlo_kernels": kernels,
         "warmup_s": warm[0],
+        # The device's peak bytes in use so far in this process (monotone over the rows; GPU only).
+        "peak_memory_gib": stats.get("peak_bytes_in_use", float("nan")) / 2**30,
     }
 
 

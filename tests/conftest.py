@@ -19,7 +19,14 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "gpu: needs a GPU (skipped on CPU)")
 
 
+# The longest files first: pytest-xdist (`-n 2 --dist loadfile`, pyproject's addopts) hands whole files
+# to its two workers in this order, so the long ones do not start last and finish alone.
+FIRST = ("test_training.py", "test_notebooks.py", "test_parallel.py", "test_shared_policy.py")
+
+
 def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(FIRST)))  # stable: the order within a file is kept
     if jax.default_backend() != "gpu":
         skip = pytest.mark.skip(reason="GPU-scale check; no GPU here")
         for item in items:
