@@ -14,6 +14,18 @@ from piploco.env import Go1Env
 
 NUM = 4
 
+FAST_COMPILE = "--xla_backend_optimization_level=0"
+"""XLA_FLAGS for the child processes (scripts, notebook kernels) whose programs run a handful of steps:
+there LLVM's optimizations cost more compile time than they save (test_parallel 102 -> 73 s, the
+notebooks 165 -> 131 s on a 2-core AMD EPYC). Not for this process: the learning test's training
+runs twice as long unoptimized."""
+
+
+def fast_compile_env(**extra: str) -> dict[str, str]:
+    """os.environ for a child process with `FAST_COMPILE` added to its XLA_FLAGS, plus ``extra``."""
+    flags = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), FAST_COMPILE, extra.pop("XLA_FLAGS", "")) if f)
+    return dict(os.environ, **extra, XLA_FLAGS=flags)
+
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "gpu: needs a GPU (skipped on CPU)")

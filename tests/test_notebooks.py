@@ -8,6 +8,8 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
+from .conftest import fast_compile_env
+
 NB = Path(__file__).resolve().parent.parent / "notebooks"
 
 
@@ -22,6 +24,7 @@ def _outputs(nb) -> str:
 
 
 def test_quickstart_then_planning(tmp_path, monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", fast_compile_env()["XLA_FLAGS"])  # the kernels inherit it
     run_dir = tmp_path / "quick"
     monkeypatch.setenv("PIPLOCO_NB_ITERS", "4")
     monkeypatch.setenv("PIPLOCO_NB_RUN_DIR", str(run_dir))

@@ -16,6 +16,8 @@ from piploco.checkpoint import load_policy
 from piploco.config import PRETRAINED, PRETRAINED_RUN, ConfigError, TrainConfig
 from piploco.evaluate import EvalConfig, evaluate
 
+from .conftest import fast_compile_env
+
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "extreme_command.py"
 
 
@@ -50,7 +52,9 @@ def test_extreme_command_script_runs_the_planner_on_one_robot(shared_run, tmp_pa
     target = [1.0, 0.5, 0.2]
     args = ["--target", *map(str, target), "--seconds", "0.08", "--controllers", "planner", "--out", str(tmp_path)]
     npz = tmp_path / "records.npz"
-    res = subprocess.run([*cmd, *args, "--records", str(npz)], capture_output=True, text=True, timeout=900)
+    res = subprocess.run(
+        [*cmd, *args, "--records", str(npz)], capture_output=True, text=True, timeout=900, env=fast_compile_env()
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     rec = dict(np.load(npz))
     T, obs = 4, 45
@@ -82,7 +86,9 @@ def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path):
         [str(tmp_path / "missing")],
         [str(shared_run), "--command-ramp", "-1"],
     ):
-        res = subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=300)
+        res = subprocess.run(
+            [sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=300, env=fast_compile_env()
+        )
         lines = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]
         assert res.returncode == 2 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr[-1500:]
 
