@@ -130,5 +130,5 @@ def test_bfloat16_planner_moves_the_first_action_less_than_resampling_does(share
     assert a16.dtype == jnp.float32
     chex.assert_tree_all_finite(a16)
     rms = lambda x, y: float(jnp.mean(jnp.sqrt(jnp.mean(jnp.square(x - y), -1))))  # noqa: E731
-    # Measured on a 2-core Intel Xeon (jax 0.10.2): bfloat16 vs float32 0.10, key 0 vs key 1 0.16.
+    # Measured on a 2-core AMD EPYC (jax 0.10.2): bfloat16 vs float32 0.10, key 0 vs key 1 0.16.
     assert rms(a16, a32) < rms(a32_other, a32), (rms(a16, a32), rms(a32_other, a32))
