@@ -78,11 +78,15 @@ BF16 = "bfloat16"
 against the bfloat16 matmul peak; 'default' and 'highest' are float32 matmul precisions."""
 
 
+def _matmul_precision(precision: str) -> str:
+    """The jax matmul precision of a ``--precision`` value (bfloat16 operands need none above default)."""
+    return "default" if precision == BF16 else precision
+
+
 def _setting(cfg: PlannerConfig, precision: str) -> tuple[PlannerConfig, str]:
     """(planner config, matmul precision) of a ``--precision`` value."""
-    if precision == BF16:
-        return dataclasses.replace(cfg, compute_dtype=BF16), "default"
-    return cfg, precision
+    planner_cfg = dataclasses.replace(cfg, compute_dtype=BF16) if precision == BF16 else cfg
+    return planner_cfg, _matmul_precision(precision)
 
 
 def matmul_rate(precision: str, n: int = 8192) -> float:
@@ -90,7 +94,7 @@ def matmul_rate(precision: str, n: int = 8192) -> float:
     dtype = jnp.bfloat16 if precision == BF16 else jnp.float32
     a = jax.random.normal(jax.random.PRNGKey(0), (n, n), dtype)
     b = jax.random.normal(jax.random.PRNGKey(1), (n, n), dtype)
-    with jax.default_matmul_precision(_setting(PlannerConfig(), precision)[1]):
+    with jax.default_matmul_precision(_matmul_precision(precision)):
         f = jax.jit(lambda x, y: x @ y)
         t = timed(f, a, b, repeats=10)
     return 2 * n**3 / float(np.median(t))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -9,12 +10,15 @@ from pathlib import Path
 
 import chex
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from piploco.checkpoint import load_policy
-from piploco.config import PRETRAINED, PRETRAINED_RUN, ConfigError, TrainConfig
+from piploco.config import PRETRAINED, PRETRAINED_RUN, ConfigError, PlannerConfig, TrainConfig
+from piploco.deploy import layout_of, make_planner
 from piploco.evaluate import EvalConfig, evaluate
+from piploco.planner import joint_position_limits
 
 from .conftest import fast_compile_env
 
@@ -98,14 +102,6 @@ def test_bfloat16_planner_moves_the_first_action_less_than_resampling_does(share
     comes back in float32, and with the same key its first action is closer to the float32 plan's
     than the float32 planner's own first actions under two keys are to each other (the tolerance:
     the sampling noise). Observations: the cloned policy dreamed from standing under (2, 2, 0.5)."""
-    import dataclasses
-
-    import jax.numpy as jnp
-
-    from piploco.config import PlannerConfig
-    from piploco.deploy import layout_of, make_planner
-    from piploco.planner import joint_position_limits
-
     policy, weights = load_policy(shared_run)
     params, layout, im = weights["params"]["im"], layout_of(policy), policy.im
     target = jnp.array([2.0, 2.0, 0.5])
@@ -122,11 +118,11 @@ def test_bfloat16_planner_moves_the_first_action_less_than_resampling_does(share
     f32, bf16 = (make_planner(policy, dataclasses.replace(cfg, compute_dtype=d), cons) for d in ("float32", "bfloat16"))
     assert "bf16" in str(jax.make_jaxpr(bf16.plan)(params, bf16.init_state(), obs[0], target, jax.random.PRNGKey(0)))
 
-    def first_actions(planner, seed):
+    def first_actions(planner, seeds):  # one compile per planner, every seed through it
         plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, None, 0, None, None)))
-        return plan(params, planner.init_state(), obs, target, jax.random.PRNGKey(seed))[0]
+        return [plan(params, planner.init_state(), obs, target, jax.random.PRNGKey(s))[0] for s in seeds]
 
-    a32, a32_other, a16 = first_actions(f32, 0), first_actions(f32, 1), first_actions(bf16, 0)
+    (a32, a32_other), (a16,) = first_actions(f32, (0, 1)), first_actions(bf16, (0,))
     assert a16.dtype == jnp.float32
     chex.assert_tree_all_finite(a16)
     rms = lambda x, y: float(jnp.mean(jnp.sqrt(jnp.mean(jnp.square(x - y), -1))))  # noqa: E731
