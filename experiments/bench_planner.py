@@ -100,12 +100,18 @@ def matmul_rate(precision: str, n: int = 8192) -> float:
     return 2 * n**3 / float(np.median(t))
 
 
-def make(cfg: PlannerConfig, hidden=(512, 256, 128)):
+def make(cfg: PlannerConfig, hidden=(512, 256, 128), heads: str = "stacked"):
+    """The planner over a random NLM Dreamer; ``heads`` 'stacked': the dynamics and reward networks
+    in one batched matmul per layer (`InternalModel.dynamics_reward`, what `deploy.dreamer_fns`
+    ships), 'separate': one network after the other."""
     im = InternalModel(ModelConfig(variant="nlm", hidden=hidden), OBS, ACT)
     params = im.init(jax.random.PRNGKey(0))
     layout = ObsLayout()
     cons = [joint_position_limits(layout), roll_pitch_bounds(layout), command_bounds([-2, -2, -1], [2, 2, 1])]
-    planner = Planner(ModelFns(im.dynamics, im.reward, im.value, im.policy), ACT, cfg, cons, layout.set_command)
+    fns = ModelFns(im.dynamics, im.reward, im.value, im.policy)
+    if heads == "stacked":
+        fns = fns._replace(prepare=im.stack_heads, dynamics_reward=im.dynamics_reward)
+    planner = Planner(fns, ACT, cfg, cons, layout.set_command)
     sizes = {
         "dynamics": (OBS + ACT, *hidden, OBS),
         "reward": (OBS + ACT, *hidden, 1),
@@ -131,9 +137,9 @@ def kernel_count(plan, *args) -> int:
     return len(KERNEL.findall(plan.lower(*args).compile().as_text()))
 
 
-def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: float) -> dict:
+def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: float, heads: str = "stacked") -> dict:
     cfg, matmul = _setting(cfg, precision)
-    planner, params, flops = make(cfg)
+    planner, params, flops = make(cfg, heads=heads)
     plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))
     args = inputs(planner, batch)
     warm: list = []
@@ -149,6 +155,7 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
         "horizon": cfg.horizon,
         "unroll": cfg.unroll,
         "precision": precision,
+        "heads": heads,
         "median_ms": 1e3 * med,
         "p99_ms": 1e3 * float(np.percentile(t, 99)),
         "plans_per_s": batch / med,
@@ -185,6 +192,14 @@ def main() -> None:
     p.add_argument("--unroll", action="store_true", help="also time PlannerConfig(unroll=True)")
     p.add_argument("--unroll-batches", type=int, nargs="+", default=[1, 1024])
     p.add_argument("--no-precision-error", action="store_true")
+    p.add_argument(
+        "--separate-heads-batches",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also time these batches with the dynamics and reward networks applied one after the other (the "
+        "A/B of the stacked heads; first precision)",
+    )
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--out", default=None)
     args = p.parse_args()
@@ -227,6 +242,8 @@ def main() -> None:
                     peaks[args.precision[0]],
                 )
             )
+    for b in args.separate_heads_batches:
+        add(bench(base, b, args.precision[0], args.repeats, peaks[args.precision[0]], heads="separate"))
     if args.sweep:
         prec = args.precision[0]
         for b in (1, 1024):
@@ -235,13 +252,16 @@ def main() -> None:
             for h in (5, 20):
                 add(bench(dataclasses.replace(base, horizon=h), b, prec, args.repeats, peaks[prec]))
     head = f"{'batch':>6} {'M':>5} {'H':>3} {'precision':>9} {'median ms':>10} {'p99 ms':>8} "
-    head += f"{'plans/s':>10} {'TFLOP/s':>8} {'peak %':>7} {'us/step':>8} {'kernels':>7}"
+    head += f"{'plans/s':>10} {'TFLOP/s':>8} {'peak %':>7} {'us/step':>8} {'kernels':>7}  variant"
     print("\n" + head)
     for r in rows:
+        flags = (("unrolled", r["unroll"]), ("separate-heads", r["heads"] != "stacked"))
+        variant = " ".join(v for v, on in flags if on)
         print(
             f"{r['batch']:>6} {r['samples']:>5} {r['horizon']:>3} {r['precision']:>9} {r['median_ms']:>10.3f} "
             f"{r['p99_ms']:>8.3f} {r['plans_per_s']:>10,.0f} {r['tflop_per_s']:>8.2f} "
             f"{100 * r['fraction_of_matmul_peak']:>6.1f}% {r['us_per_model_step']:>8.1f} {r['hlo_kernels']:>7}"
+            f"  {variant}"
         )
 
 

@@ -192,6 +192,11 @@ def main() -> None:
         "(rad; negative: off)",
     )
     ap.add_argument(
+        "--guard-samples",
+        action="store_true",
+        help="with --tilt-guard: rank every candidate by the guard too (its excess counts as a violation)",
+    )
+    ap.add_argument(
         "--planner-dtype",
         choices=["float32", "bfloat16"],
         default="float32",
@@ -246,6 +251,7 @@ def run(args) -> None:
         feasible_only=args.feasible_only,
         constraint_offset=args.constraint_offset,
         tilt_guard=args.tilt_guard,
+        guard_samples=args.guard_samples,
         compute_dtype=args.planner_dtype,
         command_low=(-2.5, -2.5, -1.5),
         command_high=(2.5, 2.5, 1.5),

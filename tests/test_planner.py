@@ -181,6 +181,28 @@ def test_batched_dream_equals_per_candidate_evaluation():
     assert float(jnp.max(viol)) > 0  # the comparison covers constraint values, not only zeros
 
 
+def test_stacked_dynamics_and_reward_heads_plan_as_the_separate_networks_do():
+    """`InternalModel.dynamics_reward` on `stack_heads` params (one batched matmul per layer for both
+    networks, what `deploy.dreamer_fns` plans with) equals `dynamics` and `reward`, and so does the plan."""
+    im = InternalModel(ModelConfig(variant="nlm", hidden=(32, 16)), 45, 12)
+    params = jax.tree.map(lambda x: x + 0.05 * jnp.sign(x), im.init(jax.random.PRNGKey(0)))  # nonzero biases
+    ks = jax.random.split(jax.random.PRNGKey(1), 2)
+    o, a = 0.3 * jax.random.normal(ks[0], (5, 45)), jax.random.normal(ks[1], (5, 12))
+    o_next, r = jax.vmap(im.dynamics_reward, in_axes=(None, 0, 0))(im.stack_heads(params), o, a)
+    np.testing.assert_allclose(o_next, jax.vmap(im.dynamics, in_axes=(None, 0, 0))(params, o, a), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(r, jax.vmap(im.reward, in_axes=(None, 0, 0))(params, o, a), rtol=1e-5, atol=1e-5)
+    assert float(jnp.std(r)) > 1e-3  # the reward column is not the padding
+    layout = ObsLayout()
+    cfg = PlannerConfig(horizon=4, iterations=2, num_samples=32, num_policy_samples=4, num_elites=8)
+    separate = ModelFns(im.dynamics, im.reward, im.value, im.policy)
+    stacked = separate._replace(prepare=im.stack_heads, dynamics_reward=im.dynamics_reward)
+    obs, target, key = jnp.zeros(45).at[8].set(-1.0), jnp.array([1.0, 0.5, 0.2]), jax.random.PRNGKey(2)
+    planners = [Planner(f, 12, cfg, [joint_position_limits(layout)], layout.set_command) for f in (separate, stacked)]
+    out = [jax.jit(pl.plan)(params, pl.init_state(), obs, target, key) for pl in planners]
+    np.testing.assert_allclose(out[0][0], out[1][0], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(out[0][3]["return"], out[1][3]["return"], rtol=1e-4, atol=1e-4)
+
+
 # ---- closed loop on toy models with exact dynamics and known answers (issue: planner vs policy) --------
 def _closed_loop(planner, params, true_step, obs0, target, steps, seed=0):
     """Plan, apply, step the true dynamics; returns per-step (obs, action, command, info)."""
@@ -436,6 +458,17 @@ def test_tilt_guard_applies_only_plans_that_dream_no_higher_peak_than_the_policy
     loose = Planner(QUAD, 2, dataclasses.replace(cfg, tilt_guard=1.5), set_command=ident, guard=guard)
     action, _, _, info = _plan(loose)
     assert bool(info["used_plan"]) and float(action[0]) > 0.8  # within the margin: the plan acts
+    # Ranked by the guard, the search keeps |a0| <= 0.5 (the policy's 0 plus the margin): the
+    # constrained optimum (0.5, -0.5), which the final guard accepts.
+    searched = Planner(
+        QUAD, 2, dataclasses.replace(cfg, tilt_guard=0.5, guard_samples=True), set_command=ident, guard=guard
+    )
+    action, _, _, info = _plan(searched)
+    assert bool(info["used_plan"]) and 0.35 < float(action[0]) <= 0.5 and float(action[1]) < -0.1
+    gated = Planner(QUAD, 2, dataclasses.replace(cfg, tilt_guard=0.5), set_command=ident, guard=guard)
+    assert not bool(_plan(gated)[3]["used_plan"])  # searched without it, the plan (a0 ~ 1) is rejected
+    with pytest.raises(ConfigError, match="guard_samples"):
+        PlannerConfig(guard_samples=True).validate()
     untouched = Planner(QUAD, 2, cfg, set_command=ident, guard=lambda o: jnp.abs(o[5:6]))
     assert bool(_plan(untouched)[3]["used_plan"])  # a quantity the plan does not raise
     # The Go1 guard: abs roll and pitch from the projected gravity.

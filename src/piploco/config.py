@@ -609,6 +609,12 @@ class PlannerConfig:
     relative test between two dreams of one model, so a bias the model has in both cancels: the
     planner may trade tracking and joint margins for nothing the model sees as a worse tilt than
     the policy's. Negative (default) turns it off."""
+    guard_samples: bool = False
+    """With ``tilt_guard`` >= 0: the guard also ranks every candidate in the search. A candidate whose
+    dreamed peak of a guarded quantity exceeds the noise-free policy plan's by more than
+    ``tilt_guard`` counts the excess as a constraint violation (and pays lambda times it), so the
+    elites, and the plan, are drawn from candidates the final guard accepts rather than rejected
+    after the search. False (default): the guard only gates the final plan."""
     sample_output: bool = False
     """Return an action sampled from N(mu, sigma) (the paper); False (default) returns the mean."""
     unroll: bool = False
@@ -647,6 +653,9 @@ class PlannerConfig:
             "planner.command_weight, action_prior, trust_region, model_error_gate and constraint_offset must be >= 0",
         )
         require(math.isfinite(self.tilt_guard), f"planner.tilt_guard must be finite, got {self.tilt_guard}")
+        require(
+            not self.guard_samples or self.tilt_guard >= 0, "planner.guard_samples needs tilt_guard >= 0 (the margin)"
+        )
         require(
             len(self.command_low) == 3 and len(self.command_high) == 3,
             "planner.command_low / command_high need 3 values (vx, vy, wz)",

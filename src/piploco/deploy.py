@@ -55,7 +55,7 @@ def dreamer_fns(policy: Policy) -> ModelFns:
     im = policy.im
     if im.cfg.variant != "nlm":
         raise ValueError(f"the planner plans over the NLM Dreamer; this run trained {im.cfg.variant!r}")
-    return ModelFns(im.dynamics, im.reward, im.value, im.policy)
+    return ModelFns(im.dynamics, im.reward, im.value, im.policy, im.stack_heads, im.dynamics_reward)
 
 
 def tracking_scales(policy: Policy) -> tuple[float, float]:

@@ -147,6 +147,38 @@ class InternalModel:
     def reward(self, params, feat, action) -> jax.Array:
         return self._apply(params, "rew", jnp.concatenate([feat, action]))[0]
 
+    def stack_heads(self, params) -> dict:
+        """``params`` plus ``"dyn_rew"``: the dynamics and reward networks' layers side by side, for
+        `dynamics_reward`. The two share their input and hidden sizes, so layer 0 becomes one kernel
+        [in, 2 h0] and every later layer one [2, h_i, h_i+1] stack (the reward's single output column
+        padded to the dynamics' width). The planner stacks once per call, outside its loops."""
+        d, r = params["dyn"]["params"], params["rew"]["params"]
+        last = len(self.cfg.hidden)
+        layers = []
+        for i in range(last + 1):
+            (kd, bd), (kr, br) = ((x[f"Dense_{i}"]["kernel"], x[f"Dense_{i}"]["bias"]) for x in (d, r))
+            if i == 0:
+                layers.append((jnp.concatenate([kd, kr], 1), jnp.concatenate([bd, br])))
+                continue
+            if i == last:
+                kr, br = jnp.pad(kr, ((0, 0), (0, kd.shape[1] - 1))), jnp.pad(br, (0, bd.shape[0] - 1))
+            layers.append((jnp.stack([kd, kr]), jnp.stack([bd, br])))
+        return {**params, "dyn_rew": layers}
+
+    def dynamics_reward(self, params, feat, action) -> tuple[jax.Array, jax.Array]:
+        """(`dynamics`, `reward`) of one (feat, action) through ``stack_heads``' layers: one batched
+        matmul per layer for both networks, half the planner's matmul launches per dreamed step."""
+        layers = (params if "dyn_rew" in params else self.stack_heads(params))["dyn_rew"]
+        k0, b0 = layers[0]
+        x = jnp.concatenate([feat, action])
+        h = jax.nn.elu((x.astype(k0.dtype) @ k0 + b0).reshape(2, -1))
+        for i, (k, b) in enumerate(layers[1:], 1):
+            h = jnp.einsum("gi,gij->gj", h, k) + b
+            if i < len(layers) - 1:
+                h = jax.nn.elu(h)
+        h = h.astype(feat.dtype)
+        return feat[: self.obs_size] + h[0], h[1, 0]
+
     def value(self, params, feat) -> jax.Array:
         return self._apply(params, "val", feat)[0]
 

@@ -37,6 +37,10 @@ class ModelFns(NamedTuple):
     reward: Callable  # (params, o, a) -> []
     value: Callable  # (params, o) -> []
     policy: Callable  # (params, o) -> a
+    # Optional: params -> params, run once per plan (e.g. `InternalModel.stack_heads`), and
+    # (params, o, a) -> (o', r) on those params, used instead of dynamics and reward in the search.
+    prepare: Callable | None = None
+    dynamics_reward: Callable | None = None
 
 
 @struct.dataclass
@@ -189,17 +193,26 @@ class Planner:
         err = self.set_command(obs, zero) - self.set_command(state.predicted, zero)
         return jnp.where(state.started, err, 0.0)
 
-    def policy_rollout(self, params, obs, nu, noise):
-        """Actions [H, A] of the cloned policy dreamed through the dynamics from ``obs`` under ``nu``."""
+    def policy_rollout(self, params, obs, nu, noise, dream=False):
+        """Actions [H, A] of the cloned policy dreamed through the dynamics from ``obs`` under ``nu``
+        (with ``dream``: and the dreamed o_{t+1..t+H} [H, obs])."""
         lo, hi = self.action_bounds
 
         def step(o, eps):
             o = self.set_command(o, nu)
             a = jnp.clip(self.fns.policy(params, o) + eps, lo, hi)
-            return self.set_last_action(self.fns.dynamics(params, o, a), a), a
+            o_next = self.set_last_action(self.fns.dynamics(params, o, a), a)
+            return o_next, (a, o_next)
 
-        _, actions = jax.lax.scan(step, obs, noise, unroll=self._unroll)
-        return actions
+        _, (actions, dreamed) = jax.lax.scan(step, obs, noise, unroll=self._unroll)
+        return (actions, dreamed) if dream else actions
+
+    def guard_excess(self, dreams: jax.Array, reference: jax.Array) -> jax.Array:
+        """sum_g max(peak_g - reference_g - tilt_guard, 0) per candidate: how far each dream's peak of
+        the guarded quantities over o_{t+1..t+H} (``dreams`` [n, H+1, obs]) rises above ``reference``
+        [G] (the policy plan's peaks) beyond the margin; 0 is what the tilt guard accepts."""
+        peaks = jnp.max(jax.vmap(jax.vmap(self.guard))(dreams[:, 1:]), axis=1)  # [n, G]
+        return jnp.sum(jnp.maximum(peaks - reference - self.cfg.tilt_guard, 0.0), -1)
 
     def governor(self, nu: jax.Array, target: jax.Array) -> jax.Array:
         """sum_k gamma^k r_track(nu vs target): the reward of tracking nu_tgt if nu were tracked
@@ -240,8 +253,12 @@ class Planner:
         nus = jnp.concatenate([cmds, p_cmds])
         set_cmd = jax.vmap(self.set_command)
         policy = jax.vmap(self.fns.policy, in_axes=(None, 0))
-        dynamics = jax.vmap(self.fns.dynamics, in_axes=(None, 0, 0))
-        reward = jax.vmap(self.fns.reward, in_axes=(None, 0, 0))
+        if self.fns.dynamics_reward is not None:
+            dyn_rew = jax.vmap(self.fns.dynamics_reward, in_axes=(None, 0, 0))
+        else:
+            dynamics = jax.vmap(self.fns.dynamics, in_axes=(None, 0, 0))
+            reward = jax.vmap(self.fns.reward, in_axes=(None, 0, 0))
+            dyn_rew = lambda p, o, a: (dynamics(p, o, a), reward(p, o, a))  # noqa: E731
         violation = jax.vmap(lambda o, a, nu: total_violation(self.constraints, o, a, nu))
 
         def step(carry, xs):
@@ -251,12 +268,13 @@ class Planner:
             with jax.named_scope("policy"):
                 a_pol = jnp.clip(policy(params, o[M:]) + eps, lo, hi)
             a = jnp.concatenate([a_given, a_pol])
+            with jax.named_scope("dynamics"):
+                o_model, r = dyn_rew(params, o, a)
+                o_next = set_cmd(jax.vmap(self.set_last_action)(o_model, a), nus)
             with jax.named_scope("reward"):
-                r = self.reward_weight * reward(params, o, a)
+                r = self.reward_weight * r
                 if self.extra_reward is not None:
                     r = r + jax.vmap(self.extra_reward)(o, a, nus)
-            with jax.named_scope("dynamics"):
-                o_next = set_cmd(jax.vmap(self.set_last_action)(dynamics(params, o, a), a), nus)
             with jax.named_scope("constraints"):
                 c = violation(o_next if offset is None else o_next + offset, a, nus)
             return (o_next, disc * cfg.gamma), (disc * r, disc * c, a_pol, o)
@@ -313,7 +331,11 @@ class Planner:
         c_lo, c_hi = jnp.asarray(cfg.command_low, jnp.float32), jnp.asarray(cfg.command_high, jnp.float32)
         target = jnp.asarray(target_command, jnp.float32)
         params = self.cast_params(params)
-        anchor = self.policy_rollout(params, obs, target, jnp.zeros((H, A)))
+        if self.fns.prepare is not None:
+            params = self.fns.prepare(params)
+        anchor, anchor_dream = self.policy_rollout(params, obs, target, jnp.zeros((H, A)), dream=True)
+        # The policy plan's dreamed peaks of the guarded quantities, for ranking candidates by the guard.
+        guard_ref = jnp.max(jax.vmap(self.guard)(anchor_dream), 0) if cfg.guard_samples else None
         error = self.prediction_error(state, obs)
         # Its mean square, the command slots aside (0 before the first plan or without an ``obs_size``).
         model_error = jnp.mean(jnp.square(error)) if self.obs_size is not None else jnp.zeros(())
@@ -327,7 +349,12 @@ class Planner:
             cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_c, (M, 3)), c_lo, c_hi)
             p_cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_pc, (P, 3)), c_lo, c_hi).at[0].set(cmd_mean)
             noise = (cfg.policy_noise * jax.random.normal(k_p, (P, H, A))).at[0].set(0.0)
-            ret, viol, acts, _ = self.evaluate_batch(params, obs, acts, cmds, p_cmds, noise, target, anchor, offset)
+            ret, viol, acts, dreams = self.evaluate_batch(
+                params, obs, acts, cmds, p_cmds, noise, target, anchor, offset
+            )
+            if guard_ref is not None:  # a dreamed tilt above the policy plan's counts as a violation
+                excess = self.guard_excess(dreams, guard_ref)
+                viol, ret = viol + excess, ret - cfg.constraint_weight * excess
             cmds = jnp.concatenate([cmds, p_cmds])
             ret = jnp.where(jnp.isfinite(ret), ret, -1e30)
             viol = jnp.where(jnp.isfinite(viol), viol, 1e30)
@@ -367,8 +394,8 @@ class Planner:
         if cfg.feasible_only:  # no plan the model deems safe: the policy acts
             use_plan = use_plan & (viol[0] <= cfg.constraint_budget)
         if cfg.tilt_guard >= 0:  # no higher dreamed peak of a guarded quantity than the policy plan's
-            peaks = jnp.max(jax.vmap(jax.vmap(self.guard))(dreams[:, 1:]), axis=1)  # [2, G]
-            use_plan = use_plan & jnp.all(peaks[0] <= peaks[1] + cfg.tilt_guard)
+            ref = jnp.max(jax.vmap(self.guard)(dreams[1, 1:]), 0)
+            use_plan = use_plan & (self.guard_excess(dreams[:1], ref)[0] <= 0)
         if cfg.model_error_gate > 0:  # plan only where the model has just been right
             use_plan = use_plan & (model_error <= cfg.model_error_gate)
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]
