@@ -195,23 +195,28 @@ class Planner:
 
     def policy_rollout(self, params, obs, nu, noise, dream=False):
         """Actions [H, A] of the cloned policy dreamed through the dynamics from ``obs`` under ``nu``
-        (with ``dream``: and the dreamed o_{t+1..t+H} [H, obs])."""
+        (with ``dream``: and the dreamed o_{t+1..t+H} [H, obs], ``nu`` in their command slots as in
+        `evaluate_batch`'s dreams)."""
         lo, hi = self.action_bounds
 
         def step(o, eps):
             o = self.set_command(o, nu)
             a = jnp.clip(self.fns.policy(params, o) + eps, lo, hi)
             o_next = self.set_last_action(self.fns.dynamics(params, o, a), a)
-            return o_next, (a, o_next)
+            return o_next, (a, self.set_command(o_next, nu))
 
         _, (actions, dreamed) = jax.lax.scan(step, obs, noise, unroll=self._unroll)
         return (actions, dreamed) if dream else actions
+
+    def guard_peaks(self, dreamed: jax.Array) -> jax.Array:
+        """Peaks [G] of the guarded quantities over dreamed observations [H, obs]."""
+        return jnp.max(jax.vmap(self.guard)(dreamed), 0)
 
     def guard_excess(self, dreams: jax.Array, reference: jax.Array) -> jax.Array:
         """sum_g max(peak_g - reference_g - tilt_guard, 0) per candidate: how far each dream's peak of
         the guarded quantities over o_{t+1..t+H} (``dreams`` [n, H+1, obs]) rises above ``reference``
         [G] (the policy plan's peaks) beyond the margin; 0 is what the tilt guard accepts."""
-        peaks = jnp.max(jax.vmap(jax.vmap(self.guard))(dreams[:, 1:]), axis=1)  # [n, G]
+        peaks = jax.vmap(self.guard_peaks)(dreams[:, 1:])  # [n, G]
         return jnp.sum(jnp.maximum(peaks - reference - self.cfg.tilt_guard, 0.0), -1)
 
     def governor(self, nu: jax.Array, target: jax.Array) -> jax.Array:
@@ -334,8 +339,9 @@ class Planner:
         if self.fns.prepare is not None:
             params = self.fns.prepare(params)
         anchor, anchor_dream = self.policy_rollout(params, obs, target, jnp.zeros((H, A)), dream=True)
-        # The policy plan's dreamed peaks of the guarded quantities, for ranking candidates by the guard.
-        guard_ref = jnp.max(jax.vmap(self.guard)(anchor_dream), 0) if cfg.guard_samples else None
+        # The policy plan's dreamed peaks of the guarded quantities: the one reference of the tilt guard,
+        # in the search (guard_samples) and on the final plan.
+        guard_ref = self.guard_peaks(anchor_dream) if cfg.tilt_guard >= 0 else None
         error = self.prediction_error(state, obs)
         # Its mean square, the command slots aside (0 before the first plan or without an ``obs_size``).
         model_error = jnp.mean(jnp.square(error)) if self.obs_size is not None else jnp.zeros(())
@@ -352,7 +358,7 @@ class Planner:
             ret, viol, acts, dreams = self.evaluate_batch(
                 params, obs, acts, cmds, p_cmds, noise, target, anchor, offset
             )
-            if guard_ref is not None:  # a dreamed tilt above the policy plan's counts as a violation
+            if cfg.guard_samples:  # a dreamed tilt above the policy plan's counts as a violation
                 excess = self.guard_excess(dreams, guard_ref)
                 viol, ret = viol + excess, ret - cfg.constraint_weight * excess
             cmds = jnp.concatenate([cmds, p_cmds])
@@ -394,8 +400,7 @@ class Planner:
         if cfg.feasible_only:  # no plan the model deems safe: the policy acts
             use_plan = use_plan & (viol[0] <= cfg.constraint_budget)
         if cfg.tilt_guard >= 0:  # no higher dreamed peak of a guarded quantity than the policy plan's
-            ref = jnp.max(jax.vmap(self.guard)(dreams[1, 1:]), 0)
-            use_plan = use_plan & (self.guard_excess(dreams[:1], ref)[0] <= 0)
+            use_plan = use_plan & (self.guard_excess(dreams[:1], guard_ref)[0] <= 0)
         if cfg.model_error_gate > 0:  # plan only where the model has just been right
             use_plan = use_plan & (model_error <= cfg.model_error_gate)
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]
