@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import shutil
 import tarfile
+import tempfile
 from pathlib import Path
 
 import jax
@@ -11,8 +14,17 @@ import pytest
 
 from piploco.config import EnvConfig, RandomizationConfig, TerrainConfig
 from piploco.env import Go1Env
+from piploco.train import PRESETS
 
 NUM = 4
+
+# One persistent compilation cache for the run's workers and child processes: a program two tests build
+# alike compiles once, e.g. the evaluation rollout of the bundled policy and of the shared checkpoint it
+# came from. A fresh folder per run (made where pytest starts, before the xdist workers, which inherit
+# the variable; removed at the end), so nothing carries over between runs.
+JAX_CACHE = os.environ.setdefault("PIPLOCO_TEST_JAX_CACHE", tempfile.mkdtemp(prefix="piploco-tests-jax-"))
+jax.config.update("jax_compilation_cache_dir", JAX_CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 FAST_COMPILE = "--xla_backend_optimization_level=0"
 """XLA_FLAGS for the child processes (scripts, notebook kernels) whose programs run a handful of steps:
@@ -21,19 +33,48 @@ notebooks 165 -> 131 s on a 2-core AMD EPYC). Not for this process: the learning
 runs twice as long unoptimized."""
 
 
+FAST_OPTIONS = {"xla_backend_optimization_level": 0}
+"""The same trade for one program in this process: the tests' own jitted functions (env steps, plans)
+run a few calls each, so they compile with `fast_jit`. The training programs (the learning test) keep
+XLA's default optimization."""
+
+
+def fast_jit(fn, **kw):
+    """``jax.jit(fn, **kw)`` compiled with `FAST_OPTIONS`."""
+    return jax.jit(fn, compiler_options=FAST_OPTIONS, **kw)
+
+
 def fast_compile_env(**extra: str) -> dict[str, str]:
     """os.environ for a child process with `FAST_COMPILE` added to its XLA_FLAGS, plus ``extra``."""
     flags = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), FAST_COMPILE, extra.pop("XLA_FLAGS", "")) if f)
-    return dict(os.environ, **extra, XLA_FLAGS=flags)
+    cache = {"JAX_COMPILATION_CACHE_DIR": JAX_CACHE, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "2"}
+    return dict(os.environ, **cache, **extra, XLA_FLAGS=flags)
 
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "gpu: needs a GPU (skipped on CPU)")
 
 
-# The longest files first: pytest-xdist (`-n 2 --dist loadfile`, pyproject's addopts) hands whole files
-# to its two workers in this order, so the long ones do not start last and finish alone.
-FIRST = ("test_training.py", "test_notebooks.py", "test_parallel.py", "test_shared_policy.py")
+def pytest_unconfigure(config):
+    if not hasattr(config, "workerinput"):  # the process that made the cache folder, after its workers
+        shutil.rmtree(JAX_CACHE, ignore_errors=True)
+
+
+# The files in the order the two workers take them (`-n 2 --dist loadfile --no-loadscope-reorder`,
+# pyproject's addopts; without --no-loadscope-reorder, xdist would order files by their number of tests):
+# the longest first, so that none starts last and finishes alone. Measured on a 2-core AMD EPYC
+# (session 15): training 380 s, the notebooks 240, env 250, planner 230, shared policy 170.
+FIRST = (
+    "test_training.py",
+    "test_notebooks.py",
+    "test_env.py",
+    "test_planner.py",
+    "test_shared_policy.py",
+    "test_parallel.py",
+    "test_internal_model.py",
+    "test_variants.py",
+    "test_reproduce.py",
+)
 
 
 def pytest_collection_modifyitems(config, items):
@@ -49,8 +90,8 @@ def pytest_collection_modifyitems(config, items):
 class Jitted:
     def __init__(self, env: Go1Env):
         self.env = env
-        self.reset = jax.jit(jax.vmap(env.reset))
-        self.step = jax.jit(jax.vmap(env.step))
+        self.reset = fast_jit(jax.vmap(env.reset))
+        self.step = fast_jit(jax.vmap(env.step))
 
     def fresh(self, seed: int = 0, n: int = NUM):
         return self.reset(jax.random.split(jax.random.PRNGKey(seed), n))
@@ -91,3 +132,23 @@ def shared_run(tmp_path_factory):
     with tarfile.open(SHARED_POLICY) as tar:
         tar.extractall(root, filter="data")
     return root / "nlm"
+
+
+def tiny_train_config(run_dir, **kw):
+    """The small Go1 run of the training tests: the cpu preset with 32 robots, 64-unit networks, the
+    internal model's horizon 2; 40 iterations over 4 vmapped seeds, logged and checkpointed every 10."""
+    cfg = PRESETS["cpu"]
+    ppo = dataclasses.replace(cfg.ppo, num_envs=32, actor_hidden=(64, 64), critic_hidden=(64, 64))
+    model = dataclasses.replace(cfg.model, horizon=2, hidden=(64, 64))
+    base = dict(
+        ppo=ppo,
+        model=model,
+        num_iterations=40,
+        log_every=10,
+        checkpoint_every=10,
+        run_dir=str(run_dir),
+        num_seeds=4,
+        progress=False,
+        tensorboard=False,
+    )
+    return dataclasses.replace(cfg, **(base | kw))

@@ -16,7 +16,7 @@ from piploco.config import ConfigError, EnvConfig, RandomizationConfig, TerrainC
 from piploco.env import PRIVILEGED_EXTRA, Go1Env
 from piploco.go1 import constants as C
 
-from .conftest import NUM
+from .conftest import NUM, fast_jit
 
 
 def test_shapes_dtypes_and_no_recompile(randomized):
@@ -98,7 +98,7 @@ def test_mjx_matches_mujoco_c(nominal):
     mujoco.mj_resetDataKeyframe(m, d, 0)
     d.qpos[2] = 0.35
     dx = mjx.put_data(m, d)
-    step = jax.jit(lambda md, tau: mjx.step(env.mjx_model, md.replace(ctrl=tau)))
+    step = fast_jit(lambda md, tau: mjx.step(env.mjx_model, md.replace(ctrl=tau)))
     kp, kd = env.config.kp, env.config.kd
     for _ in range(40):
         tau = np.clip(kp * (C.NOMINAL_Q - d.qpos[7:]) - kd * d.qvel[6:], -C.TORQUE_LIMIT, C.TORQUE_LIMIT)
@@ -198,7 +198,7 @@ def test_only_the_high_velocity_group_draws_from_the_widened_range(randomized):
     fast = np.abs(high[:, 0]) >= 1.0
     assert np.all(high[fast, 1] == 0.0) and np.any(high[~fast, 1] != 0.0)  # HIMLoco zeroes vy above 1 m/s
     groups = np.asarray(randomized.fresh(n=NUM).task.high_vel)
-    many = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 2000)).task.high_vel
+    many = fast_jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 2000)).task.high_vel
     assert groups.dtype == bool and 0.17 < float(np.mean(np.asarray(many))) < 0.23
 
 
@@ -224,7 +224,8 @@ def test_curriculum_statistics_accumulate_per_episode(randomized):
 def test_command_curriculum_widens_once_per_episode_length_when_both_groups_pass(randomized):
     env, cfg = randomized.env, randomized.env.config
     task = randomized.fresh(n=6).task.replace(high_vel=jnp.array([True, True, False, False, False, False]))
-    check = jax.jit(lambda t: env.update_curriculum(randomized.fresh(n=6).replace(task=t), {}).task)
+    six = randomized.fresh(n=6)
+    check = fast_jit(lambda t: env.update_curriculum(six.replace(task=t), {}).task)
 
     def with_stats(scores, counts, steps):
         return task.replace(curriculum=jnp.stack([jnp.array(scores), jnp.array(counts), jnp.full(6, steps)], -1))
@@ -352,7 +353,7 @@ def test_full_collision_env_terminates_on_trunk_contact():
         max_tilt_cos=0.01,
     )
     env = Go1Env(cfg)
-    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    reset, step = fast_jit(jax.vmap(env.reset)), fast_jit(jax.vmap(env.step))
     s = reset(jax.random.split(jax.random.PRNGKey(0), 2))
     half = np.deg2rad(85.0) / 2
     quat = jnp.array([[np.cos(half), np.sin(half), 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
@@ -442,7 +443,7 @@ def test_base_height_reads_himlocos_region_under_the_trunk():
         randomization=RandomizationConfig(enabled=False),
     )
     env = Go1Env(cfg)
-    s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    s = fast_jit(env.reset)(jax.random.PRNGKey(0))
     # 0.5 m before the edge: the 1.6 m scan reaches over the drop, the 0.3 x 0.4 m region does not.
     origin = np.asarray(env.terrain.origins[0, 0])
     qpos = s.pipeline_state.qpos.at[0].set(origin[0] + 0.5).at[1].set(origin[1]).at[2].set(0.45 + 0.3)

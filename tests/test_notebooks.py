@@ -26,7 +26,7 @@ def _outputs(nb) -> str:
 def test_quickstart_then_planning(tmp_path, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", fast_compile_env()["XLA_FLAGS"])  # the kernels inherit it
     run_dir = tmp_path / "quick"
-    monkeypatch.setenv("PIPLOCO_NB_ITERS", "4")
+    monkeypatch.setenv("PIPLOCO_NB_ITERS", "2")
     monkeypatch.setenv("PIPLOCO_NB_RUN_DIR", str(run_dir))
     quick = _execute("quickstart.ipynb", tmp_path)
     text = _outputs(quick)

@@ -26,6 +26,8 @@ from piploco.planner import (
     tilt,
 )
 
+from .conftest import fast_jit
+
 A_STAR = jnp.array([1.0, -0.5])
 # Linear dynamics (o' = o with the action written into o[3:5]) and a quadratic reward peaked at A_STAR.
 QUAD = ModelFns(
@@ -41,7 +43,7 @@ ident = lambda o, nu: o  # noqa: E731
 
 def _plan(planner, key=0, obs=None):
     obs = jnp.zeros(8) if obs is None else obs
-    return jax.jit(planner.plan)(None, planner.init_state(), obs, jnp.zeros(3), jax.random.PRNGKey(key))
+    return fast_jit(planner.plan)(None, planner.init_state(), obs, jnp.zeros(3), jax.random.PRNGKey(key))
 
 
 def test_first_action_approaches_the_optimum_as_samples_grow():
@@ -49,7 +51,7 @@ def test_first_action_approaches_the_optimum_as_samples_grow():
     for m in (8, 512):
         cfg = PlannerConfig(num_samples=m, num_elites=min(8, m), **SMALL)
         pl = Planner(QUAD, 2, cfg, set_command=ident)
-        plan = jax.jit(jax.vmap(pl.plan, in_axes=(None, None, None, None, 0)))  # 8 seeds, one compile
+        plan = fast_jit(jax.vmap(pl.plan, in_axes=(None, None, None, None, 0)))  # 8 seeds, one compile
         keys = jax.random.split(jax.random.PRNGKey(0), 8)
         actions = plan(None, pl.init_state(), jnp.zeros(8), jnp.zeros(3), keys)[0]
         errs.append(float(jnp.mean(jnp.linalg.norm(actions - A_STAR, axis=-1))))
@@ -79,7 +81,7 @@ def test_all_infeasible_still_finite():
 def test_determinism_no_recompile_and_warm_start_shift():
     cfg = PlannerConfig(num_samples=32, num_elites=8, **SMALL)
     pl = Planner(QUAD, 2, cfg, set_command=ident)
-    plan = jax.jit(pl.plan)
+    plan = fast_jit(pl.plan)
     s0 = pl.init_state()
     a1, _, s1, info1 = plan(None, s0, jnp.zeros(8), jnp.zeros(3), jax.random.PRNGKey(3))
     a2, _, _, _ = plan(None, s0, jnp.zeros(8), jnp.zeros(3), jax.random.PRNGKey(3))
@@ -98,8 +100,8 @@ def test_vmapped_batch_equals_per_robot_calls():
     obs = jax.random.normal(jax.random.PRNGKey(0), (n, 8))
     keys = jax.random.split(jax.random.PRNGKey(1), n)
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), pl.init_state())
-    acts, _, _, _ = jax.jit(jax.vmap(pl.plan, in_axes=(None, 0, 0, 0, 0)))(None, states, obs, jnp.zeros((n, 3)), keys)
-    single = jax.jit(pl.plan)
+    acts, _, _, _ = fast_jit(jax.vmap(pl.plan, in_axes=(None, 0, 0, 0, 0)))(None, states, obs, jnp.zeros((n, 3)), keys)
+    single = fast_jit(pl.plan)
     for i in range(n):
         a, _, _, _ = single(None, pl.init_state(), obs[i], jnp.zeros(3), keys[i])
         np.testing.assert_allclose(acts[i], a, rtol=1e-4, atol=1e-5)
@@ -115,7 +117,7 @@ def test_on_the_nlm_dreamer_with_deployment_constraints_and_export():
     pl = Planner(fns, 12, cfg, constraints=cons, set_command=layout.set_command)
     obs = jnp.zeros(45).at[8].set(-1.0)  # upright: projected gravity z = -1
     target = jnp.array([2.0, 2.0, 0.5])
-    action, cmd, state, info = jax.jit(pl.plan)(params, pl.init_state(), obs, target, jax.random.PRNGKey(0))
+    action, cmd, state, info = fast_jit(pl.plan)(params, pl.init_state(), obs, target, jax.random.PRNGKey(0))
     assert action.shape == (12,) and cmd.shape == (3,) and info["dream"].shape == (5, 45)
     blob = export_planner(pl, params)
     out = load_exported(blob)(pl.init_state(), obs, target, jax.random.PRNGKey(0))
@@ -169,7 +171,7 @@ def test_batched_dream_equals_per_candidate_evaluation():
     acts = 0.5 * jax.random.normal(ks[1], (6, 4, 12))
     cmds, p_cmds = jax.random.normal(ks[2], (6, 3)), jax.random.normal(ks[3], (3, 3))
     noise = 0.1 * jax.random.normal(ks[4], (3, 4, 12))
-    ret, viol, all_acts, dreams = jax.jit(pl.evaluate_batch)(params, obs, acts, cmds, p_cmds, noise)
+    ret, viol, all_acts, dreams = fast_jit(pl.evaluate_batch)(params, obs, acts, cmds, p_cmds, noise)
     p_acts = jax.vmap(pl.policy_rollout, in_axes=(None, None, 0, 0))(params, obs, p_cmds, noise)
     np.testing.assert_allclose(all_acts[6:], p_acts, rtol=1e-5, atol=1e-5)  # bounds (+-10) not reached
     ref = jax.vmap(pl.evaluate, in_axes=(None, None, 0, 0))(
@@ -198,7 +200,7 @@ def test_stacked_dynamics_and_reward_heads_plan_as_the_separate_networks_do():
     stacked = separate._replace(prepare=im.stack_heads, dynamics_reward=im.dynamics_reward)
     obs, target, key = jnp.zeros(45).at[8].set(-1.0), jnp.array([1.0, 0.5, 0.2]), jax.random.PRNGKey(2)
     planners = [Planner(f, 12, cfg, [joint_position_limits(layout)], layout.set_command) for f in (separate, stacked)]
-    out = [jax.jit(pl.plan)(params, pl.init_state(), obs, target, key) for pl in planners]
+    out = [fast_jit(pl.plan)(params, pl.init_state(), obs, target, key) for pl in planners]
     np.testing.assert_allclose(out[0][0], out[1][0], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(out[0][3]["return"], out[1][3]["return"], rtol=1e-4, atol=1e-4)
 
@@ -214,7 +216,7 @@ def _closed_loop(planner, params, true_step, obs0, target, steps, seed=0):
         return (true_step(obs, action), st), (obs, action, command, info)
 
     keys = jax.random.split(jax.random.PRNGKey(seed), steps)
-    return jax.jit(lambda: jax.lax.scan(step, (obs0, planner.init_state()), keys)[1])()
+    return fast_jit(lambda: jax.lax.scan(step, (obs0, planner.init_state()), keys)[1])()
 
 
 def _policy_loop(policy, set_command, true_step, obs0, target, steps):
@@ -386,7 +388,7 @@ def test_limit_cycle_gait_planner_return_is_close_to_the_policy(value_noise, rat
 def test_diagnostics_in_info():
     target = jnp.array([1.0, 0.0, 0.0])
     pl = Planner(LAG, 3, PlannerConfig(**TOY), set_command=set_nu, tracking_scales=LAG_W)
-    _, _, _, info = jax.jit(pl.plan)(None, pl.init_state(), jnp.zeros(6), target, jax.random.PRNGKey(0))
+    _, _, _, info = fast_jit(pl.plan)(None, pl.init_state(), jnp.zeros(6), target, jax.random.PRNGKey(0))
     for k in ("n_feasible", "elite_policy_share", "policy_gap", "command", "used_plan"):
         assert k in info and np.all(np.isfinite(np.asarray(info[k], np.float32)))
     assert 0.0 <= float(info["elite_policy_share"]) <= 1.0 and int(info["n_feasible"]) == 128 + 8
@@ -397,7 +399,7 @@ def test_model_error_gate_falls_back_where_the_model_was_just_wrong():
     with pytest.raises(ConfigError, match="obs_size"):
         Planner(QUAD, 2, cfg, set_command=ident)
     pl = Planner(QUAD, 2, cfg, set_command=ident, obs_size=8)
-    plan = jax.jit(pl.plan)
+    plan = fast_jit(pl.plan)
     key = jax.random.PRNGKey(0)
     action, _, state, info = plan(None, pl.init_state(), jnp.zeros(8), jnp.zeros(3), key)
     assert bool(info["used_plan"]) and float(info["model_error"]) == 0.0  # nothing predicted yet
@@ -433,7 +435,7 @@ def test_constraint_offset_tightens_the_bounds_by_the_last_prediction_error():
     with pytest.raises(ConfigError, match="obs_size"):
         Planner(QUAD, 2, cfg, constraints=[cap], set_command=ident)
     pl = Planner(QUAD, 2, cfg, constraints=[cap], set_command=ident, obs_size=8)
-    plan = jax.jit(pl.plan)
+    plan = fast_jit(pl.plan)
     key = jax.random.PRNGKey(0)
     action, _, state, _ = plan(None, pl.init_state(), jnp.zeros(8), jnp.zeros(3), key)
     assert 0.35 < float(action[0]) <= 0.53  # nothing predicted yet: the plain bound
@@ -441,7 +443,7 @@ def test_constraint_offset_tightens_the_bounds_by_the_last_prediction_error():
     action, _, _, info = plan(None, state, state.predicted.at[3].add(0.3), jnp.zeros(3), key)
     assert 0.05 < float(action[0]) <= 0.23 and int(info["n_feasible"]) > 0
     off = Planner(QUAD, 2, dataclasses.replace(cfg, constraint_offset=0.0), constraints=[cap], set_command=ident)
-    action, _, _, _ = jax.jit(off.plan)(None, state, state.predicted.at[3].add(0.3), jnp.zeros(3), key)
+    action, _, _, _ = fast_jit(off.plan)(None, state, state.predicted.at[3].add(0.3), jnp.zeros(3), key)
     assert float(action[0]) > 0.35  # without it the dream alone decides
 
 

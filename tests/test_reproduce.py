@@ -3,18 +3,24 @@
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import reproduce  # noqa: E402
 
+from .conftest import fast_compile_env  # noqa: E402
+
 TINY = ["--preset", "cpu", "--robots", "4", "--iterations", "2", "--seeds", "2", "--log-every", "1"]
 
 
 def test_reproduce_writes_the_tables_and_curves_and_reuses_finished_cells(tmp_path):
     args = TINY + ["--what", "table2", "--variants", "nlm", "--horizons", "1", "--out", str(tmp_path)]
-    assert reproduce.main(args) == 0
+    # The training in a child process, whose programs (two iterations of four robots) compile unoptimized
+    script = Path(reproduce.__file__)
+    res = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, env=fast_compile_env())
+    assert res.returncode == 0, res.stderr[-2000:]
     out = json.loads((tmp_path / "reproduce.json").read_text())
     p = out["protocol"]
     assert (p["kind"], p["robots"], p["iterations"], p["seeds"], p["steps"]) == ("reduced", 4, 2, 2, 24)

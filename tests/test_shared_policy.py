@@ -23,6 +23,8 @@ from piploco.planner import joint_position_limits
 from .conftest import fast_compile_env
 
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "extreme_command.py"
+WALK = EvalConfig(run_dir=PRETRAINED, num_envs=1, seconds=5.0, settle_s=1.0, randomization="off")
+"""1 robot, flat ground, nominal dynamics, 5 s"""
 
 
 def test_gpu_checkpoint_loads_and_evaluates_on_the_cpu(shared_run):
@@ -33,8 +35,10 @@ def test_gpu_checkpoint_loads_and_evaluates_on_the_cpu(shared_run):
     assert policy.config.model.variant == "nlm"
     assert policy.config.env.barrier_bounds == "urdf"  # its config predates the field: what it trained with
     assert weights["params"]["im"]["dyn"]["params"]["Dense_0"]["kernel"].shape[-1] == 512
-    out = evaluate(EvalConfig(run_dir=str(shared_run), num_envs=2, seconds=0.4, settle_s=0.0))
-    assert np.isfinite(out["mjx"]["lin_rmse"]) and out["mjx"]["robots"] == 2
+    # The bundled policy is this checkpoint's: the same evaluation (and program: conftest's cache) walks.
+    chex.assert_trees_all_equal(weights, load_policy(PRETRAINED)[1])
+    out = evaluate(dataclasses.replace(WALK, run_dir=str(shared_run)))["mjx"]
+    assert out["fall_rate"] == 0.0 and out["lin_rmse"] < 0.5, out
 
 
 def test_the_bundled_policy_walks_on_the_cpu():
@@ -42,8 +46,7 @@ def test_the_bundled_policy_walks_on_the_cpu():
     assert (PRETRAINED_RUN / "TRAINED.md").is_file()
     _, weights = load_policy(PRETRAINED)
     chex.assert_tree_all_finite(weights)
-    ev = EvalConfig(run_dir=PRETRAINED, num_envs=1, seconds=5.0, settle_s=1.0, randomization="off")
-    out = evaluate(ev)["mjx"]
+    out = evaluate(WALK)["mjx"]
     assert out["fall_rate"] == 0.0 and out["robots"] == 1
     assert out["lin_rmse"] < 0.5, out  # it tracks its commands: it walks, not merely stands
     with pytest.raises(ConfigError, match="bundled pretrained"):  # nothing trains into the package
@@ -80,7 +83,14 @@ def test_extreme_command_script_runs_the_planner_on_one_robot(shared_run, tmp_pa
     assert "plan used" in res.stdout and "trained on" in res.stdout
 
 
-def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path):
+def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path, monkeypatch, capsys):
+    """The script's own main (in this process: a subprocess per case only adds imports): exit status 2
+    and one "error:" line for each bad input, raised before anything compiles."""
+    sys.path.insert(0, str(SCRIPT.parent))
+    try:
+        import extreme_command
+    finally:
+        sys.path.remove(str(SCRIPT.parent))
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "config.json").write_text((shared_run / "config.json").read_text())  # no checkpoints
@@ -90,11 +100,12 @@ def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path):
         [str(tmp_path / "missing")],
         [str(shared_run), "--command-ramp", "-1"],
     ):
-        res = subprocess.run(
-            [sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=300, env=fast_compile_env()
-        )
-        lines = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]
-        assert res.returncode == 2 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr[-1500:]
+        monkeypatch.setattr(sys, "argv", [str(SCRIPT), *args])
+        with pytest.raises(SystemExit) as exit_:
+            extreme_command.main()
+        err = capsys.readouterr().err
+        lines = [ln for ln in err.splitlines() if ln.startswith("error:")]
+        assert exit_.value.code == 2 and len(lines) == 1 and "Traceback" not in err, err[-1500:]
 
 
 def test_bfloat16_planner_moves_the_first_action_less_than_resampling_does(shared_run):
@@ -119,7 +130,7 @@ def test_bfloat16_planner_moves_the_first_action_less_than_resampling_does(share
     assert "bf16" in str(jax.make_jaxpr(bf16.plan)(params, bf16.init_state(), obs[0], target, jax.random.PRNGKey(0)))
 
     def first_actions(planner, seeds):  # one compile per planner, every seed through it
-        plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, None, 0, None, None)))
+        plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, None, 0, None, None)))  # matmul-bound: optimized
         return [plan(params, planner.init_state(), obs, target, jax.random.PRNGKey(s))[0] for s in seeds]
 
     (a32, a32_other), (a16,) = first_actions(f32, (0, 1)), first_actions(bf16, (0,))

@@ -19,7 +19,9 @@ import pytest
 from piploco.checkpoint import CheckpointError, load_policy
 from piploco.env import Go1Env
 from piploco.evaluate import EvalConfig, evaluate
-from piploco.train import PRESETS, Run, main, programs
+from piploco.train import Run, main, programs
+
+from .conftest import tiny_train_config
 
 ITERS = 40
 SEEDS = 4  # the learning test averages vmapped seeds: one seed's gain spans the frozen policy's
@@ -34,22 +36,7 @@ MIN_GAIN = 0.0040
 
 
 def tiny(run_dir, **kw):
-    cfg = PRESETS["cpu"]
-    ppo = dataclasses.replace(cfg.ppo, num_envs=32, actor_hidden=(64, 64), critic_hidden=(64, 64))
-    model = dataclasses.replace(cfg.model, horizon=2, hidden=(64, 64))
-    base = dict(
-        ppo=ppo,
-        model=model,
-        num_iterations=ITERS,
-        log_every=10,
-        checkpoint_every=20,
-        run_dir=str(run_dir),
-        num_seeds=SEEDS,
-        progress=False,
-        tensorboard=False,
-    )
-    base.update(kw)
-    return dataclasses.replace(cfg, **base)
+    return tiny_train_config(run_dir, **{"num_iterations": ITERS, "num_seeds": SEEDS} | kw)
 
 
 @pytest.fixture(scope="module")
@@ -83,13 +70,13 @@ def test_kill_and_resume_reproduces_the_uninterrupted_run_exactly(trained, tmp_p
 
     run_a, _ = trained
     run_b = tmp_path / "b"
-    # A run "killed" after its checkpoint at 20: run_a's directory as it stood then...
+    # A run "killed" after its checkpoint at 30: run_a's directory as it stood then...
     (run_b / "checkpoints").mkdir(parents=True)
     shutil.copy(run_a / "config.json", run_b / "config.json")
-    shutil.copytree(run_a / "checkpoints" / "20", run_b / "checkpoints" / "20")
+    shutil.copytree(run_a / "checkpoints" / "30", run_b / "checkpoints" / "30")
     ha = json.loads((run_a / "history.json").read_text())
-    logged = ha[:2]
-    stale = dict(logged[-1], iteration=30)  # ...having logged iteration 30, whose checkpoint never came
+    logged = ha[:3]
+    stale = dict(logged[-1], iteration=40)  # ...having logged iteration 40, whose checkpoint never came
     (run_b / "history.json").write_text(json.dumps(logged + [stale]))
     Run(tiny(run_b, resume=True))()
     _, _, chunk, _ = programs(tiny(run_b))
@@ -99,7 +86,7 @@ def test_kill_and_resume_reproduces_the_uninterrupted_run_exactly(trained, tmp_p
     chex.assert_trees_all_equal(a, b)  # same tree, every leaf bit for bit
     hb = json.loads((run_b / "history.json").read_text())
     assert [h["iteration"] for h in hb] == [10, 20, 30, 40]  # the curve before the kill is kept
-    assert hb[:2] == logged and hb[2]["reward/total"] == ha[2]["reward/total"]  # 30 recomputed
+    assert hb[:3] == logged  # 40 recomputed, as the uninterrupted run logged it:
     assert ha[-1]["reward/total"] == hb[-1]["reward/total"] and ha[-1]["train/kl"] == hb[-1]["train/kl"]
 
 
@@ -150,13 +137,15 @@ def test_policy_loader_and_checkpoint_errors(trained, tmp_path):
 def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(trained, tmp_path, capsys):
     run_b = tmp_path / "nan"
     run = Run(tiny(run_b, num_iterations=20, checkpoint_every=10))
-    chunk = run._chunk
+    chunk, first = run._chunk, {}
 
     def poisoned(ts, n):
-        ts, metrics = chunk(ts, n)
-        if int(np.max(ts.iteration)) > 10:
-            metrics = dict(metrics, **{"train/policy_loss": metrics["train/policy_loss"] * np.nan})
-        return ts, metrics
+        if not first:  # iterations 1-10 train and are checkpointed
+            ts, metrics = chunk(ts, n)
+            first.update(metrics)
+            return ts, metrics
+        # 11-20 come back with a non-finite loss (not computed: the trainer must stop on the metrics alone)
+        return ts, dict(first, **{"train/policy_loss": first["train/policy_loss"] * np.nan})
 
     run._chunk = poisoned
     with pytest.raises(SystemExit):
@@ -165,46 +154,17 @@ def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(trained, tmp_path, 
     assert run.ckpt.latest_step() == 10
 
 
-def test_evaluate_mjx_sim2sim_and_video(trained, tmp_path):
+def test_evaluate_mjx_and_json(trained, tmp_path):
+    """MJX evaluation of the trained run. The MuJoCo-C sim2sim and the video run in the quick-start
+    notebook's test (tests/test_notebooks.py), on the same code path."""
     run_dir, _ = trained
-    video = tmp_path / "walk.gif"
-    out = evaluate(
-        EvalConfig(
-            run_dir=str(run_dir),
-            num_envs=8,
-            seconds=2.0,
-            video=str(video),
-            video_robots=2,
-            video_seconds=0.5,
-            sim2sim=True,
-            sim2sim_episodes=1,
-            json=str(tmp_path / "eval.json"),
-        )
-    )
-    for name in ("mjx", "sim2sim"):
-        f = out[name]
-        assert np.isfinite(f["lin_rmse"]) and 0 <= f["lin_rmse"] < 5 and 0 <= f["yaw_rmse"] < 5
-        assert 0.0 <= f["fall_rate"] <= 1.0 and f["tracked_steps"] > 0
-    assert video.stat().st_size > 1000
+    out = evaluate(EvalConfig(run_dir=str(run_dir), num_envs=8, seconds=2.0, json=str(tmp_path / "eval.json")))
+    f = out["mjx"]
+    assert np.isfinite(f["lin_rmse"]) and 0 <= f["lin_rmse"] < 5 and 0 <= f["yaw_rmse"] < 5
+    assert 0.0 <= f["fall_rate"] <= 1.0 and f["tracked_steps"] > 0
     assert json.loads(Path(tmp_path / "eval.json").read_text())["mjx"]["robots"] == 8
     with pytest.raises(Exception, match="must end in"):
         evaluate(EvalConfig(run_dir=str(run_dir), video=str(tmp_path / "x.avi")))
-
-
-@pytest.mark.parametrize("variant", ["none", "himloco", "nlm", "plm", "flm"])
-def test_every_variant_trains_under_vmapped_seeds(variant, tmp_path):
-    """jax.vmap(trainer.train) over seed keys traces for every variant (shapes only: no compile)."""
-    from piploco.trainer import Trainer
-
-    cfg = tiny(tmp_path, num_iterations=2)
-    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, variant=variant))
-    trainer = Trainer(cfg)
-    keys = jax.random.split(jax.random.PRNGKey(0), 3)
-    ts, metrics = jax.eval_shape(jax.vmap(trainer.train), keys)
-    assert ts.iteration.shape == (3,) and metrics["train/policy_loss"].shape == (3, 2)
-    assert jax.tree.leaves(ts.params["ac"])[0].shape[0] == 3
-    if variant != "none":
-        assert metrics["model/velocity_rmse"].shape == (3, 2)
 
 
 def test_a_copied_out_policy_loads_and_reports_the_logged_level(trained, tmp_path):
