@@ -22,21 +22,23 @@ NUM = 4
 # alike compiles once, e.g. the evaluation rollout of the bundled policy and of the shared checkpoint it
 # came from. A fresh folder per run (made where pytest starts, before the xdist workers, which inherit
 # the variable; removed at the end), so nothing carries over between runs.
-JAX_CACHE = os.environ.setdefault("PIPLOCO_TEST_JAX_CACHE", tempfile.mkdtemp(prefix="piploco-tests-jax-"))
+if "PIPLOCO_TEST_JAX_CACHE" not in os.environ:  # workers find it set: they make no folder of their own
+    os.environ["PIPLOCO_TEST_JAX_CACHE"] = tempfile.mkdtemp(prefix="piploco-tests-jax-")
+JAX_CACHE = os.environ["PIPLOCO_TEST_JAX_CACHE"]
+CACHE_MIN_COMPILE_S = 2  # programs that compile faster are not worth a cache entry
 jax.config.update("jax_compilation_cache_dir", JAX_CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
 
-FAST_COMPILE = "--xla_backend_optimization_level=0"
-"""XLA_FLAGS for the child processes (scripts, notebook kernels) whose programs run a handful of steps:
+FAST_OPTIONS = {"xla_backend_optimization_level": 0}
+"""Compiler options for the tests' own jitted functions in this process (env steps, plans), which run a
+few calls each: see `fast_jit`. The training programs (the learning test) keep XLA's default
+optimization."""
+
+FAST_COMPILE = " ".join(f"--{k}={v}" for k, v in FAST_OPTIONS.items())
+"""The same as XLA_FLAGS, for the child processes (scripts, notebook kernels) whose programs run a handful of steps:
 there LLVM's optimizations cost more compile time than they save (test_parallel 102 -> 73 s, the
 notebooks 165 -> 131 s on a 2-core AMD EPYC). Not for this process: the learning test's training
 runs twice as long unoptimized."""
-
-
-FAST_OPTIONS = {"xla_backend_optimization_level": 0}
-"""The same trade for one program in this process: the tests' own jitted functions (env steps, plans)
-run a few calls each, so they compile with `fast_jit`. The training programs (the learning test) keep
-XLA's default optimization."""
 
 
 def fast_jit(fn, **kw):
@@ -47,7 +49,10 @@ def fast_jit(fn, **kw):
 def fast_compile_env(**extra: str) -> dict[str, str]:
     """os.environ for a child process with `FAST_COMPILE` added to its XLA_FLAGS, plus ``extra``."""
     flags = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), FAST_COMPILE, extra.pop("XLA_FLAGS", "")) if f)
-    cache = {"JAX_COMPILATION_CACHE_DIR": JAX_CACHE, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "2"}
+    cache = {
+        "JAX_COMPILATION_CACHE_DIR": JAX_CACHE,
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": str(CACHE_MIN_COMPILE_S),
+    }
     return dict(os.environ, **cache, **extra, XLA_FLAGS=flags)
 
 

@@ -223,8 +223,8 @@ def test_curriculum_statistics_accumulate_per_episode(randomized):
 
 def test_command_curriculum_widens_once_per_episode_length_when_both_groups_pass(randomized):
     env, cfg = randomized.env, randomized.env.config
-    task = randomized.fresh(n=6).task.replace(high_vel=jnp.array([True, True, False, False, False, False]))
     six = randomized.fresh(n=6)
+    task = six.task.replace(high_vel=jnp.array([True, True, False, False, False, False]))
     check = fast_jit(lambda t: env.update_curriculum(six.replace(task=t), {}).task)
 
     def with_stats(scores, counts, steps):

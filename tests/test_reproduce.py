@@ -19,7 +19,9 @@ def test_reproduce_writes_the_tables_and_curves_and_reuses_finished_cells(tmp_pa
     args = TINY + ["--what", "table2", "--variants", "nlm", "--horizons", "1", "--out", str(tmp_path)]
     # The training in a child process, whose programs (two iterations of four robots) compile unoptimized
     script = Path(reproduce.__file__)
-    res = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, env=fast_compile_env())
+    res = subprocess.run(
+        [sys.executable, str(script), *args], capture_output=True, text=True, timeout=900, env=fast_compile_env()
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     out = json.loads((tmp_path / "reproduce.json").read_text())
     p = out["protocol"]
