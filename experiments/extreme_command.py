@@ -187,9 +187,9 @@ def main() -> None:
     ap.add_argument(
         "--tilt-guard",
         type=float,
-        default=-1.0,
+        default=None,
         help="apply a plan only if its dreamed peak abs roll and pitch exceed the policy plan's by at most this "
-        "(rad; negative: off)",
+        "(rad; a negative margin asks for a peak that much below the policy plan's; not given: off)",
     )
     ap.add_argument(
         "--guard-samples",

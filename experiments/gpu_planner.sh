@@ -10,7 +10,8 @@
 # Then, on the first run only, variants (VARIANTS=0 skips them): every controller's target ramped from
 # rest at 2 per second (--command-ramp 2; planner, cloned policy and expert), then planner-only: the same
 # ramp with the tilt guard (--tilt-guard 0), the same with the guard inside the search
-# (--guard-samples), offset-free constraints
+# (--guard-samples), the guarded search asking for a dreamed peak 0.005 and 0.01 rad below the policy
+# plan's (--tilt-guard -0.005 / -0.01 --guard-samples), offset-free constraints
 # off (extreme and step-down), plans applied only when feasible (extreme and step-down), the model-error gate
 # off (extreme and step-down), a stronger action prior, a tighter roll/pitch bound, a fallback margin,
 # the paper's shift warm start, the ramp with the planner's networks in bfloat16
@@ -39,6 +40,8 @@ if [ "$VARIANTS" != 0 ]; then
   for v in "extreme_ramp_2 --command-ramp 2 --controllers planner cloned_policy expert" \
            "extreme_ramp_2_tilt_guard --command-ramp 2 --tilt-guard 0" \
            "extreme_ramp_2_guard_samples --command-ramp 2 --tilt-guard 0 --guard-samples" \
+           "extreme_ramp_2_guard_below_0.005 --command-ramp 2 --tilt-guard -0.005 --guard-samples" \
+           "extreme_ramp_2_guard_below_0.01 --command-ramp 2 --tilt-guard -0.01 --guard-samples" \
            "extreme_offset_0 --constraint-offset 0" \
            "step_down_offset_0 --terrain step_down --target 1 0 0 --seconds 6 --constraint-offset 0" \
            "extreme_feasible_only --feasible-only" \

@@ -447,7 +447,7 @@ def test_constraint_offset_tightens_the_bounds_by_the_last_prediction_error():
     assert float(action[0]) > 0.35  # without it the dream alone decides
 
 
-def test_tilt_guard_applies_only_plans_that_dream_no_higher_peak_than_the_policy():
+def test_tilt_guard_applies_only_plans_that_dream_no_higher_peak_than_the_policy_plus_the_margin():
     """QUAD's plan writes a* = (1, -0.5) into o[3:5]; the zero policy plan writes 0 there."""
     cfg = PlannerConfig(num_samples=256, num_elites=16, tilt_guard=0.0, **SMALL)
     with pytest.raises(ConfigError, match="guard"):
@@ -471,6 +471,18 @@ def test_tilt_guard_applies_only_plans_that_dream_no_higher_peak_than_the_policy
     assert not bool(_plan(gated)[3]["used_plan"])  # searched without it, the plan (a0 ~ 1) is rejected
     with pytest.raises(ConfigError, match="guard_samples"):
         PlannerConfig(guard_samples=True).validate()
+    # A negative margin asks for a lower dreamed peak than the policy plan's: guarding |o[3] - 0.8|, the
+    # policy plan's peak is 0.8. At -0.5 the optimum a0 = 1 (peak 0.2) passes; at -0.7 the peak must
+    # be <= 0.1, so the guarded search finds a0 near 0.9, and the unguarded search's a0 ~ 1 is rejected.
+    lower = lambda o: jnp.abs(o[3:4] - 0.8)  # noqa: E731
+    below = lambda g, gs: Planner(  # noqa: E731
+        QUAD, 2, dataclasses.replace(cfg, tilt_guard=g, guard_samples=gs), set_command=ident, guard=lower
+    )
+    action, _, _, info = _plan(below(-0.5, False))
+    assert bool(info["used_plan"]) and float(action[0]) > 0.8
+    action, _, _, info = _plan(below(-0.7, True))
+    assert bool(info["used_plan"]) and 0.7 <= float(action[0]) <= 0.9
+    assert not bool(_plan(below(-0.7, False))[3]["used_plan"])
     untouched = Planner(QUAD, 2, cfg, set_command=ident, guard=lambda o: jnp.abs(o[5:6]))
     assert bool(_plan(untouched)[3]["used_plan"])  # a quantity the plan does not raise
     # The Go1 guard: abs roll and pitch from the projected gravity.

@@ -602,15 +602,17 @@ class PlannerConfig:
     standard disturbance estimate of offset-free MPC: where the model has just under-predicted a
     roll or a joint angle, the bounds bind that much earlier. The dynamics, reward and value still
     see the plain dream. 0 turns it off; it needs the Planner's ``obs_size``."""
-    tilt_guard: float = -1.0
-    """If >= 0: apply the plan only if the peak of each guarded quantity over its dream (the
+    tilt_guard: float | None = None
+    """If set: apply the plan only if the peak of each guarded quantity over its dream (the
     Planner's ``guard``; `deploy.make_planner` guards abs(roll) and abs(pitch)) exceeds the
     noise-free policy plan's peak by at most this; otherwise the policy acts (the fallback). A
     relative test between two dreams of one model, so a bias the model has in both cancels: the
     planner may trade tracking and joint margins for nothing the model sees as a worse tilt than
-    the policy's. Negative (default) turns it off."""
+    the policy's. A negative margin asks for a dreamed peak that much *below* the policy plan's
+    (with ``guard_samples``: the search looks for plans that tilt less than the policy). None
+    (default) turns it off."""
     guard_samples: bool = False
-    """With ``tilt_guard`` >= 0: the guard also ranks every candidate in the search. A candidate whose
+    """With ``tilt_guard`` set: the guard also ranks every candidate in the search. A candidate whose
     dreamed peak of a guarded quantity exceeds the noise-free policy plan's by more than
     ``tilt_guard`` counts the excess as a constraint violation (and pays lambda times it), so the
     elites, and the plan, are drawn from candidates the final guard accepts rather than rejected
@@ -652,9 +654,12 @@ class PlannerConfig:
             and self.constraint_offset >= 0,
             "planner.command_weight, action_prior, trust_region, model_error_gate and constraint_offset must be >= 0",
         )
-        require(math.isfinite(self.tilt_guard), f"planner.tilt_guard must be finite, got {self.tilt_guard}")
         require(
-            not self.guard_samples or self.tilt_guard >= 0, "planner.guard_samples needs tilt_guard >= 0 (the margin)"
+            self.tilt_guard is None or math.isfinite(self.tilt_guard),
+            f"planner.tilt_guard must be None or finite, got {self.tilt_guard}",
+        )
+        require(
+            not self.guard_samples or self.tilt_guard is not None, "planner.guard_samples needs tilt_guard (the margin)"
         )
         require(
             len(self.command_low) == 3 and len(self.command_high) == 3,

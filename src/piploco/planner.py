@@ -131,7 +131,8 @@ class Planner:
     ``tracking_scales`` (lin, ang) are the per-step weights of the env's two tracking rewards, in
     the model's reward units (the run's reward scales times dt); the command governor uses them.
     ``guard(o) -> [G]``: quantities whose dreamed peak the plan may not raise above the policy
-    plan's by more than ``tilt_guard`` (`tilt` gives abs roll and pitch).
+    plan's by more than ``tilt_guard`` (`tilt` gives abs roll and pitch; a negative margin asks for a
+    lower peak than the policy plan's).
     """
 
     def __init__(
@@ -151,7 +152,7 @@ class Planner:
     ):
         config = config or PlannerConfig()
         config.validate()
-        if config.tilt_guard >= 0 and guard is None:
+        if config.tilt_guard is not None and guard is None:
             raise ConfigError("planner.tilt_guard needs the Planner's guard (make_planner passes abs roll and pitch)")
         self.guard = guard
         for name in ("model_error_gate", "constraint_offset"):
@@ -341,7 +342,7 @@ class Planner:
         anchor, anchor_dream = self.policy_rollout(params, obs, target, jnp.zeros((H, A)), dream=True)
         # The policy plan's dreamed peaks of the guarded quantities: the one reference of the tilt guard,
         # in the search (guard_samples) and on the final plan.
-        guard_ref = self.guard_peaks(anchor_dream) if cfg.tilt_guard >= 0 else None
+        guard_ref = self.guard_peaks(anchor_dream) if cfg.tilt_guard is not None else None
         error = self.prediction_error(state, obs)
         # Its mean square, the command slots aside (0 before the first plan or without an ``obs_size``).
         model_error = jnp.mean(jnp.square(error)) if self.obs_size is not None else jnp.zeros(())
@@ -399,7 +400,7 @@ class Planner:
             use_plan = no_worse & (ret[0] > ret[1] + cfg.fallback_margin)
         if cfg.feasible_only:  # no plan the model deems safe: the policy acts
             use_plan = use_plan & (viol[0] <= cfg.constraint_budget)
-        if cfg.tilt_guard >= 0:  # no higher dreamed peak of a guarded quantity than the policy plan's
+        if cfg.tilt_guard is not None:  # no dreamed peak of a guarded quantity above the policy plan's + margin
             use_plan = use_plan & (self.guard_excess(dreams[:1], guard_ref)[0] <= 0)
         if cfg.model_error_gate > 0:  # plan only where the model has just been right
             use_plan = use_plan & (model_error <= cfg.model_error_gate)
