@@ -141,13 +141,13 @@ def test_nan_resets_only_that_robot(nominal):
 def test_randomization_ranges(randomized):
     env = randomized.env
     r = env.config.randomization
-    d = jax.vmap(env.sample_domain)(jax.random.split(jax.random.PRNGKey(0), 2000))
+    d = fast_jit(jax.vmap(env.sample_domain))(jax.random.split(jax.random.PRNGKey(0), 2000))
     for name in ("friction", "payload", "com_shift", "kp_factor", "kd_factor", "motor_strength"):
         v, (lo, hi) = np.asarray(getattr(d, name)), getattr(r, name)
         assert v.min() >= lo and v.max() <= hi, name
         assert v.max() - v.min() > 0.9 * (hi - lo), f"{name} does not cover its range"
     assert set(np.unique(np.asarray(d.delay))) == {0, 1, 2, 3}
-    m = jax.vmap(env.randomized_model)(d)
+    m = fast_jit(jax.vmap(env.randomized_model))(d)
     trunk = env._trunk
     np.testing.assert_allclose(
         np.asarray(m.body_mass[:, trunk]), env.mj_model.body_mass[trunk] + np.asarray(d.payload), rtol=1e-5
@@ -178,7 +178,7 @@ def test_base_force_is_a_one_substep_kick(randomized):
 
 def test_commands_zero_small_and_heading(randomized):
     env = randomized.env
-    cmds, heading = jax.vmap(env.sample_command, (0, None))(
+    cmds, heading = fast_jit(jax.vmap(env.sample_command, (0, None)))(
         jax.random.split(jax.random.PRNGKey(0), 3000), jnp.array([-1.0, 1.0])
     )
     xy = np.linalg.norm(np.asarray(cmds[:, :2]), axis=1)
@@ -190,8 +190,8 @@ def test_only_the_high_velocity_group_draws_from_the_widened_range(randomized):
     env = randomized.env
     keys = jax.random.split(jax.random.PRNGKey(3), 4000)
     wide = jnp.array([-2.0, 2.0])
-    low, _ = jax.vmap(env.sample_command, (0, None, None))(keys, wide, False)
-    high, _ = jax.vmap(env.sample_command, (0, None, None))(keys, wide, True)
+    low, _ = fast_jit(jax.vmap(lambda k, w: env.sample_command(k, w, False), (0, None)))(keys, wide)
+    high, _ = fast_jit(jax.vmap(lambda k, w: env.sample_command(k, w, True), (0, None)))(keys, wide)
     low, high = np.asarray(low), np.asarray(high)
     assert np.abs(low[:, 0]).max() <= 1.0  # the other 80 % keep commands.vx_range
     assert np.abs(high[:, 0]).max() > 1.9 and np.mean(np.abs(high[:, 0]) >= 1.0) > 0.4
@@ -252,7 +252,7 @@ def test_friction_is_himlocos_effective_contact_friction(randomized):
     lo, hi = RandomizationConfig().friction
     np.testing.assert_allclose([lo, hi], [(0.2 + 1.0) / 2, (1.25 + 1.0) / 2])
     env = randomized.env
-    domain = jax.vmap(env.sample_domain)(jax.random.split(jax.random.PRNGKey(2), 500))
+    domain = fast_jit(jax.vmap(env.sample_domain))(jax.random.split(jax.random.PRNGKey(2), 500))
     f = np.asarray(domain.friction)
     assert f.min() >= lo and f.max() <= hi and f.max() - f.min() > 0.4
     # MuJoCo takes the larger of the two geoms' frictions: every geom carries the draw, so contacts see it.
@@ -262,7 +262,7 @@ def test_friction_is_himlocos_effective_contact_friction(randomized):
 
 def test_terrain_curriculum_promote_demote_and_wrap(small_mixed_env):
     env = small_mixed_env
-    s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+    s = fast_jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 3))
     task = s.task.replace(
         level=jnp.array([0, 1, 2]),
         command=jnp.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
@@ -271,7 +271,8 @@ def test_terrain_curriculum_promote_demote_and_wrap(small_mixed_env):
     # robot 0 walked 3 m (> tile/2 = 2 m): promote; robot 1 stayed: demote; robot 2 at the top walked 3 m.
     base = origin + jnp.array([[3.0, 0.0, 0.0], [0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
     done = jnp.ones(3, bool)
-    _, new = jax.vmap(env._auto_reset)(s.pipeline_state, task, done, base, jax.random.split(jax.random.PRNGKey(1), 3))
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    _, new = fast_jit(jax.vmap(env._auto_reset))(s.pipeline_state, task, done, base, keys)
     lv = np.asarray(new.level)
     assert lv[0] == 1 and lv[1] == 0 and 0 <= lv[2] < 3
     np.testing.assert_allclose(np.asarray(new.origin[0]), np.asarray(env.terrain.origins[1, task.col[0]]))

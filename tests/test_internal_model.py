@@ -13,6 +13,8 @@ from piploco.go1.obs import LIN_VEL_SCALE
 from piploco.internal_model import InternalModel, ModelBatch, sinkhorn, swav_loss
 from piploco.trainer import Trainer
 
+from .conftest import fast_jit
+
 OBS, A, T, B, M = 45, 12, 8, 4, 6
 
 
@@ -41,9 +43,9 @@ def test_shapes_and_finite_loss(variant):
     im = _model(variant)
     p = im.init(jax.random.PRNGKey(0))
     hist = jnp.zeros((max(M, im.cfg.history_len), OBS))
-    extra = im.actor_extra(p, jnp.zeros(OBS), hist)
+    extra = fast_jit(im.actor_extra)(p, jnp.zeros(OBS), hist)
     assert extra.shape == (im.extra_size,)
-    loss, metrics = im.loss(p, _batch(jax.random.PRNGKey(1)))
+    loss, metrics = fast_jit(im.loss)(p, _batch(jax.random.PRNGKey(1)))
     assert np.isfinite(float(loss))
     if variant != "none":
         assert "model/velocity_rmse" in metrics
@@ -72,15 +74,16 @@ def test_masks_stop_gradients_across_resets():
     dones = jnp.zeros((T, B)).at[5, 0].set(1.0)  # o_6 of env 0 starts a new episode
     b = _batch(jax.random.PRNGKey(1), dones)
 
-    def dyn_err(o6):
+    def dyn_err(o6, b):
         m = im.loss(p, b._replace(obs=b.obs.at[6, 0].set(o6)))[1]
         return sum(m[f"model/dynamics_error_step{k}"] for k in (1, 2, 3))
 
     # o_6 is a dream target only of starts 3, 4, 5, whose dreams all cross the reset: masked out
-    np.testing.assert_allclose(jax.grad(dyn_err)(b.obs[6, 0]), 0.0, atol=1e-8)
+    grad = fast_jit(jax.grad(dyn_err))  # d/d o_6, one program for both batches
+    np.testing.assert_allclose(grad(b.obs[6, 0], b), 0.0, atol=1e-8)
     # the same observation in a continuing episode is a target and does get gradient
     b = b._replace(dones=jnp.zeros((T, B)))
-    assert float(jnp.max(jnp.abs(jax.grad(dyn_err)(b.obs[6, 0])))) > 0
+    assert float(jnp.max(jnp.abs(grad(b.obs[6, 0], b)))) > 0
 
 
 def test_sinkhorn_marginals():
@@ -138,7 +141,7 @@ def test_himloco_targets_are_the_next_critic_slice_and_scaled_velocity():
     # An encoder that outputs 0: the velocity term is HIMLoco's F.mse_loss(0, 2 v_{t+1}) over live steps.
     p = im.init(jax.random.PRNGKey(0))
     p["enc"] = jax.tree.map(jnp.zeros_like, p["enc"])
-    loss, m = im.loss(p, b)
+    loss, m = fast_jit(im.loss)(p, b)
     live = 1.0 - np.asarray(b.dones)
     per = np.mean((LIN_VEL_SCALE * np.asarray(b.velocity[1:], np.float64)) ** 2, -1)
     np.testing.assert_allclose(float(loss - m["model/contrastive_loss"]), (per * live).sum() / live.sum(), rtol=1e-5)
@@ -155,7 +158,7 @@ def test_losses_decrease_on_a_fixed_batch(variant):
     tx = optax.adam(1e-3)
     st = tx.init(p)
 
-    @jax.jit
+    @fast_jit
     def step(p, st):
         (loss, _), g = jax.value_and_grad(im.loss, has_aux=True)(p, b)
         up, st = tx.update(g, st, p)
@@ -186,7 +189,7 @@ def test_actor_gradients_do_not_reach_the_internal_model():
         actor_in, _ = tr.policy.inputs(params, ns, npv, obs)
         return jnp.sum(tr.ac.apply(params["ac"], actor_in, method=tr.ac.policy)[0] ** 2) + jnp.sum(actor_in**2)
 
-    g = jax.grad(actor_out)(params)
+    g = fast_jit(jax.grad(actor_out))(params)
     assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(g["im"]))
     assert any(float(jnp.max(jnp.abs(x))) > 0 for x in jax.tree.leaves(g["ac"]))
     assert tr.policy.actor_in_size == 45 + 3 + 2 * 45
