@@ -190,8 +190,9 @@ def test_only_the_high_velocity_group_draws_from_the_widened_range(randomized):
     env = randomized.env
     keys = jax.random.split(jax.random.PRNGKey(3), 4000)
     wide = jnp.array([-2.0, 2.0])
-    low, _ = fast_jit(jax.vmap(lambda k, w: env.sample_command(k, w, False), (0, None)))(keys, wide)
-    high, _ = fast_jit(jax.vmap(lambda k, w: env.sample_command(k, w, True), (0, None)))(keys, wide)
+    sample = fast_jit(jax.vmap(env.sample_command, (0, None, None)))  # the group flag is traced: one program
+    low, _ = sample(keys, wide, False)
+    high, _ = sample(keys, wide, True)
     low, high = np.asarray(low), np.asarray(high)
     assert np.abs(low[:, 0]).max() <= 1.0  # the other 80 % keep commands.vx_range
     assert np.abs(high[:, 0]).max() > 1.9 and np.mean(np.abs(high[:, 0]) >= 1.0) > 0.4
