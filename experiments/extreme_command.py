@@ -47,7 +47,7 @@ from piploco.deploy import (
     rate_limited,
 )
 from piploco.env import Go1Env
-from piploco.go1.constants import JOINT_RANGE
+from piploco.go1.constants import JOINT_NAMES, JOINT_RANGE
 from piploco.planner import PlannerConfig, joint_position_limits, roll_pitch_bounds
 
 TARGET = (2.0, 2.0, 0.5)
@@ -75,6 +75,8 @@ def summarize(rec: dict, dt: float) -> dict:
         "rms_pitch": float(np.sqrt(np.mean(rec["pitch"] ** 2))),
         "min_joint_margin_rad": float(margin.min()),
         "steps_within_0.1rad_of_a_limit": float(np.mean(margin.min(-1) < 0.1)),
+        # Which joints are near a limit: the share of robot-steps each one is within 0.1 rad of one.
+        "steps_within_0.1rad_per_joint": dict(zip(JOINT_NAMES, np.mean(margin < 0.1, (0, 1)).round(4).tolist())),
         "falls": int(rec["fall"].sum()),
         "mean_reward": float(rec["reward"].mean() / dt),
     }
@@ -119,6 +121,17 @@ def plot(records: dict, dt: float, path: Path, target=TARGET) -> None:
         a.set_xlabel("time (s)")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
+
+
+def joint_indices(names) -> tuple[int, ...]:
+    """Action indices (the env's joint order) of joint names and groups: hip / thigh / calf, FR / FL / RR / RL."""
+    out = []
+    for name in names:
+        hits = [i for i, j in enumerate(JOINT_NAMES) if name in (j, j.split("_")[0], j.split("_")[1])]
+        if not hits:
+            raise ConfigError(f"--searched-joints: {name!r} is no joint or group of {list(JOINT_NAMES)}")
+        out += [i for i in hits if i not in out]
+    return tuple(sorted(out))
 
 
 def trained_commands(run_dir: str, cfg) -> dict:
@@ -197,6 +210,13 @@ def main() -> None:
         help="with --tilt-guard: rank every candidate by the guard too (its excess counts as a violation)",
     )
     ap.add_argument(
+        "--searched-joints",
+        nargs="+",
+        default=None,
+        help="the joints the planner's search varies, by name (FR_calf_joint) or group (hip, thigh, calf, "
+        "FR, FL, RR, RL); the others follow the cloned-policy plan (PlannerConfig.searched_actions; default: all)",
+    )
+    ap.add_argument(
         "--planner-dtype",
         choices=["float32", "bfloat16"],
         default="float32",
@@ -252,6 +272,7 @@ def run(args) -> None:
         constraint_offset=args.constraint_offset,
         tilt_guard=args.tilt_guard,
         guard_samples=args.guard_samples,
+        searched_actions=None if args.searched_joints is None else joint_indices(args.searched_joints),
         compute_dtype=args.planner_dtype,
         command_low=(-2.5, -2.5, -1.5),
         command_high=(2.5, 2.5, 1.5),

@@ -617,6 +617,10 @@ class PlannerConfig:
     ``tilt_guard`` counts the excess as a constraint violation (and pays lambda times it), so the
     elites, and the plan, are drawn from candidates the final guard accepts rather than rejected
     after the search. False (default): the guard only gates the final plan."""
+    searched_actions: tuple[int, ...] | None = None
+    """If set: the indices of the action dimensions the search varies; every other dimension of every
+    candidate, of the elites' mean and of the applied plan is the noise-free cloned-policy plan's
+    (the search's subspace; e.g. the Go1's calves only, 2, 5, 8, 11). None (default): all."""
     sample_output: bool = False
     """Return an action sampled from N(mu, sigma) (the paper); False (default) returns the mean."""
     unroll: bool = False
@@ -660,6 +664,15 @@ class PlannerConfig:
         )
         require(
             not self.guard_samples or self.tilt_guard is not None, "planner.guard_samples needs tilt_guard (the margin)"
+        )
+        require(
+            self.searched_actions is None
+            or (
+                len(self.searched_actions) > 0
+                and all(int(i) == i and i >= 0 for i in self.searched_actions)
+                and len(set(self.searched_actions)) == len(self.searched_actions)
+            ),
+            f"planner.searched_actions must be None or distinct indices >= 0, got {self.searched_actions}",
         )
         require(
             len(self.command_low) == 3 and len(self.command_high) == 3,

@@ -161,6 +161,10 @@ class Planner:
         self.obs_size = obs_size
         if not np.isfinite(reward_weight) or not np.all(np.isfinite(tracking_scales)):
             raise ConfigError("planner reward_weight and tracking_scales must be finite")
+        if config.searched_actions is not None and max(config.searched_actions) >= action_size:
+            raise ConfigError(
+                f"planner.searched_actions {config.searched_actions} must index the {action_size} action dimensions"
+            )
         self.fns, self.cfg, self.action_size = fns, config, action_size
         self.constraints = tuple(constraints)
         self.set_command = set_command or ObsLayout().set_command
@@ -348,11 +352,18 @@ class Planner:
         model_error = jnp.mean(jnp.square(error)) if self.obs_size is not None else jnp.zeros(())
         offset = cfg.constraint_offset * error if cfg.constraint_offset > 0 else None
         state = self._warm_start(state, target, anchor)
+        # The search's subspace: the dimensions outside searched_actions follow the policy plan.
+        if cfg.searched_actions is None:
+            project = lambda x: x  # noqa: E731
+        else:
+            searched = jnp.zeros(A, bool).at[jnp.asarray(cfg.searched_actions)].set(True)
+            project = lambda x: jnp.where(searched, x, anchor)  # noqa: E731
+        state = state.replace(mean=project(state.mean))
 
         def iteration(carry, k):
             mean, std, cmd_mean, cmd_std = carry
             k_a, k_c, k_p, k_pc = jax.random.split(k, 4)
-            acts = jnp.clip(mean + std * jax.random.normal(k_a, (M, H, A)), lo, hi)
+            acts = jnp.clip(project(mean + std * jax.random.normal(k_a, (M, H, A))), lo, hi)
             cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_c, (M, 3)), c_lo, c_hi)
             p_cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_pc, (P, 3)), c_lo, c_hi).at[0].set(cmd_mean)
             noise = (cfg.policy_noise * jax.random.normal(k_p, (P, H, A))).at[0].set(0.0)
@@ -375,7 +386,7 @@ class Planner:
             c_mu = w @ e_cmds
             c_sig = jnp.sqrt(w @ jnp.square(e_cmds - c_mu))
             b = cfg.momentum
-            mean = b * mu + (1 - b) * mean
+            mean = project(b * mu + (1 - b) * mean)
             std = jnp.clip(b * sig + (1 - b) * std, cfg.min_std, cfg.max_std)
             cmd_mean = jnp.clip(b * c_mu + (1 - b) * cmd_mean, c_lo, c_hi)
             cmd_std = jnp.clip(b * c_sig + (1 - b) * cmd_std, cfg.min_std, cfg.max_std)
