@@ -71,6 +71,9 @@ def summarize(rec: dict, dt: float) -> dict:
         # Each robot's peak over the run, then the median over robots: the peak without one robot's outlier.
         "median_robot_max_abs_roll": float(np.median(np.abs(rec["roll"]).max(0))),
         "median_robot_max_abs_pitch": float(np.median(np.abs(rec["pitch"]).max(0))),
+        # The same peaks over the last half (the window of the velocities): steady gait, the start-up aside.
+        "max_abs_roll_last_half": float(np.abs(rec["roll"][half:]).max()),
+        "max_abs_pitch_last_half": float(np.abs(rec["pitch"][half:]).max()),
         "rms_roll": float(np.sqrt(np.mean(rec["roll"] ** 2))),
         "rms_pitch": float(np.sqrt(np.mean(rec["pitch"] ** 2))),
         "min_joint_margin_rad": float(margin.min()),
