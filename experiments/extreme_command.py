@@ -128,12 +128,12 @@ def plot(records: dict, dt: float, path: Path, target=TARGET) -> None:
 
 def joint_indices(names) -> tuple[int, ...]:
     """Action indices (the env's joint order) of joint names and groups: hip / thigh / calf, FR / FL / RR / RL."""
-    out = []
+    out = set()
     for name in names:
-        hits = [i for i, j in enumerate(JOINT_NAMES) if name in (j, j.split("_")[0], j.split("_")[1])]
+        hits = {i for i, j in enumerate(JOINT_NAMES) if name in (j, *j.split("_")[:2])}
         if not hits:
             raise ConfigError(f"--searched-joints: {name!r} is no joint or group of {list(JOINT_NAMES)}")
-        out += [i for i in hits if i not in out]
+        out |= hits
     return tuple(sorted(out))
 
 

@@ -16,8 +16,9 @@
 # off (extreme and step-down), a stronger action prior, a tighter roll/pitch bound, a fallback margin,
 # the paper's shift warm start, the ramp with the planner's networks in bfloat16
 # (--planner-dtype bfloat16), the ramp with the search varying only the calves, only the rear right calf
-# (the one joint near a limit under the policy), or thighs and calves (--searched-joints). VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names
-# the packed results (results_$PTAG.tgz, default planner), for two runs of this script in one call;
+# (the one joint near a limit under the policy), or thighs and calves (--searched-joints).
+# VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names the packed results
+# (results_$PTAG.tgz, default planner), for two runs of this script in one call;
 # EXPS="extreme nominal" runs only those of the three experiments.
 TAG=${PTAG:-planner}; source experiments/gpu_common.sh
 FIRST=""

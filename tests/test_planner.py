@@ -496,7 +496,7 @@ def test_searched_actions_vary_only_those_dimensions_and_the_rest_follow_the_pol
     plan is (1, 0.3) at every step: the constrained optimum, with dimension 1 exactly the policy's."""
     fns = QUAD._replace(policy=lambda p, o: jnp.array([0.2, 0.3]))
     cfg = PlannerConfig(num_samples=256, num_elites=16, searched_actions=(0,), **SMALL)
-    action, _, state, info = _plan(Planner(fns, 2, cfg, set_command=ident))
+    action, _, _, info = _plan(Planner(fns, 2, cfg, set_command=ident))
     assert bool(info["used_plan"]) and float(action[0]) == pytest.approx(1.0, abs=0.1)
     np.testing.assert_array_equal(np.asarray(info["mean"][:, 1]), np.float32(0.3))
     assert float(_plan(Planner(fns, 2, dataclasses.replace(cfg, searched_actions=None), set_command=ident))[0][1]) < 0

@@ -356,9 +356,8 @@ class Planner:
         if cfg.searched_actions is None:
             project = lambda x: x  # noqa: E731
         else:
-            searched = jnp.zeros(A, bool).at[jnp.asarray(cfg.searched_actions)].set(True)
+            searched = jnp.zeros(A, bool).at[np.asarray(cfg.searched_actions, int)].set(True)
             project = lambda x: jnp.where(searched, x, anchor)  # noqa: E731
-        state = state.replace(mean=project(state.mean))
 
         def iteration(carry, k):
             mean, std, cmd_mean, cmd_std = carry
