@@ -220,6 +220,13 @@ def main() -> None:
         "FR, FL, RR, RL); the others follow the cloned-policy plan (PlannerConfig.searched_actions; default: all)",
     )
     ap.add_argument(
+        "--search-near-limit",
+        type=float,
+        default=None,
+        help="search, per call, only the joints the policy plan's dream brings within this distance (rad) of a "
+        "limit; the others follow the cloned-policy plan (PlannerConfig.search_near_limit; not given: off)",
+    )
+    ap.add_argument(
         "--planner-dtype",
         choices=["float32", "bfloat16"],
         default="float32",
@@ -276,6 +283,7 @@ def run(args) -> None:
         tilt_guard=args.tilt_guard,
         guard_samples=args.guard_samples,
         searched_actions=None if args.searched_joints is None else joint_indices(args.searched_joints),
+        search_near_limit=args.search_near_limit,
         compute_dtype=args.planner_dtype,
         command_low=(-2.5, -2.5, -1.5),
         command_high=(2.5, 2.5, 1.5),

@@ -16,7 +16,8 @@
 # off (extreme and step-down), a stronger action prior, a tighter roll/pitch bound, a fallback margin,
 # the paper's shift warm start, the ramp with the planner's networks in bfloat16
 # (--planner-dtype bfloat16), the ramp with the search varying only the calves, only the rear right calf
-# (the one joint near a limit under the policy), or thighs and calves (--searched-joints).
+# (the one joint near a limit under the policy), or thighs and calves (--searched-joints), or, per call, the
+# joints the policy plan's dream brings within 0.1 rad of a limit (--search-near-limit 0.1).
 # VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names the packed results
 # (results_$PTAG.tgz, default planner), for two runs of this script in one call;
 # EXPS="extreme nominal" runs only those of the three experiments.
@@ -57,7 +58,8 @@ if [ "$VARIANTS" != 0 ]; then
            "extreme_ramp_2_bf16 --command-ramp 2 --planner-dtype bfloat16" \
            "extreme_ramp_2_search_calf --command-ramp 2 --searched-joints calf" \
            "extreme_ramp_2_search_RR_calf --command-ramp 2 --searched-joints RR_calf_joint" \
-           "extreme_ramp_2_search_thigh_calf --command-ramp 2 --searched-joints thigh calf"; do
+           "extreme_ramp_2_search_thigh_calf --command-ramp 2 --searched-joints thigh calf" \
+           "extreme_ramp_2_search_near_limit_0.1 --command-ramp 2 --search-near-limit 0.1"; do
     set -- $v; T=$1; shift
     [ "$VARIANTS" = all ] || [[ " $VARIANTS " == *" $T "* ]] || continue
     echo "== $N $T"; timeout ${XT:-170} $X "$@" --tag "${N}_$T" 2>&1 | grep -v -i warp | tail -4; pack

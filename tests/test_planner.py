@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from piploco.config import ConfigError, ModelConfig
+from piploco.go1.constants import JOINT_RANGE, NOMINAL_Q
 from piploco.go1.obs import ObsLayout
 from piploco.internal_model import InternalModel
 from piploco.planner import (
@@ -19,6 +20,7 @@ from piploco.planner import (
     PlannerConfig,
     command_bounds,
     export_planner,
+    joint_limit_distance,
     joint_position_limits,
     load_exported,
     rank_elites,
@@ -503,3 +505,42 @@ def test_searched_actions_vary_only_those_dimensions_and_the_rest_follow_the_pol
     for bad in ((2,), (0, 0), (), (-1,)):
         with pytest.raises(ConfigError, match="searched_actions"):
             Planner(fns, 2, dataclasses.replace(cfg, searched_actions=bad), set_command=ident)
+
+
+def test_search_near_limit_varies_only_the_joints_the_policy_plan_brings_near_a_limit():
+    """QUAD with limits at 1 on both dimensions (o[3:5] holds the last action); the policy plays
+    (0.2, 0.3), so its dream comes within 0.8 and 0.7 of them. Within 0.75 only dimension 1 is
+    searched (the plan is (0.2, -0.5)); within 0.5 none is (the policy's action exactly); within 0.9
+    both are (the optimum (1, -0.5))."""
+    fns = QUAD._replace(policy=lambda p, o: jnp.array([0.2, 0.3]))
+    dist = lambda o: 1.0 - o[3:5]  # noqa: E731
+    cfg = PlannerConfig(num_samples=256, num_elites=16, search_near_limit=0.75, **SMALL)
+    action, _, _, info = _plan(Planner(fns, 2, cfg, set_command=ident, limit_distance=dist))
+    assert int(info["n_searched"]) == 1 and bool(info["used_plan"])
+    assert float(action[1]) == pytest.approx(-0.5, abs=0.1)
+    np.testing.assert_array_equal(np.asarray(info["mean"][:, 0]), np.float32(0.2))
+    planner = Planner(fns, 2, dataclasses.replace(cfg, search_near_limit=0.5), set_command=ident, limit_distance=dist)
+    action, _, _, info = _plan(planner)
+    assert int(info["n_searched"]) == 0
+    np.testing.assert_array_equal(np.asarray(action), np.float32([0.2, 0.3]))
+    planner = Planner(fns, 2, dataclasses.replace(cfg, search_near_limit=0.9), set_command=ident, limit_distance=dist)
+    action, _, _, info = _plan(planner)
+    assert int(info["n_searched"]) == 2
+    np.testing.assert_allclose(np.asarray(action), [1.0, -0.5], atol=0.1)
+    with pytest.raises(ConfigError, match="limit_distance"):
+        Planner(fns, 2, cfg, set_command=ident)
+    for bad in (dict(search_near_limit=0.0), dict(search_near_limit=float("nan")), dict(searched_actions=(0,))):
+        with pytest.raises(ConfigError, match="search_near_limit"):
+            Planner(fns, 2, dataclasses.replace(cfg, **bad), set_command=ident, limit_distance=dist)
+
+
+def test_joint_limit_distance_is_the_distance_to_the_nearer_go1_limit():
+    """Joints 0.05 above the lower limit, joint 1 0.02 below the upper, joint 2 0.1 past it; and
+    everywhere the joint-limit constraint's margin minus its value."""
+    layout = ObsLayout()
+    q = jnp.asarray(JOINT_RANGE[:, 0] + 0.05).at[1].set(JOINT_RANGE[1, 1] - 0.02).at[2].set(JOINT_RANGE[2, 1] + 0.1)
+    o = jnp.zeros(layout.size).at[layout.dof_pos].set((q - jnp.asarray(NOMINAL_Q)) * layout.scale("dof_pos"))
+    distance = joint_limit_distance(layout)
+    np.testing.assert_allclose(distance(o)[:4], [0.05, 0.02, -0.1, 0.05], atol=1e-5)
+    o = 0.5 * jax.random.normal(jax.random.PRNGKey(0), (layout.size,))
+    np.testing.assert_allclose(distance(o), 0.1 - joint_position_limits(layout, 0.1)(o, None, None), atol=1e-5)

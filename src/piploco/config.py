@@ -621,6 +621,12 @@ class PlannerConfig:
     """If set: the indices of the action dimensions the search varies; every other dimension of every
     candidate, of the elites' mean and of the applied plan is the noise-free cloned-policy plan's
     (the search's subspace; e.g. the Go1's calves only, 2, 5, 8, 11). None (default): all."""
+    search_near_limit: float | None = None
+    """If set (rad): the search's subspace is chosen per call, as the action dimensions whose joint the
+    noise-free policy plan's dream brings within this distance of a limit at some step of the
+    horizon (the Planner's ``limit_distance``; `deploy.make_planner` passes the Go1's joint limits).
+    The others follow the policy plan, as with ``searched_actions``; where no joint comes that near,
+    the applied action is the policy plan's. None (default): off; exclusive with searched_actions."""
     sample_output: bool = False
     """Return an action sampled from N(mu, sigma) (the paper); False (default) returns the mean."""
     unroll: bool = False
@@ -673,6 +679,14 @@ class PlannerConfig:
                 and len(set(self.searched_actions)) == len(self.searched_actions)
             ),
             f"planner.searched_actions must be None or distinct indices >= 0, got {self.searched_actions}",
+        )
+        require(
+            self.search_near_limit is None or (math.isfinite(self.search_near_limit) and self.search_near_limit > 0),
+            f"planner.search_near_limit must be None or a finite distance > 0, got {self.search_near_limit}",
+        )
+        require(
+            self.search_near_limit is None or self.searched_actions is None,
+            "planner.search_near_limit and searched_actions are exclusive (both choose the searched dimensions)",
         )
         require(
             len(self.command_low) == 3 and len(self.command_high) == 3,

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from piploco.config import EnvConfig
 from piploco.env import Go1Env
 from piploco.go1.obs import ObsLayout, roll_pitch
-from piploco.planner import Constraint, ModelFns, Planner, PlannerConfig, tilt
+from piploco.planner import Constraint, ModelFns, Planner, PlannerConfig, joint_limit_distance, tilt
 from piploco.policy import Policy
 
 
@@ -71,6 +71,7 @@ def make_planner(policy: Policy, config: PlannerConfig | None = None, constraint
     kw.setdefault("tracking_scales", tracking_scales(policy))
     kw.setdefault("obs_size", policy.obs_size)
     kw.setdefault("guard", tilt(layout))
+    kw.setdefault("limit_distance", joint_limit_distance(layout))
     return Planner(dreamer_fns(policy), policy.action_size, config, constraints=constraints, **kw)
 
 
@@ -92,6 +93,7 @@ def planner_controller(planner: Planner, params_im) -> Controller:
             "advantage",
             "violation",
             "model_error",
+            "n_searched",
         )
         return action, command, carry, {k: info[k] for k in keep}
 

@@ -67,6 +67,18 @@ def joint_position_limits(layout: ObsLayout, margin: float = 0.1) -> Constraint:
     return c
 
 
+def joint_limit_distance(layout: ObsLayout) -> Callable[[jax.Array], jax.Array]:
+    """o -> [12]: each joint's distance (rad) to its nearer Go1 limit (negative outside the range),
+    the Planner's ``limit_distance`` for ``search_near_limit`` (the Go1's actions are its joints')."""
+    lo, hi = jnp.asarray(JOINT_RANGE[:, 0]), jnp.asarray(JOINT_RANGE[:, 1])
+
+    def d(o):
+        q = layout.joint_angles(o)
+        return jnp.minimum(q - lo, hi - q)
+
+    return d
+
+
 def joint_velocity_limits(layout: ObsLayout, max_qd: float = 20.0) -> Constraint:
     def c(o, a, nu):
         return jnp.abs(layout.joint_velocities(o)) - max_qd
@@ -133,6 +145,8 @@ class Planner:
     ``guard(o) -> [G]``: quantities whose dreamed peak the plan may not raise above the policy
     plan's by more than ``tilt_guard`` (`tilt` gives abs roll and pitch; a negative margin asks for a
     lower peak than the policy plan's).
+    ``limit_distance(o) -> [A]``: how far each action dimension's joint is from its limit in o (rad),
+    for ``search_near_limit`` (`joint_limit_distance` for the Go1).
     """
 
     def __init__(
@@ -149,12 +163,18 @@ class Planner:
         tracking_scales: tuple[float, float] = (0.0, 0.0),
         obs_size: int | None = None,
         guard: Callable[[jax.Array], jax.Array] | None = None,
+        limit_distance: Callable[[jax.Array], jax.Array] | None = None,
     ):
         config = config or PlannerConfig()
         config.validate()
         if config.tilt_guard is not None and guard is None:
             raise ConfigError("planner.tilt_guard needs the Planner's guard (make_planner passes abs roll and pitch)")
         self.guard = guard
+        if config.search_near_limit is not None and limit_distance is None:
+            raise ConfigError(
+                "planner.search_near_limit needs the Planner's limit_distance (make_planner passes the joint limits)"
+            )
+        self.limit_distance = limit_distance
         for name in ("model_error_gate", "constraint_offset"):
             if getattr(config, name) > 0 and obs_size is None:
                 raise ConfigError(f"planner.{name} needs the Planner's obs_size (make_planner passes it)")
@@ -333,7 +353,8 @@ class Planner:
         ``elite_policy_share`` (share of cloned-policy samples among the last elites),
         ``policy_gap`` (||action - pi(o; command)||), ``used_plan`` (False: the policy fallback),
         ``advantage`` (the plan's R - lambda C minus the noise-free policy plan's),
-        ``command`` and ``mean`` (the optimized action sequence).
+        ``command``, ``mean`` (the optimized action sequence) and ``n_searched`` (how many action
+        dimensions the search varied).
         """
         cfg = self.cfg
         H, A, M, P = cfg.horizon, self.action_size, cfg.num_samples, cfg.num_policy_samples
@@ -352,12 +373,9 @@ class Planner:
         model_error = jnp.mean(jnp.square(error)) if self.obs_size is not None else jnp.zeros(())
         offset = cfg.constraint_offset * error if cfg.constraint_offset > 0 else None
         state = self._warm_start(state, target, anchor)
-        # The search's subspace: the dimensions outside searched_actions follow the policy plan.
-        if cfg.searched_actions is None:
-            project = lambda x: x  # noqa: E731
-        else:
-            searched = jnp.zeros(A, bool).at[np.asarray(cfg.searched_actions, int)].set(True)
-            project = lambda x: jnp.where(searched, x, anchor)  # noqa: E731
+        # The search's subspace: the dimensions outside it follow the policy plan.
+        searched = self.searched_dimensions(anchor_dream if offset is None else anchor_dream + offset)
+        project = (lambda x: x) if searched is None else (lambda x: jnp.where(searched, x, anchor))  # noqa: E731
 
         def iteration(carry, k):
             mean, std, cmd_mean, cmd_std = carry
@@ -431,12 +449,24 @@ class Planner:
             "model_error": model_error,  # the last one-step prediction's error on this o_t
             "command": command,
             "mean": mean,
+            "n_searched": jnp.asarray(A if searched is None else jnp.sum(searched), jnp.int32),
         }
         # Warm start for the next call ('shift'): shift one step, repeat the last.
         shift = lambda x: jnp.concatenate([x[1:], x[-1:]])  # noqa: E731
         predicted = info["dream"][1] if self.obs_size is not None else state.predicted
         new_state = PlanState(shift(mean), shift(std), cmd_mean, cmd_std, jnp.ones((), bool), predicted)
         return action, command, new_state, info
+
+    def searched_dimensions(self, anchor_dream: jax.Array) -> jax.Array | None:
+        """The action dimensions the search varies, [A] bool, or None for all: ``searched_actions``,
+        or with ``search_near_limit`` those whose joint comes within that distance of a limit in the
+        policy plan's dreamed o_{t+1..t+H} (``anchor_dream`` [H, obs], as the constraints see it)."""
+        cfg = self.cfg
+        if cfg.search_near_limit is not None:
+            return jnp.any(jax.vmap(self.limit_distance)(anchor_dream) < cfg.search_near_limit, 0)
+        if cfg.searched_actions is not None:
+            return jnp.zeros(self.action_size, bool).at[np.asarray(cfg.searched_actions, int)].set(True)
+        return None
 
     def cast_params(self, params):
         """The model's floating-point parameters in ``compute_dtype`` (unchanged for float32)."""
