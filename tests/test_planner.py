@@ -502,6 +502,8 @@ def test_searched_actions_vary_only_those_dimensions_and_the_rest_follow_the_pol
     assert bool(info["used_plan"]) and float(action[0]) == pytest.approx(1.0, abs=0.1)
     np.testing.assert_array_equal(np.asarray(info["mean"][:, 1]), np.float32(0.3))
     assert float(_plan(Planner(fns, 2, dataclasses.replace(cfg, searched_actions=None), set_command=ident))[0][1]) < 0
+    sampled = _plan(Planner(fns, 2, dataclasses.replace(cfg, sample_output=True), set_command=ident))[0]
+    assert float(sampled[1]) == np.float32(0.3)
     for bad in ((2,), (0, 0), (), (-1,)):
         with pytest.raises(ConfigError, match="searched_actions"):
             Planner(fns, 2, dataclasses.replace(cfg, searched_actions=bad), set_command=ident)

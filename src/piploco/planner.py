@@ -433,6 +433,8 @@ class Planner:
         if cfg.model_error_gate > 0:  # plan only where the model has just been right
             use_plan = use_plan & (model_error <= cfg.model_error_gate)
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]
+        if searched is not None:  # a sampled action, too, is the policy plan's outside the subspace
+            first = jnp.where(searched, first, anchor[0])
         action = jnp.where(use_plan, jnp.clip(first, lo, hi), anchor[0])
         command = jnp.where(use_plan, cmd_mean, target)
         pick = lambda x: jnp.where(use_plan, x[0], x[1])  # noqa: E731
