@@ -9,7 +9,10 @@
   a 0.45 m drop 1 m ahead of every robot (all face +x);
 * ``--command-ramp R``: every controller gets the target through a slew-rate limit of R per second
   and axis from rest (`deploy.rate_limited`), a command filter in front of each, so that the
-  controllers still compare under equal commands.
+  controllers still compare under equal commands;
+* ``--perturb EPS --perturb-seed S``: EPS * N(0, 1) added to every action (a key of its own, the spawns
+  unchanged), for the spread of a figure over runs that differ in nothing that matters
+  (`experiments/noise_floor.py`).
 
 Runs a trained NLM run's robots in closed loop (nominal dynamics, the run's noise) under the
 constrained MPPI planner (Table I sizes; joint limits with a 0.1 rad margin and |roll|, |pitch|
@@ -37,6 +40,7 @@ import numpy as np
 from piploco.checkpoint import CheckpointError, load_policy, read_config
 from piploco.config import ConfigError, RandomizationConfig, TerrainConfig, run_path
 from piploco.deploy import (
+    Controller,
     cloned_policy_controller,
     closed_loop,
     deployment_config,
@@ -135,6 +139,20 @@ def joint_indices(names) -> tuple[int, ...]:
             raise ConfigError(f"--searched-joints: {name!r} is no joint or group of {list(JOINT_NAMES)}")
         out |= hits
     return tuple(sorted(out))
+
+
+def perturbed(controller: Controller, eps: float, seed: int) -> Controller:
+    """``controller`` with eps * N(0, 1) added to each action, drawn from its step key folded with ``seed``
+    (the controller itself still gets the same keys): a physically negligible perturbation whose only
+    effect is to change the floating-point path, so that repeated runs measure how much a closed-loop
+    figure moves between runs that differ by nothing that matters (the noise floor of a comparison)."""
+
+    def act(carry, obs, target, key):
+        action, command, carry, extras = controller.act(carry, obs, target, key)
+        noise = eps * jax.random.normal(jax.random.fold_in(key, 1_000_003 + seed), action.shape)
+        return action + noise, command, carry, extras
+
+    return Controller(controller.init, act)
 
 
 def trained_commands(run_dir: str, cfg) -> dict:
@@ -243,6 +261,14 @@ def main() -> None:
         default=["joint_limits", "roll_pitch"],
         help="the planner's constraints (every one is still measured on the real robot)",
     )
+    ap.add_argument(
+        "--perturb",
+        type=float,
+        default=0.0,
+        help="add this std of Gaussian noise to every controller's actions (e.g. 1e-4, a 2.5e-5 rad joint target "
+        "at the Go1's action scale): repeated runs with different --perturb-seed give a figure's noise floor",
+    )
+    ap.add_argument("--perturb-seed", type=int, default=0, help="the --perturb noise's seed (spawns stay --seed's)")
     ap.add_argument("--controllers", nargs="+", default=["planner", "cloned_policy", "expert"])
     ap.add_argument("--records", default="", help="also save every controller's per-step records (.npz)")
     ap.add_argument("--seed", type=int, default=0, help="spawns, noise and the planner's samples")
@@ -266,6 +292,8 @@ def run(args) -> None:
         raise ConfigError(f"unknown controllers {sorted(unknown)}")
     if not args.command_ramp >= 0:
         raise ConfigError(f"--command-ramp must be >= 0, got {args.command_ramp}")
+    if not 0 <= args.perturb < float("inf"):
+        raise ConfigError(f"--perturb must be a finite std >= 0, got {args.perturb}")
     pcfg = PlannerConfig(
         horizon=args.horizon,
         iterations=args.iterations,
@@ -321,6 +349,8 @@ def run(args) -> None:
     controllers = {name: builders[name]() for name in args.controllers}
     if args.command_ramp > 0:  # the same command filter in front of every controller
         controllers = {n: rate_limited(c, args.command_ramp * env.dt) for n, c in controllers.items()}
+    if args.perturb > 0:
+        controllers = {n: perturbed(c, args.perturb, args.perturb_seed) for n, c in controllers.items()}
     steps = int(round(args.seconds / env.dt))
     records, saved = {}, {}
     result = {"target": target, "robots": args.robots, "seconds": args.seconds, "terrain": args.terrain}
@@ -331,6 +361,7 @@ def run(args) -> None:
     result["trained_commands"] = trained_commands(args.run_dir, read_config(args.run_dir))
     result["command"] = " ".join(["python", *sys.argv])
     result["command_ramp_per_s"] = args.command_ramp
+    result["perturb_std_seed"] = [args.perturb, args.perturb_seed]
     for name, ctrl in controllers.items():
         fn = jax.jit(lambda key, c=ctrl: closed_loop(env, c, jnp.asarray(target), key, steps, args.robots, cons))
         t0 = time.perf_counter()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import subprocess
 import sys
@@ -16,7 +17,7 @@ import pytest
 
 from piploco.checkpoint import load_policy
 from piploco.config import PRETRAINED, PRETRAINED_RUN, ConfigError, PlannerConfig, TrainConfig
-from piploco.deploy import layout_of, make_planner
+from piploco.deploy import Controller, layout_of, make_planner
 from piploco.evaluate import EvalConfig, evaluate
 from piploco.planner import joint_position_limits
 
@@ -25,6 +26,15 @@ from .conftest import fast_compile_env
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "extreme_command.py"
 WALK = EvalConfig(run_dir=PRETRAINED, num_envs=1, seconds=5.0, settle_s=1.0, randomization="off")
 """1 robot, flat ground, nominal dynamics, 5 s"""
+
+
+def import_script(name: str = "extreme_command"):
+    """experiments/<name>.py as a module (experiments/ is no package)."""
+    sys.path.insert(0, str(SCRIPT.parent))
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.remove(str(SCRIPT.parent))
 
 
 def test_gpu_checkpoint_loads_and_evaluates_on_the_cpu(shared_run):
@@ -86,11 +96,7 @@ def test_extreme_command_script_runs_the_planner_on_one_robot(shared_run, tmp_pa
 def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path, monkeypatch, capsys):
     """The script's own main (in this process: a subprocess per case only adds imports): exit status 2
     and one "error:" line for each bad input, raised before anything compiles."""
-    sys.path.insert(0, str(SCRIPT.parent))
-    try:
-        import extreme_command
-    finally:
-        sys.path.remove(str(SCRIPT.parent))
+    extreme_command = import_script()
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "config.json").write_text((shared_run / "config.json").read_text())  # no checkpoints
@@ -99,6 +105,7 @@ def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path, m
         [str(shared_run), "--target", "2.5", "0", "0"],
         [str(tmp_path / "missing")],
         [str(shared_run), "--command-ramp", "-1"],
+        [str(shared_run), "--perturb", "nan"],
     ):
         monkeypatch.setattr(sys, "argv", [str(SCRIPT), *args])
         with pytest.raises(SystemExit) as exit_:
@@ -106,6 +113,54 @@ def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path, m
         err = capsys.readouterr().err
         lines = [ln for ln in err.splitlines() if ln.startswith("error:")]
         assert exit_.value.code == 2 and len(lines) == 1 and "Traceback" not in err, err[-1500:]
+
+
+def test_perturbed_controller_adds_seeded_noise_and_keeps_the_inner_keys():
+    """extreme_command.perturbed: eps * N(0, 1) on every action, the same for one seed and different for
+    another, while the wrapped controller sees exactly the keys it would see alone."""
+    extreme_command = import_script()
+    seen = []
+
+    def act(carry, obs, target, key):
+        seen.append(key)
+        return jnp.ones((4000, 12)), target, carry, {}
+
+    inner = Controller(lambda n: jnp.zeros(()), act)
+    key, target = jax.random.PRNGKey(7), jnp.zeros((4000, 3))
+    a0 = extreme_command.perturbed(inner, 0.01, 0).act(jnp.zeros(()), {}, target, key)[0]
+    a0_again = extreme_command.perturbed(inner, 0.01, 0).act(jnp.zeros(()), {}, target, key)[0]
+    a1 = extreme_command.perturbed(inner, 0.01, 1).act(jnp.zeros(()), {}, target, key)[0]
+    assert all(jnp.array_equal(k, key) for k in seen)
+    np.testing.assert_array_equal(a0, a0_again)
+    assert abs(float(jnp.std(a0 - 1)) - 0.01) < 0.0005 and abs(float(jnp.mean(a0 - 1))) < 0.0005
+    assert float(jnp.max(jnp.abs(a1 - a0))) > 0.01
+
+
+def test_noise_floor_spread_matches_hand_values(tmp_path, capsys, monkeypatch):
+    """experiments/noise_floor.py: min / median / max / sample std of each figure over runs."""
+    noise_floor = import_script("noise_floor")
+    runs = []
+    for roll in (0.28, 0.29, 0.31):
+        row = {name: 0.0 for name in noise_floor.FIGURES} | {"max_abs_roll": roll, "vx_vy_wz_last_half": [roll, 1, 0]}
+        runs.append({"cloned_policy": row, "command": f"run {roll}"})
+    s = noise_floor.spread(runs, "cloned_policy")["max_abs_roll"]
+    assert s["min"] == 0.28 and s["median"] == 0.29 and s["max"] == 0.31
+    assert abs(s["std"] - np.std([0.28, 0.29, 0.31], ddof=1)) < 1e-12
+    with pytest.raises(ValueError, match="no 'planner'"):
+        noise_floor.spread(runs, "planner")
+    paths = []
+    for i, r in enumerate(runs):
+        paths.append(tmp_path / f"{i}.json")
+        paths[-1].write_text(json.dumps(r))
+    out = tmp_path / "spread.json"
+    monkeypatch.setattr(sys, "argv", ["noise_floor.py", *map(str, paths), "--json", str(out)])
+    noise_floor.main()
+    assert json.loads(out.read_text())["runs"] == ["run 0.28", "run 0.29", "run 0.31"]
+    assert "3 runs of cloned_policy" in capsys.readouterr().out
+    monkeypatch.setattr(sys, "argv", ["noise_floor.py", str(paths[0]), "--controller", "planner"])
+    with pytest.raises(SystemExit) as exit_:
+        noise_floor.main()
+    assert exit_.value.code == 2 and capsys.readouterr().err.startswith("error:")
 
 
 def test_bfloat16_planner_moves_the_first_action_less_than_resampling_does(shared_run):
