@@ -31,6 +31,7 @@ FIGURES = (
     "min_joint_margin_rad",
     "falls",
 )
+OPTIONAL = ("survival",)  # the step-down's share of robots that never fell
 
 
 def spread(runs: list[dict], controller: str) -> dict:
@@ -40,7 +41,7 @@ def spread(runs: list[dict], controller: str) -> dict:
         raise ValueError(f"runs {missing} have no {controller!r} results")
     rows = [r[controller] for r in runs]
     out = {}
-    for name in FIGURES:
+    for name in FIGURES + tuple(k for k in OPTIONAL if all(k in row for row in rows)):
         v = np.array([row[name] for row in rows], float)
         out[name] = {"min": v.min(), "median": float(np.median(v)), "max": v.max(), "std": v.std(ddof=1)}
     vel = np.array([row["vx_vy_wz_last_half"] for row in rows], float)
@@ -65,7 +66,7 @@ def main() -> None:
         raise SystemExit(2) from None
     print(f"{len(runs)} runs of {args.controller}")
     print(f"{'figure':>32} {'min':>7} {'median':>7} {'max':>7} {'std':>7}")
-    for name in FIGURES:
+    for name in (k for k in result if k != "vx_vy_wz_last_half"):
         s = result[name]
         print(f"{name:>32} {s['min']:>7.3f} {s['median']:>7.3f} {s['max']:>7.3f} {s['std']:>7.4f}")
     v = result["vx_vy_wz_last_half"]

@@ -146,6 +146,10 @@ def test_noise_floor_spread_matches_hand_values(tmp_path, capsys, monkeypatch):
     s = noise_floor.spread(runs, "cloned_policy")["max_abs_roll"]
     assert s["min"] == 0.28 and s["median"] == 0.29 and s["max"] == 0.31
     assert abs(s["std"] - np.std([0.28, 0.29, 0.31], ddof=1)) < 1e-12
+    assert "survival" not in noise_floor.spread(runs, "cloned_policy")  # only where every run has it
+    for r, share in zip(runs, (0.75, 1.0, 0.5)):
+        r["cloned_policy"]["survival"] = share
+    assert noise_floor.spread(runs, "cloned_policy")["survival"]["median"] == 0.75
     with pytest.raises(ValueError, match="no 'planner'"):
         noise_floor.spread(runs, "planner")
     paths = []
