@@ -43,10 +43,15 @@ def spread(runs: list[dict], controller: str) -> dict:
     out = {}
     for name in FIGURES + tuple(k for k in OPTIONAL if all(k in row for row in rows)):
         v = np.array([row[name] for row in rows], float)
-        out[name] = {"min": v.min(), "median": float(np.median(v)), "max": v.max(), "std": v.std(ddof=1)}
+        out[name] = {
+            "min": float(v.min()),
+            "median": float(np.median(v)),
+            "max": float(v.max()),
+            "std": float(v.std(ddof=1)),
+        }
     vel = np.array([row["vx_vy_wz_last_half"] for row in rows], float)
     out["vx_vy_wz_last_half"] = {"min": vel.min(0).tolist(), "max": vel.max(0).tolist()}
-    return {k: {s: (float(x) if np.isscalar(x) else x) for s, x in v.items()} for k, v in out.items()}
+    return out
 
 
 def main() -> None:

@@ -161,10 +161,11 @@ def test_noise_floor_spread_matches_hand_values(tmp_path, capsys, monkeypatch):
     noise_floor.main()
     assert json.loads(out.read_text())["runs"] == ["run 0.28", "run 0.29", "run 0.31"]
     assert "3 runs of cloned_policy" in capsys.readouterr().out
-    monkeypatch.setattr(sys, "argv", ["noise_floor.py", str(paths[0]), "--controller", "planner"])
-    with pytest.raises(SystemExit) as exit_:
-        noise_floor.main()
-    assert exit_.value.code == 2 and capsys.readouterr().err.startswith("error:")
+    for bad in ([str(paths[0])], [*map(str, paths[:2]), "--controller", "planner"]):  # one run; no such controller
+        monkeypatch.setattr(sys, "argv", ["noise_floor.py", *bad])
+        with pytest.raises(SystemExit) as exit_:
+            noise_floor.main()
+        assert exit_.value.code == 2 and capsys.readouterr().err.startswith("error:")
 
 
 def test_bfloat16_planner_moves_the_first_action_less_than_resampling_does(shared_run):
