@@ -179,7 +179,7 @@ def diagnostics(rec: dict) -> dict:
     return out
 
 
-def main() -> None:
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run_dir")
     ap.add_argument("--target", type=float, nargs=3, default=list(TARGET), metavar=("VX", "VY", "WZ"))
@@ -274,7 +274,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="spawns, noise and the planner's samples")
     ap.add_argument("--tag", default="", help="output name (default: extreme_command / nominal_command / step_down)")
     ap.add_argument("--out", default=".")
-    args = ap.parse_args()
+    return ap
+
+
+def main() -> None:
+    args = parser().parse_args()
     try:
         run(args)
     except (CheckpointError, ConfigError) as e:
@@ -282,11 +286,9 @@ def main() -> None:
         raise SystemExit(2) from None
 
 
-def run(args) -> None:
-    target = tuple(args.target)
-    tag = args.tag or (
-        "step_down" if args.terrain == "step_down" else "extreme_command" if target == TARGET else "nominal_command"
-    )
+def checked_planner_config(args) -> PlannerConfig:
+    """The run's planner settings from the parsed arguments, every argument checked (ConfigError)
+    before anything loads or compiles."""
     unknown = set(args.controllers) - {"planner", "cloned_policy", "expert"}
     if unknown:
         raise ConfigError(f"unknown controllers {sorted(unknown)}")
@@ -317,7 +319,16 @@ def run(args) -> None:
         command_high=(2.5, 2.5, 1.5),
     )
     pcfg.validate()
-    pcfg.check_target(target)  # before anything compiles
+    pcfg.check_target(tuple(args.target))
+    return pcfg
+
+
+def run(args) -> None:
+    target = tuple(args.target)
+    tag = args.tag or (
+        "step_down" if args.terrain == "step_down" else "extreme_command" if target == TARGET else "nominal_command"
+    )
+    pcfg = checked_planner_config(args)  # before anything compiles
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 

@@ -17,10 +17,16 @@
 # the paper's shift warm start, the ramp with the planner's networks in bfloat16
 # (--planner-dtype bfloat16), the ramp with the search varying only the calves, only the rear right calf
 # (the one joint near a limit under the policy), or thighs and calves (--searched-joints), or, per call, the
-# joints the policy plan's dream brings within 0.1 rad of a limit (--search-near-limit 0.1).
+# joints the policy plan's dream brings within 0.1 rad of a limit (--search-near-limit 0.1), and that
+# per-call search with the guard inside it (extreme_ramp_2_near_limit_guard; nominal_ and step_down_near_limit_guard
+# for the other two experiments).
 # VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names the packed results
 # (results_$PTAG.tgz, default planner), for two runs of this script in one call;
-# EXPS="extreme nominal" runs only those of the three experiments.
+# EXPS="extreme nominal" runs only those of the three experiments. VSEED=1 spawns the variants from seed 1
+# (their names end in _seed1). SPREAD=K then runs, on the first run, the noise floor of docs/planner.md:
+# the ramped extreme command with every action perturbed (--perturb 1e-2, perturbation seeds 0..K-1,
+# spawn seed VSEED) for the cloned policy and for the planner with SPREAD_ARGS (default: the per-call
+# search with the guard inside it); experiments/noise_floor.py reads the results.
 TAG=${PTAG:-planner}; source experiments/gpu_common.sh
 FIRST=""
 for TGZ in "$@"; do
@@ -39,7 +45,8 @@ for TGZ in "$@"; do
 done
 VARIANTS=${VARIANTS:-all}; [ "$VARIANTS" = 1 ] && VARIANTS=all
 if [ "$VARIANTS" != 0 ]; then
-  X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --controllers planner"
+  X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --seed ${VSEED:-0} --controllers planner"
+VT=$([ "${VSEED:-0}" = 0 ] || echo "_seed$VSEED")
   for v in "extreme_ramp_2 --command-ramp 2 --controllers planner cloned_policy expert" \
            "extreme_ramp_2_tilt_guard --command-ramp 2 --tilt-guard 0" \
            "extreme_ramp_2_guard_samples --command-ramp 2 --tilt-guard 0 --guard-samples" \
@@ -59,10 +66,20 @@ if [ "$VARIANTS" != 0 ]; then
            "extreme_ramp_2_search_calf --command-ramp 2 --searched-joints calf" \
            "extreme_ramp_2_search_RR_calf --command-ramp 2 --searched-joints RR_calf_joint" \
            "extreme_ramp_2_search_thigh_calf --command-ramp 2 --searched-joints thigh calf" \
-           "extreme_ramp_2_search_near_limit_0.1 --command-ramp 2 --search-near-limit 0.1"; do
+           "extreme_ramp_2_search_near_limit_0.1 --command-ramp 2 --search-near-limit 0.1" \
+           "extreme_ramp_2_near_limit_guard --command-ramp 2 --search-near-limit 0.1 --tilt-guard 0 --guard-samples" \
+           "nominal_near_limit_guard --target 1 0 0 --search-near-limit 0.1 --tilt-guard 0 --guard-samples" \
+           "step_down_near_limit_guard --terrain step_down --target 1 0 0 --seconds 6 --search-near-limit 0.1 --tilt-guard 0 --guard-samples"; do
     set -- $v; T=$1; shift
     [ "$VARIANTS" = all ] || [[ " $VARIANTS " == *" $T "* ]] || continue
-    echo "== $N $T"; timeout ${XT:-170} $X "$@" --tag "${N}_$T" 2>&1 | grep -v -i warp | tail -4; pack
+    echo "== $N $T$VT"; timeout ${XT:-170} $X "$@" --tag "${N}_$T$VT" 2>&1 | grep -v -i warp | tail -4; pack
   done
 fi
+SA=${SPREAD_ARGS:---search-near-limit 0.1 --tilt-guard 0 --guard-samples}
+for ((p = 0; p < ${SPREAD:-0}; p++)); do
+  X="timeout ${XT:-170} python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT/spread --seed ${VSEED:-0} --command-ramp 2 --perturb 1e-2 --perturb-seed $p"
+  mkdir -p "$OUT/spread"; echo "== spread $p"
+  $X --controllers cloned_policy --tag "${N}_spread_policy_seed${VSEED:-0}_$p" 2>&1 | grep -v -i warp | tail -2
+  $X --controllers planner $SA --tag "${N}_spread_planner_seed${VSEED:-0}_$p" 2>&1 | grep -v -i warp | tail -2; pack
+done
 pack

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -113,6 +114,46 @@ def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path, m
         err = capsys.readouterr().err
         lines = [ln for ln in err.splitlines() if ln.startswith("error:")]
         assert exit_.value.code == 2 and len(lines) == 1 and "Traceback" not in err, err[-1500:]
+
+
+def test_gpu_planner_script_asks_only_for_runs_the_experiment_script_accepts(tmp_path):
+    """experiments/gpu_planner.sh with every stage on (all variants, seed 1, a two-run spread), python3
+    and nvidia-smi stubbed: every extreme_command.py call it would make on the GPU parses, passes the
+    script's own checks (a typo there costs a device call), and writes under a name of its own."""
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    log = tmp_path / "calls.txt"
+    (bin_ / "python3").write_text(f'#!/usr/bin/env bash\nprintf "%q " "$@" >> {log}; echo >> {log}\n')
+    (bin_ / "nvidia-smi").write_text("#!/usr/bin/env bash\necho stub\n")
+    for f in bin_.iterdir():
+        f.chmod(0o755)
+    run_dir = tmp_path / "pack" / "nlm"
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text("{}")
+    subprocess.run(["tar", "czf", str(tmp_path / "run.tgz"), "-C", str(tmp_path / "pack"), "nlm"], check=True)
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "experiments").symlink_to(SCRIPT.parent)
+    tag = f"test_{tmp_path.name}"
+    env = {"PATH": f"{bin_}:/usr/bin:/bin", "OUT": str(tmp_path / "out"), "PTAG": tag, "VSEED": "1", "SPREAD": "2"}
+    try:
+        done = subprocess.run(
+            ["bash", "experiments/gpu_planner.sh", str(tmp_path / "run.tgz")], cwd=work, env=env, capture_output=True
+        )
+    finally:
+        subprocess.run(["rm", "-rf", f"/tmp/stage_{tag}"], check=False)  # gpu_common.sh's staging folder
+    assert done.returncode == 0, done.stderr.decode()[-1500:]
+    extreme_command = import_script()
+    calls = [shlex.split(ln)[1:] for ln in log.read_text().splitlines() if "extreme_command.py" in ln]
+    assert len(calls) == 3 + 23 + 2 * 2  # three experiments, every variant, the spread's two controllers
+    tags = []
+    for argv in calls:
+        args = extreme_command.parser().parse_args(argv)
+        extreme_command.checked_planner_config(args)
+        tags.append(str(Path(args.out) / args.tag))
+    assert len(set(tags)) == len(tags)
+    spread = [a for a in calls if "--perturb" in a]
+    assert all(a[a.index("--seed") + 1] == "1" and a[a.index("--perturb") + 1] == "1e-2" for a in spread)
 
 
 def test_perturbed_controller_adds_seeded_noise_and_keeps_the_inner_keys():
