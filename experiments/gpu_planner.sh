@@ -44,9 +44,11 @@ for TGZ in "$@"; do
   done
 done
 VARIANTS=${VARIANTS:-all}; [ "$VARIANTS" = 1 ] && VARIANTS=all
+VSEED=${VSEED:-0}
+NLG="--search-near-limit 0.1 --tilt-guard 0 --guard-samples"  # the per-call search with the guard inside it
 if [ "$VARIANTS" != 0 ]; then
-  X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --seed ${VSEED:-0} --controllers planner"
-VT=$([ "${VSEED:-0}" = 0 ] || echo "_seed$VSEED")
+  X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --seed $VSEED --controllers planner"
+  VT=$([ "$VSEED" = 0 ] || echo "_seed$VSEED")
   for v in "extreme_ramp_2 --command-ramp 2 --controllers planner cloned_policy expert" \
            "extreme_ramp_2_tilt_guard --command-ramp 2 --tilt-guard 0" \
            "extreme_ramp_2_guard_samples --command-ramp 2 --tilt-guard 0 --guard-samples" \
@@ -67,19 +69,18 @@ VT=$([ "${VSEED:-0}" = 0 ] || echo "_seed$VSEED")
            "extreme_ramp_2_search_RR_calf --command-ramp 2 --searched-joints RR_calf_joint" \
            "extreme_ramp_2_search_thigh_calf --command-ramp 2 --searched-joints thigh calf" \
            "extreme_ramp_2_search_near_limit_0.1 --command-ramp 2 --search-near-limit 0.1" \
-           "extreme_ramp_2_near_limit_guard --command-ramp 2 --search-near-limit 0.1 --tilt-guard 0 --guard-samples" \
-           "nominal_near_limit_guard --target 1 0 0 --search-near-limit 0.1 --tilt-guard 0 --guard-samples" \
-           "step_down_near_limit_guard --terrain step_down --target 1 0 0 --seconds 6 --search-near-limit 0.1 --tilt-guard 0 --guard-samples"; do
+           "extreme_ramp_2_near_limit_guard --command-ramp 2 $NLG" \
+           "nominal_near_limit_guard --target 1 0 0 $NLG" \
+           "step_down_near_limit_guard --terrain step_down --target 1 0 0 --seconds 6 $NLG"; do
     set -- $v; T=$1; shift
     [ "$VARIANTS" = all ] || [[ " $VARIANTS " == *" $T "* ]] || continue
     echo "== $N $T$VT"; timeout ${XT:-170} $X "$@" --tag "${N}_$T$VT" 2>&1 | grep -v -i warp | tail -4; pack
   done
 fi
-SA=${SPREAD_ARGS:---search-near-limit 0.1 --tilt-guard 0 --guard-samples}
-for ((p = 0; p < ${SPREAD:-0}; p++)); do
-  X="timeout ${XT:-170} python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT/spread --seed ${VSEED:-0} --command-ramp 2 --perturb 1e-2 --perturb-seed $p"
-  mkdir -p "$OUT/spread"; echo "== spread $p"
-  $X --controllers cloned_policy --tag "${N}_spread_policy_seed${VSEED:-0}_$p" 2>&1 | grep -v -i warp | tail -2
-  $X --controllers planner $SA --tag "${N}_spread_planner_seed${VSEED:-0}_$p" 2>&1 | grep -v -i warp | tail -2; pack
+for ((p = 0; p < ${SPREAD:-0}; p++)); do  # extreme_command.py makes $OUT/spread
+  X="timeout ${XT:-170} python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT/spread --seed $VSEED --command-ramp 2 --perturb 1e-2 --perturb-seed $p"
+  echo "== spread $p"
+  $X --controllers cloned_policy --tag "${N}_spread_policy_seed${VSEED}_$p" 2>&1 | grep -v -i warp | tail -2
+  $X --controllers planner ${SPREAD_ARGS:-$NLG} --tag "${N}_spread_planner_seed${VSEED}_$p" 2>&1 | grep -v -i warp | tail -2; pack
 done
 pack

@@ -6,6 +6,7 @@ import dataclasses
 import importlib
 import json
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -141,7 +142,7 @@ def test_gpu_planner_script_asks_only_for_runs_the_experiment_script_accepts(tmp
             ["bash", "experiments/gpu_planner.sh", str(tmp_path / "run.tgz")], cwd=work, env=env, capture_output=True
         )
     finally:
-        subprocess.run(["rm", "-rf", f"/tmp/stage_{tag}"], check=False)  # gpu_common.sh's staging folder
+        shutil.rmtree(f"/tmp/stage_{tag}", ignore_errors=True)  # gpu_common.sh's staging folder
     assert done.returncode == 0, done.stderr.decode()[-1500:]
     extreme_command = import_script()
     calls = [shlex.split(ln)[1:] for ln in log.read_text().splitlines() if "extreme_command.py" in ln]
