@@ -391,7 +391,8 @@ def run(args) -> None:
     plot(records, env.dt, out / f"{tag}.png", target)
     print(
         f"\n{'controller':>14} {'vx':>6} {'vy':>6} {'wz':>6} {'max|roll|':>9} {'max|pitch|':>10} "
-        f"{'near limit':>10} {'falls':>5} {'feasible':>8} {'pi elites':>9} {'|a-pi|':>7} {'plan used':>9} {'adv':>7}"
+        f"{'near limit':>10} {'falls':>5} {'feasible':>8} {'pi elites':>9} {'|a-pi|':>7} {'plan used':>9} "
+        f"{'departed':>8} {'adv':>7}"
     )
     for name in controllers:
         r = result[name]
@@ -401,7 +402,7 @@ def run(args) -> None:
             f"{r['max_abs_pitch']:>10.3f} {r['steps_within_0.1rad_of_a_limit']:>10.3f} {r['falls']:>5} "
             f"{r.get('n_feasible_mean', float('nan')):>8.1f} {r.get('elite_policy_share_mean', float('nan')):>9.2f} "
             f"{r.get('policy_gap_mean', float('nan')):>7.3f} {r.get('used_plan_mean', float('nan')):>9.2f} "
-            f"{r.get('advantage_mean', float('nan')):>7.3f}"
+            f"{r.get('departed_mean', float('nan')):>8.2f} {r.get('advantage_mean', float('nan')):>7.3f}"
         )
     print(f"trained on: {json.dumps(result['trained_commands'])}")
 

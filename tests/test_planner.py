@@ -518,12 +518,12 @@ def test_search_near_limit_varies_only_the_joints_the_policy_plan_brings_near_a_
     dist = lambda o: 1.0 - o[3:5]  # noqa: E731
     cfg = PlannerConfig(num_samples=256, num_elites=16, search_near_limit=0.75, **SMALL)
     action, _, _, info = _plan(Planner(fns, 2, cfg, set_command=ident, limit_distance=dist))
-    assert int(info["n_searched"]) == 1 and bool(info["used_plan"])
+    assert int(info["n_searched"]) == 1 and bool(info["used_plan"]) and bool(info["departed"])
     assert float(action[1]) == pytest.approx(-0.5, abs=0.1)
     np.testing.assert_array_equal(np.asarray(info["mean"][:, 0]), np.float32(0.2))
     planner = Planner(fns, 2, dataclasses.replace(cfg, search_near_limit=0.5), set_command=ident, limit_distance=dist)
     action, _, _, info = _plan(planner)
-    assert int(info["n_searched"]) == 0
+    assert int(info["n_searched"]) == 0 and not bool(info["departed"])  # applied, but the policy's own
     np.testing.assert_array_equal(np.asarray(action), np.float32([0.2, 0.3]))
     planner = Planner(fns, 2, dataclasses.replace(cfg, search_near_limit=0.9), set_command=ident, limit_distance=dist)
     action, _, _, info = _plan(planner)

@@ -94,6 +94,7 @@ def planner_controller(planner: Planner, params_im) -> Controller:
             "violation",
             "model_error",
             "n_searched",
+            "departed",
         )
         return action, command, carry, {k: info[k] for k in keep}
 

@@ -353,8 +353,9 @@ class Planner:
         ``elite_policy_share`` (share of cloned-policy samples among the last elites),
         ``policy_gap`` (||action - pi(o; command)||), ``used_plan`` (False: the policy fallback),
         ``advantage`` (the plan's R - lambda C minus the noise-free policy plan's),
-        ``command``, ``mean`` (the optimized action sequence) and ``n_searched`` (how many action
-        dimensions the search varied).
+        ``command``, ``mean`` (the optimized action sequence), ``n_searched`` (how many action
+        dimensions the search varied) and ``departed`` (the action differs from the policy plan's
+        first: ``used_plan`` with a plan that is not the policy plan, e.g. with nothing searched).
         """
         cfg = self.cfg
         H, A, M, P = cfg.horizon, self.action_size, cfg.num_samples, cfg.num_policy_samples
@@ -436,6 +437,7 @@ class Planner:
         if searched is not None:  # a sampled action, too, is the policy plan's outside the subspace
             first = jnp.where(searched, first, anchor[0])
         action = jnp.where(use_plan, jnp.clip(first, lo, hi), anchor[0])
+        departed = use_plan & jnp.any(jnp.clip(first, lo, hi) != jnp.clip(anchor[0], lo, hi))
         command = jnp.where(use_plan, cmd_mean, target)
         pick = lambda x: jnp.where(use_plan, x[0], x[1])  # noqa: E731
         pi_action = jnp.clip(self.fns.policy(params, self.set_command(obs, command)), lo, hi)
@@ -452,6 +454,7 @@ class Planner:
             "command": command,
             "mean": mean,
             "n_searched": jnp.asarray(A if searched is None else jnp.sum(searched), jnp.int32),
+            "departed": departed,
         }
         # Warm start for the next call ('shift'): shift one step, repeat the last.
         shift = lambda x: jnp.concatenate([x[1:], x[-1:]])  # noqa: E731
