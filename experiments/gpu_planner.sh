@@ -19,7 +19,7 @@
 # (the one joint near a limit under the policy), or thighs and calves (--searched-joints), or, per call, the
 # joints the policy plan's dream brings within 0.1 rad of a limit (--search-near-limit 0.1), and that
 # per-call search with the guard inside it (extreme_ramp_2_near_limit_guard; nominal_ and step_down_near_limit_guard
-# for the other two experiments).
+# for the other two experiments; extreme_ramp_2_near_limit_0.05_guard: the same within 0.05 rad).
 # VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names the packed results
 # (results_$PTAG.tgz, default planner), for two runs of this script in one call;
 # EXPS="extreme nominal" runs only those of the three experiments. VSEED=1 spawns the variants from seed 1
@@ -70,6 +70,7 @@ if [ "$VARIANTS" != 0 ]; then
            "extreme_ramp_2_search_thigh_calf --command-ramp 2 --searched-joints thigh calf" \
            "extreme_ramp_2_search_near_limit_0.1 --command-ramp 2 --search-near-limit 0.1" \
            "extreme_ramp_2_near_limit_guard --command-ramp 2 $NLG" \
+           "extreme_ramp_2_near_limit_0.05_guard --command-ramp 2 ${NLG/0.1/0.05}" \
            "nominal_near_limit_guard --target 1 0 0 $NLG" \
            "step_down_near_limit_guard --terrain step_down --target 1 0 0 --seconds 6 $NLG"; do
     set -- $v; T=$1; shift
