@@ -523,7 +523,7 @@ def test_search_near_limit_varies_only_the_joints_the_policy_plan_brings_near_a_
     np.testing.assert_array_equal(np.asarray(info["mean"][:, 0]), np.float32(0.2))
     planner = Planner(fns, 2, dataclasses.replace(cfg, search_near_limit=0.5), set_command=ident, limit_distance=dist)
     action, _, _, info = _plan(planner)
-    assert int(info["n_searched"]) == 0 and not bool(info["departed"])  # applied, but the policy's own
+    assert int(info["n_searched"]) == 0 and not bool(info["departed"])  # the policy's own action
     np.testing.assert_array_equal(np.asarray(action), np.float32([0.2, 0.3]))
     planner = Planner(fns, 2, dataclasses.replace(cfg, search_near_limit=0.9), set_command=ident, limit_distance=dist)
     action, _, _, info = _plan(planner)

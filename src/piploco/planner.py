@@ -354,8 +354,8 @@ class Planner:
         ``policy_gap`` (||action - pi(o; command)||), ``used_plan`` (False: the policy fallback),
         ``advantage`` (the plan's R - lambda C minus the noise-free policy plan's),
         ``command``, ``mean`` (the optimized action sequence), ``n_searched`` (how many action
-        dimensions the search varied) and ``departed`` (the action differs from the policy plan's
-        first: ``used_plan`` with a plan that is not the policy plan, e.g. with nothing searched).
+        dimensions the search varied) and ``departed`` (the applied action differs from the policy
+        plan's first; ``used_plan`` is True also for a plan whose actions equal it and whose command scores higher).
         """
         cfg = self.cfg
         H, A, M, P = cfg.horizon, self.action_size, cfg.num_samples, cfg.num_policy_samples
