@@ -45,13 +45,14 @@ for TGZ in "$@"; do
 done
 VARIANTS=${VARIANTS:-all}; [ "$VARIANTS" = 1 ] && VARIANTS=all
 VSEED=${VSEED:-0}
-NLG="--search-near-limit 0.1 --tilt-guard 0 --guard-samples"  # the per-call search with the guard inside it
+GUARD="--tilt-guard 0 --guard-samples"  # the tilt guard inside the search
+NLG="--search-near-limit 0.1 $GUARD"  # the per-call search with the guard inside it
 if [ "$VARIANTS" != 0 ]; then
   X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --seed $VSEED --controllers planner"
   VT=$([ "$VSEED" = 0 ] || echo "_seed$VSEED")
   for v in "extreme_ramp_2 --command-ramp 2 --controllers planner cloned_policy expert" \
            "extreme_ramp_2_tilt_guard --command-ramp 2 --tilt-guard 0" \
-           "extreme_ramp_2_guard_samples --command-ramp 2 --tilt-guard 0 --guard-samples" \
+           "extreme_ramp_2_guard_samples --command-ramp 2 $GUARD" \
            "extreme_ramp_2_guard_below_0.005 --command-ramp 2 --tilt-guard -0.005 --guard-samples" \
            "extreme_ramp_2_guard_below_0.01 --command-ramp 2 --tilt-guard -0.01 --guard-samples" \
            "extreme_offset_0 --constraint-offset 0" \
@@ -70,7 +71,7 @@ if [ "$VARIANTS" != 0 ]; then
            "extreme_ramp_2_search_thigh_calf --command-ramp 2 --searched-joints thigh calf" \
            "extreme_ramp_2_search_near_limit_0.1 --command-ramp 2 --search-near-limit 0.1" \
            "extreme_ramp_2_near_limit_guard --command-ramp 2 $NLG" \
-           "extreme_ramp_2_near_limit_0.05_guard --command-ramp 2 ${NLG/0.1/0.05}" \
+           "extreme_ramp_2_near_limit_0.05_guard --command-ramp 2 --search-near-limit 0.05 $GUARD" \
            "nominal_near_limit_guard --target 1 0 0 $NLG" \
            "step_down_near_limit_guard --terrain step_down --target 1 0 0 --seconds 6 $NLG"; do
     set -- $v; T=$1; shift

@@ -355,7 +355,8 @@ class Planner:
         ``advantage`` (the plan's R - lambda C minus the noise-free policy plan's),
         ``command``, ``mean`` (the optimized action sequence), ``n_searched`` (how many action
         dimensions the search varied) and ``departed`` (the applied action differs from the policy
-        plan's first; ``used_plan`` is True also for a plan whose actions equal it and whose command scores higher).
+        plan's first; ``used_plan`` is True also for a plan whose actions equal it and whose command
+        scores higher).
         """
         cfg = self.cfg
         H, A, M, P = cfg.horizon, self.action_size, cfg.num_samples, cfg.num_policy_samples
@@ -436,8 +437,9 @@ class Planner:
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]
         if searched is not None:  # a sampled action, too, is the policy plan's outside the subspace
             first = jnp.where(searched, first, anchor[0])
-        action = jnp.where(use_plan, jnp.clip(first, lo, hi), anchor[0])
-        departed = use_plan & jnp.any(jnp.clip(first, lo, hi) != jnp.clip(anchor[0], lo, hi))
+        planned = jnp.clip(first, lo, hi)
+        action = jnp.where(use_plan, planned, anchor[0])
+        departed = use_plan & jnp.any(planned != jnp.clip(anchor[0], lo, hi))
         command = jnp.where(use_plan, cmd_mean, target)
         pick = lambda x: jnp.where(use_plan, x[0], x[1])  # noqa: E731
         pi_action = jnp.clip(self.fns.policy(params, self.set_command(obs, command)), lo, hi)
