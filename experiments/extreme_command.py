@@ -130,6 +130,22 @@ def plot(records: dict, dt: float, path: Path, target=TARGET) -> None:
     fig.savefig(path, dpi=90)
 
 
+def deployed(terrain: str = "flat", step_height: float = 0.45):
+    """A run's config as the experiments deploy it: flat ground or the step-down, nominal dynamics (no
+    randomization), the deployment settings of `deploy.deployment_config`."""
+
+    def deploy(cfg):
+        if terrain == "step_down":
+            ground = TerrainConfig(kind="step_down", step_height=step_height, curriculum=False)
+            env = dataclasses.replace(cfg.env, terrain=ground, reset_yaw=0.0, reset_xy=0.3, reset_base_vel=0.1)
+        else:
+            env = dataclasses.replace(cfg.env, terrain=TerrainConfig(kind="flat"))
+        env = dataclasses.replace(env, randomization=RandomizationConfig(enabled=False))
+        return dataclasses.replace(cfg, env=deployment_config(env))
+
+    return deploy
+
+
 def joint_indices(names) -> tuple[int, ...]:
     """Action indices (the env's joint order) of joint names and groups: hip / thigh / calf, FR / FL / RR / RL."""
     out = set()
@@ -245,6 +261,13 @@ def parser() -> argparse.ArgumentParser:
         "limit; the others follow the cloned-policy plan (PlannerConfig.search_near_limit; not given: off)",
     )
     ap.add_argument(
+        "--act",
+        choices=["plan", "policy"],
+        default="plan",
+        help="what acts: the optimized plan's first action, or the cloned policy under the optimized command "
+        "(a reference governor; PlannerConfig.act)",
+    )
+    ap.add_argument(
         "--planner-dtype",
         choices=["float32", "bfloat16"],
         default="float32",
@@ -315,6 +338,7 @@ def checked_planner_config(args) -> PlannerConfig:
         searched_actions=None if args.searched_joints is None else joint_indices(args.searched_joints),
         search_near_limit=args.search_near_limit,
         compute_dtype=args.planner_dtype,
+        act=args.act,
         command_low=(-2.5, -2.5, -1.5),
         command_high=(2.5, 2.5, 1.5),
     )
@@ -332,16 +356,7 @@ def run(args) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    def deploy(cfg):
-        if args.terrain == "step_down":
-            terrain = TerrainConfig(kind="step_down", step_height=args.step_height, curriculum=False)
-            env = dataclasses.replace(cfg.env, terrain=terrain, reset_yaw=0.0, reset_xy=0.3, reset_base_vel=0.1)
-        else:
-            env = dataclasses.replace(cfg.env, terrain=TerrainConfig(kind="flat"))
-        env = dataclasses.replace(env, randomization=RandomizationConfig(enabled=False))
-        return dataclasses.replace(cfg, env=deployment_config(env))
-
-    policy, weights = load_policy(args.run_dir, deploy)
+    policy, weights = load_policy(args.run_dir, deployed(args.terrain, args.step_height))
     env = Go1Env(policy.config.env)
     layout = layout_of(policy)
     cons = {

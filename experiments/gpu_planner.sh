@@ -19,7 +19,9 @@
 # (the one joint near a limit under the policy), or thighs and calves (--searched-joints), or, per call, the
 # joints the policy plan's dream brings within 0.1 rad of a limit (--search-near-limit 0.1), and that
 # per-call search with the guard inside it (extreme_ramp_2_near_limit_guard; nominal_ and step_down_near_limit_guard
-# for the other two experiments; extreme_ramp_2_near_limit_0.05_guard: the same within 0.05 rad).
+# for the other two experiments; extreme_ramp_2_near_limit_0.05_guard: the same within 0.05 rad), and the
+# reference governor, the cloned policy acting under the optimized command (--act policy, GOV; extreme_ramp_2_,
+# nominal_ and step_down_governor).
 # VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names the packed results
 # (results_$PTAG.tgz, default planner), for two runs of this script in one call;
 # EXPS="extreme nominal" runs only those of the three experiments. VSEED=1 spawns the variants from seed 1
@@ -47,6 +49,7 @@ VARIANTS=${VARIANTS:-all}; [ "$VARIANTS" = 1 ] && VARIANTS=all
 VSEED=${VSEED:-0}
 GUARD="--tilt-guard 0 --guard-samples"  # the tilt guard inside the search
 NLG="--search-near-limit 0.1 $GUARD"  # the per-call search with the guard inside it
+GOV="--act policy --samples 0 --elites 10 --command-weight 0.5"  # the reference governor over the policy
 if [ "$VARIANTS" != 0 ]; then
   X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --seed $VSEED --controllers planner"
   VT=$([ "$VSEED" = 0 ] || echo "_seed$VSEED")
@@ -73,7 +76,10 @@ if [ "$VARIANTS" != 0 ]; then
            "extreme_ramp_2_near_limit_guard --command-ramp 2 $NLG" \
            "extreme_ramp_2_near_limit_0.05_guard --command-ramp 2 --search-near-limit 0.05 $GUARD" \
            "nominal_near_limit_guard --target 1 0 0 $NLG" \
-           "step_down_near_limit_guard --terrain step_down --target 1 0 0 --seconds 6 $NLG"; do
+           "step_down_near_limit_guard --terrain step_down --target 1 0 0 --seconds 6 $NLG" \
+           "extreme_ramp_2_governor --command-ramp 2 $GOV" \
+           "nominal_governor --target 1 0 0 $GOV" \
+           "step_down_governor --terrain step_down --target 1 0 0 --seconds 6 $GOV"; do
     set -- $v; T=$1; shift
     [ "$VARIANTS" = all ] || [[ " $VARIANTS " == *" $T "* ]] || continue
     echo "== $N $T$VT"; timeout ${XT:-170} $X "$@" --tag "${N}_$T$VT" 2>&1 | grep -v -i warp | tail -4; pack

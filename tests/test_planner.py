@@ -546,3 +546,61 @@ def test_joint_limit_distance_is_the_distance_to_the_nearer_go1_limit():
     np.testing.assert_allclose(distance(o)[:4], [0.05, 0.02, -0.1, 0.05], atol=1e-5)
     o = 0.5 * jax.random.normal(jax.random.PRNGKey(0), (layout.size,))
     np.testing.assert_allclose(distance(o), 0.1 - joint_position_limits(layout, 0.1)(o, None, None), atol=1e-5)
+
+
+# A policy that asks for its command (a = nu) and a model whose reward prefers a comfortable command
+# COMFORT: for the policy held at nu the objective is -EFFORT sum_k gamma^k |nu - COMFORT|^2 plus the
+# governor, so the best command lies between the two, where a grid search over nu finds it.
+EFFORT, COMFORT = 40.0, jnp.array([1.0, 1.0, 0.25])
+GAIN_MIN, GAIN_MEAN = 0.6, 0.85  # seeds 0-9 gave 0.78-0.91 and 0.90-0.96
+GOVERN = ModelFns(
+    dynamics=lambda p, o, a: _lag_step(o, a),
+    reward=lambda p, o, a: -EFFORT * jnp.sum(jnp.square(a - COMFORT)),
+    value=lambda p, o: jnp.zeros(()),
+    policy=lambda p, o: o[:3],
+)
+
+
+def test_act_policy_applies_the_policy_under_the_command_that_maximizes_the_objective():
+    from piploco.rewards import tracking_kernel
+
+    target = jnp.array([1.5, 1.5, 0.5])
+    cfg = PlannerConfig(
+        horizon=5, iterations=8, num_samples=0, num_policy_samples=128, num_elites=16, action_prior=0.0, act="policy"
+    )
+    pl = Planner(GOVERN, 3, cfg, set_command=set_nu, tracking_scales=LAG_W)
+    obs0 = jnp.zeros(6)
+    _, actions, cmds, info = _closed_loop(pl, None, _lag_step, obs0, target, 8)
+    # What acts is the policy under the optimized command, exactly.
+    np.testing.assert_array_equal(np.asarray(actions), np.asarray(cmds))
+    assert bool(jnp.all(info["used_plan"])) and float(jnp.max(info["policy_gap"])) == 0.0
+    # The command is the objective's maximizer, J(nu) for the policy held at nu: by symmetry the best
+    # is nu = (s, s, z), with s and z found on a grid. A sampler restarted at the target every call
+    # stops short of it, so the test asks for most of the gain J(best) - J(target) on every call.
+    disc = float(np.sum(0.99 ** np.arange(5)))
+
+    def J(nu):
+        nu = jnp.atleast_2d(nu)
+        gov = LAG_W[0] * tracking_kernel(nu[:, :2], target[:2]) + LAG_W[1] * tracking_kernel(nu[:, 2:], target[2:])
+        return np.asarray(-EFFORT * disc * jnp.sum(jnp.square(nu - COMFORT), -1) + gov / 0.01)
+
+    s, z = np.meshgrid(np.linspace(0.5, 1.6, 1101), np.linspace(0.0, 0.6, 601), indexing="ij")
+    grid = np.stack([s.ravel(), s.ravel(), z.ravel()], -1)
+    best = grid[np.argmax(J(grid))]
+    assert best[0] < 1.4 and best[2] < 0.45  # the reward pulls the best command well short of the target
+    gain = (J(cmds) - J(target)) / (J(best) - J(target))
+    assert float(gain.min()) > GAIN_MIN and float(gain.mean()) > GAIN_MEAN, gain
+    # A flat objective: nothing beats the policy under the target, so it acts with the target.
+    flat = Planner(FLAT, 3, cfg, set_command=set_nu, tracking_scales=LAG_W)
+    _, actions, cmds, info = _closed_loop(flat, None, lambda o, a: o, obs0, target, 3)
+    np.testing.assert_array_equal(np.asarray(cmds), np.broadcast_to(target, cmds.shape))
+    assert not bool(jnp.any(info["used_plan"])) and not bool(jnp.any(info["departed"]))
+    for bad, match in (
+        (dict(act="plans"), "planner.act"),
+        (dict(act="policy", num_samples=0, num_policy_samples=0, num_elites=4), "num_policy_samples >= 1"),
+        (dict(act="policy", num_samples=4, num_elites=4), "num_samples must be 0"),
+        (dict(act="policy", num_samples=0, search_near_limit=0.1), "do not apply"),
+        (dict(act="plan", num_samples=0), "must be >= 1"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            PlannerConfig(**bad).validate()

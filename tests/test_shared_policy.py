@@ -95,10 +95,35 @@ def test_extreme_command_script_runs_the_planner_on_one_robot(shared_run, tmp_pa
     assert "plan used" in res.stdout and "trained on" in res.stdout
 
 
+def test_command_response_script_dreams_and_runs_the_policy_under_scaled_commands(shared_run, tmp_path):
+    """experiments/command_response.py on one robot: the world runs at each scaled command, and the
+    dream's figures have their hand-worked values where the command is the target."""
+    from piploco.deploy import tracking_scales
+
+    cr = import_script("command_response")
+    argv = [str(shared_run), "--robots", "1", "--seconds", "0.6", "--horizon", "4", "--command-ramp", "0"]
+    argv += ["--target", "1", "0.5", "0.2", "--scales", "1", "0.9", "--out", str(tmp_path)]
+    out = cr.run(cr.parser().parse_args(argv))
+    assert json.loads((tmp_path / "command_response.json").read_text()) == json.loads(json.dumps(out))
+    one, low = out["scales"]
+    np.testing.assert_allclose(low["command"], [0.9, 0.45, 0.2], rtol=1e-6)
+    # The env holds each scaled command, so the policy saw it at every step.
+    np.testing.assert_allclose(low["world"]["command_mean"], low["command"], rtol=1e-6)
+    assert out["window_states"] == 3 and one["world"]["falls"] == 0  # starts 15, 20, 25 of 30 steps, one robot
+    # Under the target itself, scoring with nu or with the target is one number, and the governor is its
+    # maximum: the weight times the infinite tail of both tracking rewards at 1.
+    assert one["dream"]["return_nu"] == one["dream"]["return_target"]
+    w_lin, w_ang = tracking_scales(load_policy(shared_run)[0])
+    np.testing.assert_allclose(one["dream"]["governor"], (w_lin + w_ang) / (1 - 0.99), rtol=1e-5)
+    assert low["dream"]["governor"] < one["dream"]["governor"]
+    for k in ("roll", "pitch"):
+        assert 0 <= one["dream"][k] < 1 and 0 <= one["world"][f"window_peak_{k}"] < 1
+
+
 def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path, monkeypatch, capsys):
     """The script's own main (in this process: a subprocess per case only adds imports): exit status 2
     and one "error:" line for each bad input, raised before anything compiles."""
-    extreme_command = import_script()
+    extreme_command, command_response = import_script(), import_script("command_response")
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "config.json").write_text((shared_run / "config.json").read_text())  # no checkpoints
@@ -108,10 +133,13 @@ def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path, m
         [str(tmp_path / "missing")],
         [str(shared_run), "--command-ramp", "-1"],
         [str(shared_run), "--perturb", "nan"],
+        [str(shared_run), "--scales", "0.9", "1"],
+        [str(shared_run), "--seconds", "0.1"],
     ):
+        script = command_response if "--scales" in args or "--seconds" in args else extreme_command
         monkeypatch.setattr(sys, "argv", [str(SCRIPT), *args])
         with pytest.raises(SystemExit) as exit_:
-            extreme_command.main()
+            script.main()
         err = capsys.readouterr().err
         lines = [ln for ln in err.splitlines() if ln.startswith("error:")]
         assert exit_.value.code == 2 and len(lines) == 1 and "Traceback" not in err, err[-1500:]
@@ -146,7 +174,7 @@ def test_gpu_planner_script_asks_only_for_runs_the_experiment_script_accepts(tmp
     assert done.returncode == 0, done.stderr.decode()[-1500:]
     extreme_command = import_script()
     calls = [shlex.split(ln)[1:] for ln in log.read_text().splitlines() if "extreme_command.py" in ln]
-    assert len(calls) == 3 + 24 + 2 * 2  # three experiments, every variant, the spread's two controllers
+    assert len(calls) == 3 + 27 + 2 * 2  # three experiments, every variant, the spread's two controllers
     tags = []
     for argv in calls:
         args = extreme_command.parser().parse_args(argv)

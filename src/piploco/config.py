@@ -627,6 +627,12 @@ class PlannerConfig:
     horizon (the Planner's ``limit_distance``; `deploy.make_planner` passes the Go1's joint limits).
     The others follow the policy plan, as with ``searched_actions``; where no joint comes that near,
     the applied action is the policy plan's. None (default): off; exclusive with searched_actions."""
+    act: str = "plan"
+    """What acts: 'plan' (default), the optimized plan's first action; 'policy', the cloned policy's
+    action under the optimized command, pi(o; nu*): a reference governor over the policy. With
+    'policy' the search is over commands alone: the cloned-policy samples (``num_policy_samples`` >= 1,
+    ``num_samples`` = 0) shape nu*, and the final test compares the policy under nu* with the policy
+    under the target (fallback, guards and gate as for a plan)."""
     sample_output: bool = False
     """Return an action sampled from N(mu, sigma) (the paper); False (default) returns the mean."""
     unroll: bool = False
@@ -640,7 +646,20 @@ class PlannerConfig:
 
     def validate(self) -> None:
         require(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
-        require(self.num_samples >= 1 and self.num_policy_samples >= 0, "planner sample counts must be >= 1 / >= 0")
+        require(self.act in ("plan", "policy"), f"planner.act: 'plan' or 'policy', not {self.act!r}")
+        if self.act == "plan":
+            require(self.num_samples >= 1 and self.num_policy_samples >= 0, "planner sample counts must be >= 1 / >= 0")
+        else:
+            require(
+                self.num_samples == 0 and self.num_policy_samples >= 1,
+                "planner.act='policy' searches commands through the policy samples alone: num_samples must be 0 "
+                "(--samples 0) and num_policy_samples >= 1",
+            )
+            require(
+                self.searched_actions is None and self.search_near_limit is None and not self.sample_output,
+                "planner.act='policy' applies pi(o; nu*): searched_actions, search_near_limit and sample_output "
+                "do not apply",
+            )
         require(
             1 <= self.num_elites <= self.num_samples + self.num_policy_samples,
             f"planner.num_elites must be in 1..{self.num_samples + self.num_policy_samples}, got {self.num_elites}",

@@ -348,6 +348,9 @@ class Planner:
     def plan(self, params, state: PlanState, obs: jax.Array, target_command: jax.Array, key: jax.Array):
         """One planning step for one robot: obs [obs], target_command [3].
 
+        The action is the optimized plan's first, or with ``act='policy'`` the cloned policy's under the
+        optimized command (a reference governor), where the fallback accepts it; else the policy plan's.
+
         Returns (action [A], command [3], next plan state, info). ``info``: ``dream`` [H+1, obs] of
         the applied plan, ``return`` and ``violation`` of it, ``n_feasible`` (last iteration),
         ``elite_policy_share`` (share of cloned-policy samples among the last elites),
@@ -419,11 +422,25 @@ class Planner:
             jax.random.split(k_iter, cfg.iterations),
             unroll=cfg.iterations if cfg.unroll else 1,
         )
-        # The optimized plan against the noise-free policy plan under the target, in one dream.
-        both, both_cmds = jnp.stack([mean, anchor]), jnp.stack([cmd_mean, target])
-        ret, viol, _, dreams = self.evaluate_batch(
-            params, obs, both, both_cmds, *self._no_policy(), target, anchor, offset
-        )
+        # The optimized plan (act='policy': the noise-free policy under nu*) against the noise-free
+        # policy plan under the target, in one dream.
+        if cfg.act == "policy":
+            ret, viol, final, dreams = self.evaluate_batch(
+                params,
+                obs,
+                *self._no_candidates(),
+                jnp.stack([cmd_mean, target]),
+                jnp.zeros((2, H, A)),
+                target,
+                anchor,
+                offset,
+            )
+            mean = final[0]
+        else:
+            both, both_cmds = jnp.stack([mean, anchor]), jnp.stack([cmd_mean, target])
+            ret, viol, _, dreams = self.evaluate_batch(
+                params, obs, both, both_cmds, *self._no_policy(), target, anchor, offset
+            )
         use_plan = jnp.ones((), bool)
         if cfg.fallback_margin >= 0:  # beat the policy on R - lambda C, and violate no more than it
             no_worse = viol[0] <= jnp.maximum(viol[1], cfg.constraint_budget)
@@ -484,6 +501,9 @@ class Planner:
 
     def _no_policy(self):
         return jnp.zeros((0, 3)), jnp.zeros((0, self.cfg.horizon, self.action_size))
+
+    def _no_candidates(self):
+        return jnp.zeros((0, self.cfg.horizon, self.action_size)), jnp.zeros((0, 3))
 
 
 def export_planner(planner: Planner, params, batch: int | None = None, obs_size: int | None = None) -> bytes:
