@@ -127,17 +127,16 @@ def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path, m
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "config.json").write_text((shared_run / "config.json").read_text())  # no checkpoints
-    for args in (
-        [str(broken)],
-        [str(shared_run), "--target", "2.5", "0", "0"],
-        [str(tmp_path / "missing")],
-        [str(shared_run), "--command-ramp", "-1"],
-        [str(shared_run), "--perturb", "nan"],
-        [str(shared_run), "--scales", "0.9", "1"],
-        [str(shared_run), "--seconds", "0.1"],
+    for script, args in (
+        (extreme_command, [str(broken)]),
+        (extreme_command, [str(shared_run), "--target", "2.5", "0", "0"]),
+        (extreme_command, [str(tmp_path / "missing")]),
+        (extreme_command, [str(shared_run), "--command-ramp", "-1"]),
+        (extreme_command, [str(shared_run), "--perturb", "nan"]),
+        (command_response, [str(shared_run), "--scales", "0.9", "1"]),
+        (command_response, [str(shared_run), "--seconds", "0.1"]),
     ):
-        script = command_response if "--scales" in args or "--seconds" in args else extreme_command
-        monkeypatch.setattr(sys, "argv", [str(SCRIPT), *args])
+        monkeypatch.setattr(sys, "argv", [script.__file__, *args])
         with pytest.raises(SystemExit) as exit_:
             script.main()
         err = capsys.readouterr().err
