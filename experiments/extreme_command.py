@@ -268,6 +268,19 @@ def parser() -> argparse.ArgumentParser:
         "(a reference governor; PlannerConfig.act)",
     )
     ap.add_argument(
+        "--governor-iterations",
+        type=int,
+        default=0,
+        help="with --act plan: first search the command alone for this many iterations (the governor), then "
+        "search the actions around the cloned policy under that command (PlannerConfig.governor_iterations; 0: off)",
+    )
+    ap.add_argument(
+        "--governor-elites",
+        type=int,
+        default=10,
+        help="the governor iterations' elites (PlannerConfig.governor_elites)",
+    )
+    ap.add_argument(
         "--planner-dtype",
         choices=["float32", "bfloat16"],
         default="float32",
@@ -339,6 +352,8 @@ def checked_planner_config(args) -> PlannerConfig:
         search_near_limit=args.search_near_limit,
         compute_dtype=args.planner_dtype,
         act=args.act,
+        governor_iterations=args.governor_iterations,
+        governor_elites=args.governor_elites,
         command_low=(-2.5, -2.5, -1.5),
         command_high=(2.5, 2.5, 1.5),
     )

@@ -21,7 +21,8 @@
 # per-call search with the guard inside it (extreme_ramp_2_near_limit_guard; nominal_ and step_down_near_limit_guard
 # for the other two experiments; extreme_ramp_2_near_limit_0.05_guard: the same within 0.05 rad), and the
 # reference governor, the cloned policy acting under the optimized command (--act policy, GOV; extreme_ramp_2_,
-# nominal_ and step_down_governor).
+# nominal_ and step_down_governor), and the two together: the governor's command, then the per-call search
+# within 0.05 rad around the policy under it (GNL; extreme_ramp_2_, nominal_ and step_down_governed_search).
 # VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names the packed results
 # (results_$PTAG.tgz, default planner), for two runs of this script in one call;
 # EXPS="extreme nominal" runs only those of the three experiments. VSEED=1 spawns the variants from seed 1
@@ -50,6 +51,8 @@ VSEED=${VSEED:-0}
 GUARD="--tilt-guard 0 --guard-samples"  # the tilt guard inside the search
 NLG="--search-near-limit 0.1 $GUARD"  # the per-call search with the guard inside it
 GOV="--act policy --samples 0 --elites 10 --command-weight 0.5"  # the reference governor over the policy
+# the governor first, then the per-call search around the policy under the governed command
+GNL="--governor-iterations 6 --governor-elites 10 --command-weight 0.5 --search-near-limit 0.05 $GUARD"
 if [ "$VARIANTS" != 0 ]; then
   X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --seed $VSEED --controllers planner"
   VT=$([ "$VSEED" = 0 ] || echo "_seed$VSEED")
@@ -79,7 +82,10 @@ if [ "$VARIANTS" != 0 ]; then
            "step_down_near_limit_guard --terrain step_down --target 1 0 0 --seconds 6 $NLG" \
            "extreme_ramp_2_governor --command-ramp 2 $GOV" \
            "nominal_governor --target 1 0 0 $GOV" \
-           "step_down_governor --terrain step_down --target 1 0 0 --seconds 6 $GOV"; do
+           "step_down_governor --terrain step_down --target 1 0 0 --seconds 6 $GOV" \
+           "extreme_ramp_2_governed_search --command-ramp 2 $GNL" \
+           "nominal_governed_search --target 1 0 0 $GNL" \
+           "step_down_governed_search --terrain step_down --target 1 0 0 --seconds 6 $GNL"; do
     set -- $v; T=$1; shift
     [ "$VARIANTS" = all ] || [[ " $VARIANTS " == *" $T "* ]] || continue
     echo "== $N $T$VT"; timeout ${XT:-170} $X "$@" --tag "${N}_$T$VT" 2>&1 | grep -v -i warp | tail -4; pack

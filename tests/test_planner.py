@@ -604,3 +604,39 @@ def test_act_policy_applies_the_policy_under_the_command_that_maximizes_the_obje
     ):
         with pytest.raises(ConfigError, match=match):
             PlannerConfig(**bad).validate()
+
+
+def test_governor_iterations_search_the_joints_around_the_policy_under_the_governed_command():
+    """governor_iterations: the command first (the governor of act='policy', same samples), then the
+    action search on dimension 2 around pi(o; nu*). The unsearched dimensions are the governor's action,
+    and the searched one moves to the reward's optimum COMFORT[2], which the policy never reaches."""
+    target = jnp.array([1.5, 1.5, 0.5])
+    common = dict(horizon=5, iterations=8, num_policy_samples=128, num_elites=16, action_prior=0.0)
+    governor = Planner(
+        GOVERN, 3, PlannerConfig(num_samples=0, act="policy", **common), set_command=set_nu, tracking_scales=LAG_W
+    )
+    cfg = PlannerConfig(num_samples=256, governor_iterations=8, governor_elites=16, searched_actions=(2,), **common)
+    hybrid = Planner(GOVERN, 3, cfg, set_command=set_nu, tracking_scales=LAG_W)
+    obs0 = jnp.zeros(6)
+    _, a_gov, nu_gov, _ = _closed_loop(governor, None, _lag_step, obs0, target, 6)
+    _, a_hyb, nu_hyb, info = _closed_loop(hybrid, None, _lag_step, obs0, target, 6)
+    # The objective does not depend on the state, so with the same keys the governed command is the same.
+    np.testing.assert_allclose(np.asarray(nu_hyb), np.asarray(nu_gov), atol=1e-5)
+    assert float(jnp.min(target[:2] - nu_gov[:, :2])) > 0.05  # the governor did lower the command
+    np.testing.assert_allclose(np.asarray(a_hyb[:, :2]), np.asarray(a_gov[:, :2]), atol=1e-5)
+    assert bool(jnp.all(info["used_plan"])) and bool(jnp.all(info["n_searched"] == 1))
+    assert float(jnp.min(a_gov[:, 2] - COMFORT[2])) > 0.05  # pi(o; nu*) stops short of the reward's optimum
+    np.testing.assert_allclose(np.asarray(a_hyb[:, 2]), float(COMFORT[2]), atol=0.03)
+    # The whole optimized sequence's unsearched dimensions are the policy plan's under nu*: a = nu*.
+    mean = np.asarray(info["mean"])  # [steps, H, A]
+    np.testing.assert_allclose(
+        mean[:, :, :2], np.broadcast_to(np.asarray(nu_hyb)[:, None, :2], mean[:, :, :2].shape), atol=1e-5
+    )
+    with pytest.raises(ConfigError, match="governor_iterations"):
+        PlannerConfig(act="policy", num_samples=0, governor_iterations=2, num_elites=4).validate()
+    with pytest.raises(ConfigError, match="num_policy_samples must be >= 1"):
+        PlannerConfig(num_policy_samples=0, governor_iterations=2).validate()
+    with pytest.raises(ConfigError, match="governor_iterations must be >= 0"):
+        PlannerConfig(governor_iterations=-1).validate()
+    with pytest.raises(ConfigError, match="governor_elites must be in 1..num_policy_samples"):
+        PlannerConfig(governor_iterations=2, governor_elites=31).validate()

@@ -133,6 +133,7 @@ def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path, m
         (extreme_command, [str(tmp_path / "missing")]),
         (extreme_command, [str(shared_run), "--command-ramp", "-1"]),
         (extreme_command, [str(shared_run), "--perturb", "nan"]),
+        (extreme_command, [str(shared_run), "--governor-iterations", "2", "--governor-elites", "31"]),
         (command_response, [str(shared_run), "--scales", "0.9", "1"]),
         (command_response, [str(shared_run), "--seconds", "0.1"]),
     ):
@@ -173,7 +174,7 @@ def test_gpu_planner_script_asks_only_for_runs_the_experiment_script_accepts(tmp
     assert done.returncode == 0, done.stderr.decode()[-1500:]
     extreme_command = import_script()
     calls = [shlex.split(ln)[1:] for ln in log.read_text().splitlines() if "extreme_command.py" in ln]
-    assert len(calls) == 3 + 27 + 2 * 2  # three experiments, every variant, the spread's two controllers
+    assert len(calls) == 3 + 30 + 2 * 2  # three experiments, every variant, the spread's two controllers
     tags = []
     for argv in calls:
         args = extreme_command.parser().parse_args(argv)

@@ -633,6 +633,17 @@ class PlannerConfig:
     'policy' the search is over commands alone: the cloned-policy samples (``num_policy_samples`` >= 1,
     ``num_samples`` = 0) shape nu*, and the final test compares the policy under nu* with the policy
     under the target (fallback, guards and gate as for a plan)."""
+    governor_iterations: int = 0
+    """With act='plan': if > 0, each call first runs this many iterations of the reference governor
+    (the command alone, through the cloned-policy samples, as act='policy' searches it), then the
+    action search centres on the noise-free policy plan under that command nu*: the Gaussian's start
+    (``warm_start='policy'``), the action prior, the dimensions outside ``searched_actions`` /
+    ``search_near_limit`` and the joints near a limit are all that plan's, and every candidate carries
+    nu* in its command slots. The plan so found (governed command, searched joints) is tested against
+    the policy plan under the target as usual. 0 (default): the joint search of Algorithm 1."""
+    governor_elites: int = 10
+    """Elite set size of the governor's iterations (of the ``num_policy_samples``); ``num_elites`` is
+    the action search's."""
     sample_output: bool = False
     """Return an action sampled from N(mu, sigma) (the paper); False (default) returns the mean."""
     unroll: bool = False
@@ -647,8 +658,21 @@ class PlannerConfig:
     def validate(self) -> None:
         require(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
         require(self.act in ("plan", "policy"), f"planner.act: 'plan' or 'policy', not {self.act!r}")
+        require(
+            self.governor_iterations >= 0, f"planner.governor_iterations must be >= 0, got {self.governor_iterations}"
+        )
         if self.act == "plan":
             require(self.num_samples >= 1 and self.num_policy_samples >= 0, "planner sample counts must be >= 1 / >= 0")
+            require(
+                self.governor_iterations == 0 or self.num_policy_samples >= 1,
+                "planner.governor_iterations searches the command through the policy samples: num_policy_samples "
+                "must be >= 1",
+            )
+            require(
+                self.governor_iterations == 0 or 1 <= self.governor_elites <= self.num_policy_samples,
+                f"planner.governor_elites must be in 1..num_policy_samples ({self.num_policy_samples}), "
+                f"got {self.governor_elites}",
+            )
         else:
             require(
                 self.num_samples == 0 and self.num_policy_samples >= 1,
@@ -656,9 +680,12 @@ class PlannerConfig:
                 "(--samples 0) and num_policy_samples >= 1",
             )
             require(
-                self.searched_actions is None and self.search_near_limit is None and not self.sample_output,
-                "planner.act='policy' applies pi(o; nu*): searched_actions, search_near_limit and sample_output "
-                "do not apply",
+                self.searched_actions is None
+                and self.search_near_limit is None
+                and not self.sample_output
+                and self.governor_iterations == 0,
+                "planner.act='policy' applies pi(o; nu*): searched_actions, search_near_limit, sample_output and "
+                "governor_iterations (its search runs `iterations`) do not apply",
             )
         require(
             1 <= self.num_elites <= self.num_samples + self.num_policy_samples,

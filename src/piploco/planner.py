@@ -362,9 +362,8 @@ class Planner:
         scores higher).
         """
         cfg = self.cfg
-        H, A, M, P = cfg.horizon, self.action_size, cfg.num_samples, cfg.num_policy_samples
+        H, A, M = cfg.horizon, self.action_size, cfg.num_samples
         lo, hi = self.action_bounds
-        c_lo, c_hi = jnp.asarray(cfg.command_low, jnp.float32), jnp.asarray(cfg.command_high, jnp.float32)
         target = jnp.asarray(target_command, jnp.float32)
         params = self.cast_params(params)
         if self.fns.prepare is not None:
@@ -377,51 +376,30 @@ class Planner:
         # Its mean square, the command slots aside (0 before the first plan or without an ``obs_size``).
         model_error = jnp.mean(jnp.square(error)) if self.obs_size is not None else jnp.zeros(())
         offset = cfg.constraint_offset * error if cfg.constraint_offset > 0 else None
+        was_started = state.started
         state = self._warm_start(state, target, anchor)
-        # The search's subspace: the dimensions outside it follow the policy plan.
-        searched = self.searched_dimensions(anchor_dream if offset is None else anchor_dream + offset)
-        project = (lambda x: x) if searched is None else (lambda x: jnp.where(searched, x, anchor))  # noqa: E731
-
-        def iteration(carry, k):
-            mean, std, cmd_mean, cmd_std = carry
-            k_a, k_c, k_p, k_pc = jax.random.split(k, 4)
-            acts = jnp.clip(project(mean + std * jax.random.normal(k_a, (M, H, A))), lo, hi)
-            cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_c, (M, 3)), c_lo, c_hi)
-            p_cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_pc, (P, 3)), c_lo, c_hi).at[0].set(cmd_mean)
-            noise = (cfg.policy_noise * jax.random.normal(k_p, (P, H, A))).at[0].set(0.0)
-            ret, viol, acts, dreams = self.evaluate_batch(
-                params, obs, acts, cmds, p_cmds, noise, target, anchor, offset
-            )
-            if cfg.guard_samples:  # a dreamed tilt above the policy plan's counts as a violation
-                excess = self.guard_excess(dreams, guard_ref)
-                viol, ret = viol + excess, ret - cfg.constraint_weight * excess
-            cmds = jnp.concatenate([cmds, p_cmds])
-            ret = jnp.where(jnp.isfinite(ret), ret, -1e30)
-            viol = jnp.where(jnp.isfinite(viol), viol, 1e30)
-            with jax.named_scope("elites"):
-                idx, feasible = rank_elites(ret, viol, cfg.num_elites, cfg.constraint_budget)
-            e_ret, e_acts, e_cmds = ret[idx], acts[idx], cmds[idx]
-            scale = cfg.temperature * (jnp.std(e_ret) + 1e-6 * (1.0 + jnp.abs(e_ret[0])))
-            w = jax.nn.softmax((e_ret - jnp.max(e_ret)) / scale)
-            mu = jnp.einsum("e,eha->ha", w, e_acts)
-            sig = jnp.sqrt(jnp.einsum("e,eha->ha", w, jnp.square(e_acts - mu)))
-            c_mu = w @ e_cmds
-            c_sig = jnp.sqrt(w @ jnp.square(e_cmds - c_mu))
-            b = cfg.momentum
-            mean = project(b * mu + (1 - b) * mean)
-            std = jnp.clip(b * sig + (1 - b) * std, cfg.min_std, cfg.max_std)
-            cmd_mean = jnp.clip(b * c_mu + (1 - b) * cmd_mean, c_lo, c_hi)
-            cmd_std = jnp.clip(b * c_sig + (1 - b) * cmd_std, cfg.min_std, cfg.max_std)
-            stats = {"n_feasible": jnp.sum(feasible), "elite_policy_share": jnp.mean(idx >= M)}
-            return (mean, std, cmd_mean, cmd_std), stats
-
+        mean0, cmd_mean, cmd_std = state.mean, state.cmd_mean, state.cmd_std
         key, k_iter, k_out = jax.random.split(key, 3)
-        (mean, std, cmd_mean, cmd_std), stats = jax.lax.scan(
-            iteration,
-            (state.mean, state.std, state.cmd_mean, state.cmd_std),
-            jax.random.split(k_iter, cfg.iterations),
-            unroll=cfg.iterations if cfg.unroll else 1,
-        )
+        # The action search's centre: the policy plan under the target, or (governor_iterations) under
+        # the command the governor settles on first, searched through the cloned-policy samples alone.
+        centre, centre_dream, gov_stats = anchor, anchor_dream, None
+        if cfg.governor_iterations > 0:
+            (_, _, cmd_mean, cmd_std), gov_stats = self._search(
+                params, obs, target, anchor, offset, guard_ref, None,
+                (state.mean, state.std, cmd_mean, cmd_std), jax.random.split(k_iter, cfg.governor_iterations),
+                num_samples=0, num_elites=cfg.governor_elites, free_command=True,
+            )  # fmt: skip
+            centre, centre_dream = self.policy_rollout(params, obs, cmd_mean, jnp.zeros((H, A)), dream=True)
+            fresh = jnp.logical_not(was_started) | (cfg.warm_start == "policy")
+            mean0 = jnp.where(fresh, centre, state.mean)
+            k_iter = jax.random.fold_in(k_iter, 1)
+        # The search's subspace: the dimensions outside it follow the centre plan.
+        searched = self.searched_dimensions(centre_dream if offset is None else centre_dream + offset)
+        (mean, std, cmd_mean, cmd_std), stats = self._search(
+            params, obs, target, centre, offset, guard_ref, searched,
+            (mean0, state.std, cmd_mean, cmd_std), jax.random.split(k_iter, cfg.iterations),
+            num_samples=M, num_elites=cfg.num_elites, free_command=gov_stats is None,
+        )  # fmt: skip
         # The optimized plan (act='policy': the noise-free policy under nu*) against the noise-free
         # policy plan under the target, in one dream.
         if cfg.act == "policy":
@@ -452,8 +430,8 @@ class Planner:
         if cfg.model_error_gate > 0:  # plan only where the model has just been right
             use_plan = use_plan & (model_error <= cfg.model_error_gate)
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]
-        if searched is not None:  # a sampled action, too, is the policy plan's outside the subspace
-            first = jnp.where(searched, first, anchor[0])
+        if searched is not None:  # a sampled action, too, is the centre plan's outside the subspace
+            first = jnp.where(searched, first, centre[0])
         planned = jnp.clip(first, lo, hi)
         action = jnp.where(use_plan, planned, anchor[0])
         departed = use_plan & jnp.any(planned != jnp.clip(anchor[0], lo, hi))
@@ -480,6 +458,76 @@ class Planner:
         predicted = info["dream"][1] if self.obs_size is not None else state.predicted
         new_state = PlanState(shift(mean), shift(std), cmd_mean, cmd_std, jnp.ones((), bool), predicted)
         return action, command, new_state, info
+
+    def _search(
+        self,
+        params,
+        obs,
+        target,
+        centre,
+        offset,
+        guard_ref,
+        searched,
+        carry,
+        keys,
+        num_samples,
+        num_elites,
+        free_command,
+    ):
+        """The MPPI iterations, one per key, from ``carry`` = (mean, std, cmd_mean, cmd_std) [H, A],
+        [H, A], [3], [3]: ``num_samples`` Gaussian action candidates (outside the ``searched`` [A]
+        dimensions, if given, the ``centre`` plan's [H, A], which is also the action prior's reference)
+        and the cloned-policy samples, ranked (``num_elites``) and refit. With ``free_command`` the commands are sampled
+        around cmd_mean and refit too; otherwise every candidate carries cmd_mean, which stays, and the
+        policy samples' noise is confined to the ``searched`` dimensions, so that the elites are ranked
+        on the subspace the search varies (under a sampled command the policy samples vary everywhere).
+        Returns the last carry and per-iteration stats (``n_feasible``, ``elite_policy_share``)."""
+        cfg = self.cfg
+        H, A, M, P = cfg.horizon, self.action_size, num_samples, cfg.num_policy_samples
+        lo, hi = self.action_bounds
+        c_lo, c_hi = jnp.asarray(cfg.command_low, jnp.float32), jnp.asarray(cfg.command_high, jnp.float32)
+        project = (lambda x: x) if searched is None else (lambda x: jnp.where(searched, x, centre))  # noqa: E731
+
+        def iteration(carry, k):
+            mean, std, cmd_mean, cmd_std = carry
+            k_a, k_c, k_p, k_pc = jax.random.split(k, 4)
+            acts = jnp.clip(project(mean + std * jax.random.normal(k_a, (M, H, A))), lo, hi)
+            if free_command:
+                cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_c, (M, 3)), c_lo, c_hi)
+                p_cmds = jnp.clip(cmd_mean + cmd_std * jax.random.normal(k_pc, (P, 3)), c_lo, c_hi).at[0].set(cmd_mean)
+            else:
+                cmds, p_cmds = jnp.broadcast_to(cmd_mean, (M, 3)), jnp.broadcast_to(cmd_mean, (P, 3))
+            noise = (cfg.policy_noise * jax.random.normal(k_p, (P, H, A))).at[0].set(0.0)
+            if searched is not None and not free_command:  # policy samples explore the subspace alone
+                noise = jnp.where(searched, noise, 0.0)
+            ret, viol, acts, dreams = self.evaluate_batch(
+                params, obs, acts, cmds, p_cmds, noise, target, centre, offset
+            )
+            if cfg.guard_samples:  # a dreamed tilt above the policy plan's counts as a violation
+                excess = self.guard_excess(dreams, guard_ref)
+                viol, ret = viol + excess, ret - cfg.constraint_weight * excess
+            cmds = jnp.concatenate([cmds, p_cmds])
+            ret = jnp.where(jnp.isfinite(ret), ret, -1e30)
+            viol = jnp.where(jnp.isfinite(viol), viol, 1e30)
+            with jax.named_scope("elites"):
+                idx, feasible = rank_elites(ret, viol, num_elites, cfg.constraint_budget)
+            e_ret, e_acts, e_cmds = ret[idx], acts[idx], cmds[idx]
+            scale = cfg.temperature * (jnp.std(e_ret) + 1e-6 * (1.0 + jnp.abs(e_ret[0])))
+            w = jax.nn.softmax((e_ret - jnp.max(e_ret)) / scale)
+            mu = jnp.einsum("e,eha->ha", w, e_acts)
+            sig = jnp.sqrt(jnp.einsum("e,eha->ha", w, jnp.square(e_acts - mu)))
+            b = cfg.momentum
+            mean = project(b * mu + (1 - b) * mean)
+            std = jnp.clip(b * sig + (1 - b) * std, cfg.min_std, cfg.max_std)
+            if free_command:
+                c_mu = w @ e_cmds
+                c_sig = jnp.sqrt(w @ jnp.square(e_cmds - c_mu))
+                cmd_mean = jnp.clip(b * c_mu + (1 - b) * cmd_mean, c_lo, c_hi)
+                cmd_std = jnp.clip(b * c_sig + (1 - b) * cmd_std, cfg.min_std, cfg.max_std)
+            stats = {"n_feasible": jnp.sum(feasible), "elite_policy_share": jnp.mean(idx >= M)}
+            return (mean, std, cmd_mean, cmd_std), stats
+
+        return jax.lax.scan(iteration, carry, keys, unroll=keys.shape[0] if cfg.unroll else 1)
 
     def searched_dimensions(self, anchor_dream: jax.Array) -> jax.Array | None:
         """The action dimensions the search varies, [A] bool, or None for all: ``searched_actions``,
