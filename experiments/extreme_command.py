@@ -263,21 +263,21 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--act",
         choices=["plan", "policy"],
-        default="plan",
+        default=PlannerConfig.act,
         help="what acts: the optimized plan's first action, or the cloned policy under the optimized command "
         "(a reference governor; PlannerConfig.act)",
     )
     ap.add_argument(
         "--governor-iterations",
         type=int,
-        default=0,
+        default=PlannerConfig.governor_iterations,
         help="with --act plan: first search the command alone for this many iterations (the governor), then "
         "search the actions around the cloned policy under that command (PlannerConfig.governor_iterations; 0: off)",
     )
     ap.add_argument(
         "--governor-elites",
         type=int,
-        default=10,
+        default=PlannerConfig.governor_elites,
         help="the governor iterations' elites (PlannerConfig.governor_elites)",
     )
     ap.add_argument(

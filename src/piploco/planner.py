@@ -382,23 +382,23 @@ class Planner:
         key, k_iter, k_out = jax.random.split(key, 3)
         # The action search's centre: the policy plan under the target, or (governor_iterations) under
         # the command the governor settles on first, searched through the cloned-policy samples alone.
-        centre, centre_dream, gov_stats = anchor, anchor_dream, None
+        centre, centre_dream = anchor, anchor_dream
         if cfg.governor_iterations > 0:
-            (_, _, cmd_mean, cmd_std), gov_stats = self._search(
+            (_, _, cmd_mean, cmd_std), _ = self._search(
                 params, obs, target, anchor, offset, guard_ref, None,
                 (state.mean, state.std, cmd_mean, cmd_std), jax.random.split(k_iter, cfg.governor_iterations),
                 num_samples=0, num_elites=cfg.governor_elites, free_command=True,
             )  # fmt: skip
             centre, centre_dream = self.policy_rollout(params, obs, cmd_mean, jnp.zeros((H, A)), dream=True)
-            fresh = jnp.logical_not(was_started) | (cfg.warm_start == "policy")
-            mean0 = jnp.where(fresh, centre, state.mean)
+            # The Gaussian starts on the centre plan, or with 'shift' after t = 0 on the shifted mean.
+            mean0 = centre if cfg.warm_start == "policy" else jnp.where(was_started, state.mean, centre)
             k_iter = jax.random.fold_in(k_iter, 1)
         # The search's subspace: the dimensions outside it follow the centre plan.
         searched = self.searched_dimensions(centre_dream if offset is None else centre_dream + offset)
         (mean, std, cmd_mean, cmd_std), stats = self._search(
             params, obs, target, centre, offset, guard_ref, searched,
             (mean0, state.std, cmd_mean, cmd_std), jax.random.split(k_iter, cfg.iterations),
-            num_samples=M, num_elites=cfg.num_elites, free_command=gov_stats is None,
+            num_samples=M, num_elites=cfg.num_elites, free_command=cfg.governor_iterations == 0,
         )  # fmt: skip
         # The optimized plan (act='policy': the noise-free policy under nu*) against the noise-free
         # policy plan under the target, in one dream.
@@ -477,10 +477,11 @@ class Planner:
         """The MPPI iterations, one per key, from ``carry`` = (mean, std, cmd_mean, cmd_std) [H, A],
         [H, A], [3], [3]: ``num_samples`` Gaussian action candidates (outside the ``searched`` [A]
         dimensions, if given, the ``centre`` plan's [H, A], which is also the action prior's reference)
-        and the cloned-policy samples, ranked (``num_elites``) and refit. With ``free_command`` the commands are sampled
-        around cmd_mean and refit too; otherwise every candidate carries cmd_mean, which stays, and the
-        policy samples' noise is confined to the ``searched`` dimensions, so that the elites are ranked
-        on the subspace the search varies (under a sampled command the policy samples vary everywhere).
+        and the cloned-policy samples, ranked (``num_elites``) and refit. With ``free_command`` the
+        commands are sampled around cmd_mean and refit too; otherwise every candidate carries cmd_mean,
+        which stays, and the policy samples' noise is confined to the ``searched`` dimensions, so that
+        the elites are ranked on the subspace the search varies (under a sampled command the policy
+        samples vary everywhere).
         Returns the last carry and per-iteration stats (``n_feasible``, ``elite_policy_share``)."""
         cfg = self.cfg
         H, A, M, P = cfg.horizon, self.action_size, num_samples, cfg.num_policy_samples
