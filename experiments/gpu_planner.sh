@@ -22,7 +22,8 @@
 # for the other two experiments; extreme_ramp_2_near_limit_0.05_guard: the same within 0.05 rad), and the
 # reference governor, the cloned policy acting under the optimized command (--act policy, GOV; extreme_ramp_2_,
 # nominal_ and step_down_governor), and the two together: the governor's command, then the per-call search
-# within 0.05 rad around the policy under it (GNL; extreme_ramp_2_, nominal_ and step_down_governed_search).
+# within 0.05 rad around the policy under it (GNL; extreme_ramp_2_, nominal_ and step_down_governed_search;
+# extreme_ramp_2_governed_search_cw0.25: the governor's command weight at 0.25).
 # VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names the packed results
 # (results_$PTAG.tgz, default planner), for two runs of this script in one call;
 # EXPS="extreme nominal" runs only those of the three experiments. VSEED=1 spawns the variants from seed 1
@@ -84,6 +85,7 @@ if [ "$VARIANTS" != 0 ]; then
            "nominal_governor --target 1 0 0 $GOV" \
            "step_down_governor --terrain step_down --target 1 0 0 --seconds 6 $GOV" \
            "extreme_ramp_2_governed_search --command-ramp 2 $GNL" \
+           "extreme_ramp_2_governed_search_cw0.25 --command-ramp 2 $GNL --command-weight 0.25" \
            "nominal_governed_search --target 1 0 0 $GNL" \
            "step_down_governed_search --terrain step_down --target 1 0 0 --seconds 6 $GNL"; do
     set -- $v; T=$1; shift
