@@ -52,8 +52,10 @@ VSEED=${VSEED:-0}
 GUARD="--tilt-guard 0 --guard-samples"  # the tilt guard inside the search
 NLG="--search-near-limit 0.1 $GUARD"  # the per-call search with the guard inside it
 GOV="--act policy --samples 0 --elites 10 --command-weight 0.5"  # the reference governor over the policy
-# the governor first, then the per-call search around the policy under the governed command
-GNL="--governor-iterations 6 --governor-elites 10 --command-weight 0.5 --search-near-limit 0.05 $GUARD"
+# the governor first, then the per-call search around the policy under the governed command (GNS: all
+# but the governor's command weight)
+GNS="--governor-iterations 6 --governor-elites 10 --search-near-limit 0.05 $GUARD"
+GNL="$GNS --command-weight 0.5"
 if [ "$VARIANTS" != 0 ]; then
   X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --seed $VSEED --controllers planner"
   VT=$([ "$VSEED" = 0 ] || echo "_seed$VSEED")
@@ -85,7 +87,7 @@ if [ "$VARIANTS" != 0 ]; then
            "nominal_governor --target 1 0 0 $GOV" \
            "step_down_governor --terrain step_down --target 1 0 0 --seconds 6 $GOV" \
            "extreme_ramp_2_governed_search --command-ramp 2 $GNL" \
-           "extreme_ramp_2_governed_search_cw0.25 --command-ramp 2 $GNL --command-weight 0.25" \
+           "extreme_ramp_2_governed_search_cw0.25 --command-ramp 2 $GNS --command-weight 0.25" \
            "nominal_governed_search --target 1 0 0 $GNL" \
            "step_down_governed_search --terrain step_down --target 1 0 0 --seconds 6 $GNL"; do
     set -- $v; T=$1; shift
