@@ -23,7 +23,8 @@
 # reference governor, the cloned policy acting under the optimized command (--act policy, GOV; extreme_ramp_2_,
 # nominal_ and step_down_governor), and the two together: the governor's command, then the per-call search
 # within 0.05 rad around the policy under it (GNL; extreme_ramp_2_, nominal_ and step_down_governed_search;
-# extreme_ramp_2_governed_search_cw0.25: the governor's command weight at 0.25).
+# extreme_ramp_2_governed_search_cw0.25: the governor's command weight at 0.25; ..._cw0.25_noguard: that
+# without the tilt guard).
 # VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names the packed results
 # (results_$PTAG.tgz, default planner), for two runs of this script in one call;
 # EXPS="extreme nominal" runs only those of the three experiments. VSEED=1 spawns the variants from seed 1
@@ -53,8 +54,9 @@ GUARD="--tilt-guard 0 --guard-samples"  # the tilt guard inside the search
 NLG="--search-near-limit 0.1 $GUARD"  # the per-call search with the guard inside it
 GOV="--act policy --samples 0 --elites 10 --command-weight 0.5"  # the reference governor over the policy
 # the governor first, then the per-call search around the policy under the governed command (GNS: all
-# but the governor's command weight)
-GNS="--governor-iterations 6 --governor-elites 10 --search-near-limit 0.05 $GUARD"
+# but the governor's command weight; GNU: that without the tilt guard)
+GNU="--governor-iterations 6 --governor-elites 10 --search-near-limit 0.05"
+GNS="$GNU $GUARD"
 GNL="$GNS --command-weight 0.5"
 if [ "$VARIANTS" != 0 ]; then
   X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --seed $VSEED --controllers planner"
@@ -88,6 +90,7 @@ if [ "$VARIANTS" != 0 ]; then
            "step_down_governor --terrain step_down --target 1 0 0 --seconds 6 $GOV" \
            "extreme_ramp_2_governed_search --command-ramp 2 $GNL" \
            "extreme_ramp_2_governed_search_cw0.25 --command-ramp 2 $GNS --command-weight 0.25" \
+           "extreme_ramp_2_governed_search_cw0.25_noguard --command-ramp 2 $GNU --command-weight 0.25" \
            "nominal_governed_search --target 1 0 0 $GNL" \
            "step_down_governed_search --terrain step_down --target 1 0 0 --seconds 6 $GNL"; do
     set -- $v; T=$1; shift

@@ -174,7 +174,7 @@ def test_gpu_planner_script_asks_only_for_runs_the_experiment_script_accepts(tmp
     assert done.returncode == 0, done.stderr.decode()[-1500:]
     extreme_command = import_script()
     calls = [shlex.split(ln)[1:] for ln in log.read_text().splitlines() if "extreme_command.py" in ln]
-    assert len(calls) == 3 + 31 + 2 * 2  # three experiments, every variant, the spread's two controllers
+    assert len(calls) == 3 + 32 + 2 * 2  # three experiments, every variant, the spread's two controllers
     tags = []
     for argv in calls:
         args = extreme_command.parser().parse_args(argv)
@@ -269,3 +269,45 @@ def test_bfloat16_planner_moves_the_first_action_less_than_resampling_does(share
     rms = lambda x, y: float(jnp.mean(jnp.sqrt(jnp.mean(jnp.square(x - y), -1))))  # noqa: E731
     # Measured on a 2-core AMD EPYC (jax 0.10.2): bfloat16 vs float32 0.10, key 0 vs key 1 0.16.
     assert rms(a16, a32) < rms(a32_other, a32), (rms(a16, a32), rms(a32_other, a32))
+
+
+def test_records_summary_matches_hand_values(tmp_path, capsys, monkeypatch):
+    """experiments/records_summary.py: window and robot peaks, command steps and fallback reasons."""
+    rs = import_script("records_summary")
+    roll = np.zeros((5, 2))
+    roll[1, 0], roll[3, 1] = -0.3, 0.2  # robot 0 peaks at step 1, robot 1 at step 3
+    command = np.zeros((5, 2, 3))
+    command[2:, 0, 0] = 0.5  # one step of 0.5 on robot 0; the other 7 steps do not move
+    used = np.array([[1, 1], [0, 1], [0, 0], [1, 0], [0, 1]], bool)  # 5 fallbacks; flips: 3 of 4 and 2 of 4
+    model_error = np.where(np.arange(5)[:, None] == 1, 0.01, 0.001) * np.ones((5, 2))  # gate fails at step 1
+    advantage = np.where(np.arange(5)[:, None] == 2, -1.0, 1.0) * np.ones((5, 2))  # no gain at step 2
+    rec = {
+        "roll": roll,
+        "command": command,
+        "plan/used_plan": used,
+        "plan/model_error": model_error,
+        "plan/advantage": advantage,
+    }
+    s = rs.summarize(rec, 0.5, model_error_gate=0.004, windows=((0.0, 1.0), (1.0, 3.0)))
+    assert s["windows"] == {
+        "0-1 s": {"max_abs_roll": 0.3, "at_s": 0.5, "robot": 0},
+        "1-3 s": {"max_abs_roll": 0.2, "at_s": 1.5, "robot": 1},
+    }
+    assert s["robots"] == [{"peak_abs_roll": 0.3, "at_s": 0.5}, {"peak_abs_roll": 0.2, "at_s": 1.5}]
+    assert s["command_jump_p50_p90_p99_max"][0] == 0.0 and s["command_jump_p50_p90_p99_max"][3] == 0.5
+    assert s["plan_used"] == 0.5 and s["decision_flips_per_step"] == 0.625
+    # fallbacks: (1, 0) gate; (2, 0) and (2, 1) no advantage; (3, 1) and (4, 0) another test
+    assert s["fallback_because"] == {"model_error_gate": 0.2, "no_advantage": 0.4, "other_test": 0.4}
+    assert "fallback_because" not in rs.summarize({"roll": roll, "command": command}, 0.5)  # the policy's records
+    path = tmp_path / "r.npz"
+    np.savez(path, **{f"planner/{k}": v for k, v in rec.items()})
+    monkeypatch.setattr(
+        sys, "argv", ["records_summary.py", str(path), "--dt", "0.5", "--json", str(tmp_path / "s.json")]
+    )
+    rs.main()
+    assert "plan applied 0.500" in capsys.readouterr().out
+    assert json.loads((tmp_path / "s.json").read_text())["plan_used"] == 0.5
+    monkeypatch.setattr(sys, "argv", ["records_summary.py", str(path), "--controller", "cloned_policy"])
+    with pytest.raises(SystemExit) as exit_:
+        rs.main()
+    assert exit_.value.code == 2 and "no 'cloned_policy' records" in capsys.readouterr().err
