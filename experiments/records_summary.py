@@ -66,7 +66,7 @@ def main() -> None:
     ap.add_argument("records", help="an extreme_command.py --records .npz")
     ap.add_argument("--controller", default="planner")
     ap.add_argument("--result", default="", help="the run's result JSON (its planner_config's model_error_gate)")
-    ap.add_argument("--dt", type=float, default=0.02, help="the env's policy step, s")
+    ap.add_argument("--dt", type=float, default=None, help="the policy step, s (default: --result's, else 0.02)")
     ap.add_argument("--json", default="", help="also write the summary here")
     args = ap.parse_args()
     try:
@@ -75,10 +75,11 @@ def main() -> None:
             rec = {k[len(prefix) :]: z[k] for k in z.files if k.startswith(prefix)}
         if "roll" not in rec:
             raise ValueError(f"{args.records} has no {args.controller!r} records")
-        gate = 0.0
-        if args.result:
-            gate = float(json.loads(Path(args.result).read_text())["planner_config"]["model_error_gate"])
-        result = summarize(rec, args.dt, gate)
+        gate, dt = 0.0, 0.02  # the Go1 env's policy step
+        if args.result:  # the run's own gate, and its step: its seconds over the records' steps
+            doc = json.loads(Path(args.result).read_text())
+            gate, dt = float(doc["planner_config"]["model_error_gate"]), doc["seconds"] / rec["roll"].shape[0]
+        result = summarize(rec, dt if args.dt is None else args.dt, gate)
     except (OSError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -307,6 +307,18 @@ def test_records_summary_matches_hand_values(tmp_path, capsys, monkeypatch):
     rs.main()
     assert "plan applied 0.500" in capsys.readouterr().out
     assert json.loads((tmp_path / "s.json").read_text())["plan_used"] == 0.5
+    # --result: the run's gate, and its step from its seconds over the records' 5 steps
+    (tmp_path / "r.json").write_text(json.dumps({"seconds": 2.5, "planner_config": {"model_error_gate": 0.004}}))
+    monkeypatch.setattr(
+        sys,
+        "argv",
+        ["records_summary.py", str(path), "--result", str(tmp_path / "r.json"), "--json", str(tmp_path / "s.json")],
+    )
+    rs.main()
+    assert json.loads((tmp_path / "s.json").read_text())["fallback_because"] == s["fallback_because"]
+    windows = json.loads((tmp_path / "s.json").read_text())["windows"]
+    assert list(windows) == ["0-0.8 s", "0.8-1.6 s", "1.6-5 s"]  # steps at 0, 0.5, ..., 2 s: none in 5-10 s
+    assert windows["0-0.8 s"] == {"max_abs_roll": 0.3, "at_s": 0.5, "robot": 0}  # step 1 at 0.5 s, not 0.02 s
     monkeypatch.setattr(sys, "argv", ["records_summary.py", str(path), "--controller", "cloned_policy"])
     with pytest.raises(SystemExit) as exit_:
         rs.main()
