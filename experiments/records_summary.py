@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from piploco.config import EnvConfig
+
 WINDOWS = ((0.0, 0.8), (0.8, 1.6), (1.6, 5.0), (5.0, 10.0))  # s; the 2/s ramp to (2, 2, 0.5) ends at 1 s
 
 
@@ -66,7 +68,7 @@ def main() -> None:
     ap.add_argument("records", help="an extreme_command.py --records .npz")
     ap.add_argument("--controller", default="planner")
     ap.add_argument("--result", default="", help="the run's result JSON (its planner_config's model_error_gate)")
-    ap.add_argument("--dt", type=float, default=None, help="the policy step, s (default: --result's, else 0.02)")
+    ap.add_argument("--dt", type=float, default=None, help="the policy step, s (default: --result's, else the env's)")
     ap.add_argument("--json", default="", help="also write the summary here")
     args = ap.parse_args()
     try:
@@ -75,7 +77,7 @@ def main() -> None:
             rec = {k[len(prefix) :]: z[k] for k in z.files if k.startswith(prefix)}
         if "roll" not in rec:
             raise ValueError(f"{args.records} has no {args.controller!r} records")
-        gate, dt = 0.0, 0.02  # the Go1 env's policy step
+        gate, dt = 0.0, EnvConfig().dt
         if args.result:  # the run's own gate, and its step: its seconds over the records' steps
             doc = json.loads(Path(args.result).read_text())
             gate, dt = float(doc["planner_config"]["model_error_gate"]), doc["seconds"] / rec["roll"].shape[0]
