@@ -261,6 +261,13 @@ def parser() -> argparse.ArgumentParser:
         "limit; the others follow the cloned-policy plan (PlannerConfig.search_near_limit; not given: off)",
     )
     ap.add_argument(
+        "--action-trust-region",
+        type=float,
+        default=None,
+        help="keep the searched actions within this distance (action units, per joint and step) of the centre "
+        "plan, the cloned policy's (PlannerConfig.action_trust_region; not given: off)",
+    )
+    ap.add_argument(
         "--act",
         choices=["plan", "policy"],
         default=PlannerConfig.act,
@@ -350,6 +357,7 @@ def checked_planner_config(args) -> PlannerConfig:
         guard_samples=args.guard_samples,
         searched_actions=None if args.searched_joints is None else joint_indices(args.searched_joints),
         search_near_limit=args.search_near_limit,
+        action_trust_region=args.action_trust_region,
         compute_dtype=args.planner_dtype,
         act=args.act,
         governor_iterations=args.governor_iterations,

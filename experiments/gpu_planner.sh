@@ -24,7 +24,7 @@
 # nominal_ and step_down_governor), and the two together: the governor's command, then the per-call search
 # within 0.05 rad around the policy under it (GNL; extreme_ramp_2_, nominal_ and step_down_governed_search;
 # extreme_ramp_2_governed_search_cw0.25: the governor's command weight at 0.25; ..._cw0.25_noguard: that
-# without the tilt guard).
+# without the tilt guard; ..._noguard_atr0.5: that with the searched actions within 0.5 of the centre plan).
 # VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names the packed results
 # (results_$PTAG.tgz, default planner), for two runs of this script in one call;
 # EXPS="extreme nominal" runs only those of the three experiments. VSEED=1 spawns the variants from seed 1
@@ -91,6 +91,7 @@ if [ "$VARIANTS" != 0 ]; then
            "extreme_ramp_2_governed_search --command-ramp 2 $GNL" \
            "extreme_ramp_2_governed_search_cw0.25 --command-ramp 2 $GNS --command-weight 0.25" \
            "extreme_ramp_2_governed_search_cw0.25_noguard --command-ramp 2 $GNU --command-weight 0.25" \
+           "extreme_ramp_2_governed_search_cw0.25_noguard_atr0.5 --command-ramp 2 $GNU --command-weight 0.25 --action-trust-region 0.5" \
            "nominal_governed_search --target 1 0 0 $GNL" \
            "step_down_governed_search --terrain step_down --target 1 0 0 --seconds 6 $GNL"; do
     set -- $v; T=$1; shift

@@ -509,6 +509,27 @@ def test_searched_actions_vary_only_those_dimensions_and_the_rest_follow_the_pol
             Planner(fns, 2, dataclasses.replace(cfg, searched_actions=bad), set_command=ident)
 
 
+def test_action_trust_region_bounds_the_plan_around_the_policy_plan():
+    """QUAD's optimum a* = (1, -0.5), the policy plays (0.2, 0.3): within 0.3 of the policy plan the
+    constrained optimum is (0.5, 0.0), at every step, a sampled action included; with dimension 0 alone
+    searched it is (0.5, 0.3)."""
+    fns = QUAD._replace(policy=lambda p, o: jnp.array([0.2, 0.3]))
+    cfg = PlannerConfig(num_samples=256, num_elites=16, action_trust_region=0.3, **SMALL)
+    action, _, _, info = _plan(Planner(fns, 2, cfg, set_command=ident))
+    assert bool(info["used_plan"])
+    np.testing.assert_allclose(np.asarray(action), [0.5, 0.0], atol=0.02)
+    mean = np.asarray(info["mean"])
+    assert np.all(np.abs(mean - np.float32([0.2, 0.3])) <= 0.3 + 1e-6)
+    np.testing.assert_allclose(mean, np.broadcast_to([0.5, 0.0], mean.shape), atol=0.05)
+    sampled = _plan(Planner(fns, 2, dataclasses.replace(cfg, sample_output=True, min_std=1.0), set_command=ident))[0]
+    assert np.all(np.abs(np.asarray(sampled) - np.float32([0.2, 0.3])) <= 0.3 + 1e-6)
+    action = _plan(Planner(fns, 2, dataclasses.replace(cfg, searched_actions=(0,)), set_command=ident))[0]
+    np.testing.assert_allclose(np.asarray(action), [0.5, 0.3], atol=0.02)
+    for bad in (0.0, -0.1, float("inf")):
+        with pytest.raises(ConfigError, match="action_trust_region"):
+            Planner(fns, 2, dataclasses.replace(cfg, action_trust_region=bad), set_command=ident)
+
+
 def test_search_near_limit_varies_only_the_joints_the_policy_plan_brings_near_a_limit():
     """QUAD with limits at 1 on both dimensions (o[3:5] holds the last action); the policy plays
     (0.2, 0.3), so its dream comes within 0.8 and 0.7 of them. Within 0.75 only dimension 1 is

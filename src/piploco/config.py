@@ -627,6 +627,12 @@ class PlannerConfig:
     horizon (the Planner's ``limit_distance``; `deploy.make_planner` passes the Go1's joint limits).
     The others follow the policy plan, as with ``searched_actions``; where no joint comes that near,
     the applied action is the policy plan's. None (default): off; exclusive with searched_actions."""
+    action_trust_region: float | None = None
+    """If set (action units): every Gaussian candidate, the elites' mean and so the applied plan stay
+    within this distance, per dimension and step, of the centre plan (the noise-free cloned-policy plan
+    under the target, or under the governed command): a hard bound on how far the search departs from
+    the policy the model was trained on, where ``action_prior`` only penalizes the departure. The
+    cloned-policy samples are the policy's own. None (default): off."""
     act: str = "plan"
     """What acts: 'plan' (default), the optimized plan's first action; 'policy', the cloned policy's
     action under the optimized command, pi(o; nu*): a reference governor over the policy. With
@@ -682,10 +688,11 @@ class PlannerConfig:
             require(
                 self.searched_actions is None
                 and self.search_near_limit is None
+                and self.action_trust_region is None
                 and not self.sample_output
                 and self.governor_iterations == 0,
-                "planner.act='policy' applies pi(o; nu*): searched_actions, search_near_limit, sample_output and "
-                "governor_iterations (its search runs `iterations`) do not apply",
+                "planner.act='policy' applies pi(o; nu*): searched_actions, search_near_limit, action_trust_region, "
+                "sample_output and governor_iterations (its search runs `iterations`) do not apply",
             )
         require(
             1 <= self.num_elites <= self.num_samples + self.num_policy_samples,
@@ -729,6 +736,11 @@ class PlannerConfig:
         require(
             self.search_near_limit is None or (math.isfinite(self.search_near_limit) and self.search_near_limit > 0),
             f"planner.search_near_limit must be None or a finite distance > 0, got {self.search_near_limit}",
+        )
+        require(
+            self.action_trust_region is None
+            or (math.isfinite(self.action_trust_region) and self.action_trust_region > 0),
+            f"planner.action_trust_region must be None or a finite distance > 0, got {self.action_trust_region}",
         )
         require(
             self.search_near_limit is None or self.searched_actions is None,

@@ -430,7 +430,9 @@ class Planner:
         if cfg.model_error_gate > 0:  # plan only where the model has just been right
             use_plan = use_plan & (model_error <= cfg.model_error_gate)
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]
-        if searched is not None:  # a sampled action, too, is the centre plan's outside the subspace
+        if cfg.action_trust_region is not None:  # a sampled action, too, stays within it of the centre plan
+            first = jnp.clip(first, centre[0] - cfg.action_trust_region, centre[0] + cfg.action_trust_region)
+        if searched is not None:  # and is the centre plan's outside the subspace
             first = jnp.where(searched, first, centre[0])
         planned = jnp.clip(first, lo, hi)
         action = jnp.where(use_plan, planned, anchor[0])
@@ -476,7 +478,8 @@ class Planner:
     ):
         """The MPPI iterations, one per key, from ``carry`` = (mean, std, cmd_mean, cmd_std) [H, A],
         [H, A], [3], [3]: ``num_samples`` Gaussian action candidates (outside the ``searched`` [A]
-        dimensions, if given, the ``centre`` plan's [H, A], which is also the action prior's reference)
+        dimensions, if given, the ``centre`` plan's [H, A], which is also the action prior's reference
+        and the centre of ``action_trust_region``)
         and the cloned-policy samples, ranked (``num_elites``) and refit. With ``free_command`` the
         commands are sampled around cmd_mean and refit too; otherwise every candidate carries cmd_mean,
         which stays, and the policy samples' noise is confined to the ``searched`` dimensions, so that
@@ -487,7 +490,9 @@ class Planner:
         H, A, M, P = cfg.horizon, self.action_size, num_samples, cfg.num_policy_samples
         lo, hi = self.action_bounds
         c_lo, c_hi = jnp.asarray(cfg.command_low, jnp.float32), jnp.asarray(cfg.command_high, jnp.float32)
-        project = (lambda x: x) if searched is None else (lambda x: jnp.where(searched, x, centre))  # noqa: E731
+        delta = cfg.action_trust_region
+        bounded = (lambda x: x) if delta is None else (lambda x: jnp.clip(x, centre - delta, centre + delta))  # noqa: E731
+        project = bounded if searched is None else (lambda x: jnp.where(searched, bounded(x), centre))  # noqa: E731
 
         def iteration(carry, k):
             mean, std, cmd_mean, cmd_std = carry
