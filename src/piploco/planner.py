@@ -430,10 +430,8 @@ class Planner:
         if cfg.model_error_gate > 0:  # plan only where the model has just been right
             use_plan = use_plan & (model_error <= cfg.model_error_gate)
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]
-        if cfg.action_trust_region is not None:  # a sampled action, too, stays within it of the centre plan
-            first = jnp.clip(first, centre[0] - cfg.action_trust_region, centre[0] + cfg.action_trust_region)
-        if searched is not None:  # and is the centre plan's outside the subspace
-            first = jnp.where(searched, first, centre[0])
+        # A sampled action, too, stays within the trust region and is the centre plan's outside the subspace.
+        first = self.projection(searched, centre[0])(first)
         planned = jnp.clip(first, lo, hi)
         action = jnp.where(use_plan, planned, anchor[0])
         departed = use_plan & jnp.any(planned != jnp.clip(anchor[0], lo, hi))
@@ -490,9 +488,7 @@ class Planner:
         H, A, M, P = cfg.horizon, self.action_size, num_samples, cfg.num_policy_samples
         lo, hi = self.action_bounds
         c_lo, c_hi = jnp.asarray(cfg.command_low, jnp.float32), jnp.asarray(cfg.command_high, jnp.float32)
-        delta = cfg.action_trust_region
-        bounded = (lambda x: x) if delta is None else (lambda x: jnp.clip(x, centre - delta, centre + delta))  # noqa: E731
-        project = bounded if searched is None else (lambda x: jnp.where(searched, bounded(x), centre))  # noqa: E731
+        project = self.projection(searched, centre)
 
         def iteration(carry, k):
             mean, std, cmd_mean, cmd_std = carry
@@ -534,6 +530,19 @@ class Planner:
             return (mean, std, cmd_mean, cmd_std), stats
 
         return jax.lax.scan(iteration, carry, keys, unroll=keys.shape[0] if cfg.unroll else 1)
+
+    def projection(self, searched: jax.Array | None, centre: jax.Array) -> Callable[[jax.Array], jax.Array]:
+        """x -> x within ``action_trust_region`` of ``centre`` (if set) and ``centre``'s outside the
+        ``searched`` [A] dimensions (if given): what the search's candidates, its mean and the applied
+        action may be."""
+        delta = self.cfg.action_trust_region
+
+        def project(x):
+            if delta is not None:
+                x = jnp.clip(x, centre - delta, centre + delta)
+            return x if searched is None else jnp.where(searched, x, centre)
+
+        return project
 
     def searched_dimensions(self, anchor_dream: jax.Array) -> jax.Array | None:
         """The action dimensions the search varies, [A] bool, or None for all: ``searched_actions``,
