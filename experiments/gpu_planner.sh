@@ -24,7 +24,8 @@
 # nominal_ and step_down_governor), and the two together: the governor's command, then the per-call search
 # within 0.05 rad around the policy under it (GNL; extreme_ramp_2_, nominal_ and step_down_governed_search;
 # extreme_ramp_2_governed_search_cw0.25: the governor's command weight at 0.25; ..._cw0.25_noguard: that
-# without the tilt guard; ..._noguard_atr0.5: that with the searched actions within 0.5 of the centre plan).
+# without the tilt guard; ..._noguard_atr0.5: that with the searched actions within 0.5 of the centre plan;
+# nominal_ and step_down_governed_search_cw0.25_noguard_atr0.5: the same on the other two experiments).
 # VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names the packed results
 # (results_$PTAG.tgz, default planner), for two runs of this script in one call;
 # EXPS="extreme nominal" runs only those of the three experiments. VSEED=1 spawns the variants from seed 1
@@ -58,6 +59,7 @@ GOV="--act policy --samples 0 --elites 10 --command-weight 0.5"  # the reference
 GNU="--governor-iterations 6 --governor-elites 10 --search-near-limit 0.05"
 GNS="$GNU $GUARD"
 GNL="$GNS --command-weight 0.5"
+GTR="$GNU --command-weight 0.25 --action-trust-region 0.5"  # that without the guard, within 0.5 of the centre plan
 if [ "$VARIANTS" != 0 ]; then
   X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --seed $VSEED --controllers planner"
   VT=$([ "$VSEED" = 0 ] || echo "_seed$VSEED")
@@ -91,9 +93,11 @@ if [ "$VARIANTS" != 0 ]; then
            "extreme_ramp_2_governed_search --command-ramp 2 $GNL" \
            "extreme_ramp_2_governed_search_cw0.25 --command-ramp 2 $GNS --command-weight 0.25" \
            "extreme_ramp_2_governed_search_cw0.25_noguard --command-ramp 2 $GNU --command-weight 0.25" \
-           "extreme_ramp_2_governed_search_cw0.25_noguard_atr0.5 --command-ramp 2 $GNU --command-weight 0.25 --action-trust-region 0.5" \
+           "extreme_ramp_2_governed_search_cw0.25_noguard_atr0.5 --command-ramp 2 $GTR" \
            "nominal_governed_search --target 1 0 0 $GNL" \
-           "step_down_governed_search --terrain step_down --target 1 0 0 --seconds 6 $GNL"; do
+           "step_down_governed_search --terrain step_down --target 1 0 0 --seconds 6 $GNL" \
+           "nominal_governed_search_cw0.25_noguard_atr0.5 --target 1 0 0 $GTR" \
+           "step_down_governed_search_cw0.25_noguard_atr0.5 --terrain step_down --target 1 0 0 --seconds 6 $GTR"; do
     set -- $v; T=$1; shift
     [ "$VARIANTS" = all ] || [[ " $VARIANTS " == *" $T "* ]] || continue
     echo "== $N $T$VT"; timeout ${XT:-170} $X "$@" --tag "${N}_$T$VT" 2>&1 | grep -v -i warp | tail -4; pack

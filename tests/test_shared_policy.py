@@ -174,7 +174,7 @@ def test_gpu_planner_script_asks_only_for_runs_the_experiment_script_accepts(tmp
     assert done.returncode == 0, done.stderr.decode()[-1500:]
     extreme_command = import_script()
     calls = [shlex.split(ln)[1:] for ln in log.read_text().splitlines() if "extreme_command.py" in ln]
-    assert len(calls) == 3 + 33 + 2 * 2  # three experiments, every variant, the spread's two controllers
+    assert len(calls) == 3 + 35 + 2 * 2  # three experiments, every variant, the spread's two controllers
     tags = []
     for argv in calls:
         args = extreme_command.parser().parse_args(argv)
