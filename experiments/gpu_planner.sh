@@ -28,7 +28,8 @@
 # nominal_ and step_down_governed_search_cw0.25_noguard_atr0.5: the same on the other two experiments).
 # VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names the packed results
 # (results_$PTAG.tgz, default planner), for two runs of this script in one call;
-# EXPS="extreme nominal" runs only those of the three experiments. VSEED=1 spawns the variants from seed 1
+# EXPS="extreme nominal" runs only those of the three experiments (EXPS=none: none of them).
+# VCTRL="cloned_policy planner" runs the variants for those controllers (default: the planner only). VSEED=1 spawns the variants from seed 1
 # (their names end in _seed1). SPREAD=K then runs, on the first run, the noise floor of docs/planner.md:
 # the ramped extreme command with every action perturbed (--perturb 1e-2, perturbation seeds 0..K-1,
 # spawn seed VSEED) for the cloned policy and for the planner with SPREAD_ARGS (default: the per-call
@@ -61,7 +62,7 @@ GNS="$GNU $GUARD"
 GNL="$GNS --command-weight 0.5"
 GTR="$GNU --command-weight 0.25 --action-trust-region 0.5"  # that without the guard, within 0.5 of the centre plan
 if [ "$VARIANTS" != 0 ]; then
-  X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --seed $VSEED --controllers planner"
+  X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --seed $VSEED --controllers ${VCTRL:-planner}"
   VT=$([ "$VSEED" = 0 ] || echo "_seed$VSEED")
   for v in "extreme_ramp_2 --command-ramp 2 --controllers planner cloned_policy expert" \
            "extreme_ramp_2_tilt_guard --command-ramp 2 --tilt-guard 0" \
