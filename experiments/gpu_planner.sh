@@ -29,11 +29,12 @@
 # VARIANTS="extreme_ramp_2 ..." runs only the variants named. PTAG names the packed results
 # (results_$PTAG.tgz, default planner), for two runs of this script in one call;
 # EXPS="extreme nominal" runs only those of the three experiments (EXPS=none: none of them).
-# VCTRL="cloned_policy planner" runs the variants for those controllers (default: the planner only). VSEED=1 spawns the variants from seed 1
-# (their names end in _seed1). SPREAD=K then runs, on the first run, the noise floor of docs/planner.md:
-# the ramped extreme command with every action perturbed (--perturb 1e-2, perturbation seeds 0..K-1,
-# spawn seed VSEED) for the cloned policy and for the planner with SPREAD_ARGS (default: the per-call
-# search with the guard inside it); experiments/noise_floor.py reads the results.
+# VCTRL="cloned_policy planner" runs the variants for those controllers (default: the planner only).
+# VSEED=1 spawns the variants from seed 1 (their names end in _seed1). SPREAD=K then runs, on the first
+# run, the noise floor of docs/planner.md: the ramped extreme command with every action perturbed
+# (--perturb 1e-2, perturbation seeds 0..K-1, spawn seed VSEED) for the cloned policy and for the planner
+# with SPREAD_ARGS (default: the per-call search with the guard inside it); experiments/noise_floor.py
+# reads the results.
 TAG=${PTAG:-planner}; source experiments/gpu_common.sh
 FIRST=""
 for TGZ in "$@"; do
