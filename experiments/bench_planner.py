@@ -13,6 +13,10 @@ is measured here, at the same matmul precision, on 8192^3 float32 products. ``--
 sweep over M (samples) and H (horizon) at batch 1 and 1024. Each row also gives the time per
 dependent model step (median / (iterations x horizon)) and the number of device kernels (fusions,
 library calls, loops) in the compiled program: the profile behind the batch-1 latency.
+``--max-fleet`` finds the largest batch that fits in the device memory free at that point (XLA's
+compiled footprint, arguments + outputs + temporaries, is linear in the batch: two probes give the
+line, a third compile checks the batch it predicts) and times it; on a CPU, ``--fleet-memory-gib``
+gives the memory to fit.
 """
 
 from __future__ import annotations
@@ -170,6 +174,35 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
     }
 
 
+def footprint_bytes(plan, planner: Planner, params, batch: int) -> int:
+    """XLA's compiled footprint of one call at ``batch``: arguments + outputs + temporaries - aliased."""
+    m = plan.lower(params, *inputs(planner, batch)).compile().memory_analysis()
+    return m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes
+
+
+def largest_fleet(cfg: PlannerConfig, precision: str, free_bytes: float, probes=(256, 1024), step: int = 256) -> dict:
+    """The largest batch (a multiple of ``step``) whose compiled footprint fits in ``free_bytes``, from
+    the line through two probe batches' footprints, checked by compiling it (stepping down 5 % at a
+    time while it does not fit). Compiles only; runs nothing."""
+    cfg, matmul = _setting(cfg, precision)
+    planner, params, _ = make(cfg)
+    plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))
+    with jax.default_matmul_precision(matmul):
+        (b0, b1), (f0, f1) = probes, [footprint_bytes(plan, planner, params, b) for b in probes]
+        per_robot = (f1 - f0) / (b1 - b0)
+        batch = max(step, int((free_bytes - (f0 - per_robot * b0)) / per_robot) // step * step)
+        need = footprint_bytes(plan, planner, params, batch)
+        while need > free_bytes and batch > step:
+            batch = max(step, int(0.95 * batch) // step * step)
+            need = footprint_bytes(plan, planner, params, batch)
+    return {
+        "batch": batch,
+        "footprint_gib": need / 2**30,
+        "free_gib": free_bytes / 2**30,
+        "mib_per_robot": per_robot / 2**20,
+    }
+
+
 def precision_error(cfg: PlannerConfig, precision: str, batch: int = 64) -> float:
     """Max |first action| difference between ``precision`` and float32 ('highest') plans, same keys."""
     planner, params, _ = make(cfg)
@@ -200,9 +233,17 @@ def main() -> None:
         help="also time these batches with the dynamics and reward networks applied one after the other (the "
         "A/B of the stacked heads; first precision)",
     )
+    p.add_argument(
+        "--max-fleet", action="store_true", help="find and time the largest batch that fits (first precision)"
+    )
+    p.add_argument(
+        "--fleet-memory-gib", type=float, default=None, help="memory to fit the fleet in (default: the device's free)"
+    )
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--out", default=None)
     args = p.parse_args()
+    if args.max_fleet and args.fleet_memory_gib is None and jax.devices()[0].memory_stats() is None:
+        p.error("--max-fleet on a device without memory_stats (the CPU) needs --fleet-memory-gib")
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     base = PlannerConfig()
@@ -213,7 +254,7 @@ def main() -> None:
         errors = {prec: precision_error(base, prec) for prec in args.precision if prec != "highest"}
     if errors:
         print("max |first action - float32 plan|: " + ", ".join(f"{k} {v:.2e}" for k, v in errors.items()))
-    rows = []
+    rows, fleet = [], None
 
     def save():  # after every row: a run cut short keeps what it measured
         if args.out:
@@ -221,6 +262,7 @@ def main() -> None:
                 out = {"device": dev.device_kind, "backend": jax.default_backend(), "jax": jax.__version__}
                 out["command"] = " ".join(["python", *sys.argv])
                 out.update(matmul_tflops={k: v / 1e12 for k, v in peaks.items()}, precision_error=errors, rows=rows)
+                out.update(max_fleet=fleet)
                 json.dump(out, f, indent=2)
 
     def add(row):
@@ -244,6 +286,17 @@ def main() -> None:
             )
     for b in args.separate_heads_batches:
         add(bench(base, b, args.precision[0], args.repeats, peaks[args.precision[0]], heads="separate"))
+    if args.max_fleet:
+        prec = args.precision[0]
+        stats = dev.memory_stats()
+        if args.fleet_memory_gib is not None:
+            free = args.fleet_memory_gib * 2**30
+        else:  # what this process has not taken yet, under the allocator's limit
+            free = stats["bytes_limit"] - stats["bytes_in_use"]
+        fleet = largest_fleet(base, prec, free)
+        print("largest fleet: " + json.dumps(fleet), flush=True)
+        save()
+        add(dict(bench(base, fleet["batch"], prec, min(args.repeats, 5), peaks[prec]), max_fleet=True))
     if args.sweep:
         prec = args.precision[0]
         for b in (1, 1024):
@@ -255,7 +308,11 @@ def main() -> None:
     head += f"{'plans/s':>10} {'TFLOP/s':>8} {'peak %':>7} {'us/step':>8} {'kernels':>7}  variant"
     print("\n" + head)
     for r in rows:
-        flags = (("unrolled", r["unroll"]), ("separate-heads", r["heads"] != "stacked"))
+        flags = (
+            ("unrolled", r["unroll"]),
+            ("separate-heads", r["heads"] != "stacked"),
+            ("largest fleet", "max_fleet" in r),
+        )
         variant = " ".join(v for v, on in flags if on)
         print(
             f"{r['batch']:>6} {r['samples']:>5} {r['horizon']:>3} {r['precision']:>9} {r['median_ms']:>10.3f} "

@@ -9,9 +9,10 @@ profile)
   timeout ${PROFILE_T:-240} python3 experiments/profile.py ${PROFILE_ARGS:-} --out "$OUT/profile.json" 2>&1 | grep -v -i warp > "$OUT/profile.log"
   grep -E "^==|by scope" "$OUT/profile.log"; pack ;;
 planner)
-  # PLANNER_ARGS / PLANNER_T shorten the run for a call that also trains.
-  timeout ${PLANNER_T:-240} python3 experiments/bench_planner.py ${PLANNER_ARGS:---batches 1 64 256 1024 4096 \
-    --precision default highest bfloat16 --other-batches 1 4096 --unroll} --repeats 20 --out "$OUT/bench_planner.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner.log"
+  # PLANNER_ARGS / PLANNER_T shorten the run for a call that also trains. The allocator may take 95 %
+  # of the card (--max-fleet fits the largest fleet into what is free).
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 timeout ${PLANNER_T:-240} python3 experiments/bench_planner.py ${PLANNER_ARGS:---batches 1 64 256 1024 4096 \
+    --precision default highest bfloat16 --other-batches 1 4096 --unroll --max-fleet} --repeats 20 --out "$OUT/bench_planner.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner.log"
   tail -12 "$OUT/bench_planner.log"; pack
   # Batch-1 latency with XLA's CUDA-graph command buffers extended to loops.
   [ "${CMDBUF:-1}" = 1 ] && XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL timeout 90 python3 experiments/bench_planner.py \

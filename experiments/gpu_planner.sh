@@ -34,7 +34,8 @@
 # run, the noise floor of docs/planner.md: the ramped extreme command with every action perturbed
 # (--perturb 1e-2, perturbation seeds 0..K-1, spawn seed VSEED) for the cloned policy and for the planner
 # with SPREAD_ARGS (default: the per-call search with the guard inside it); experiments/noise_floor.py
-# reads the results.
+# reads the results. SPREAD_FROM=J starts at perturbation seed J (two calls of the script side by side
+# share one seed range).
 TAG=${PTAG:-planner}; source experiments/gpu_common.sh
 FIRST=""
 for TGZ in "$@"; do
@@ -105,7 +106,7 @@ if [ "$VARIANTS" != 0 ]; then
     echo "== $N $T$VT"; timeout ${XT:-170} $X "$@" --tag "${N}_$T$VT" 2>&1 | grep -v -i warp | tail -4; pack
   done
 fi
-for ((p = 0; p < ${SPREAD:-0}; p++)); do  # extreme_command.py makes $OUT/spread
+for ((p = ${SPREAD_FROM:-0}; p < ${SPREAD:-0}; p++)); do  # extreme_command.py makes $OUT/spread
   X="timeout ${XT:-170} python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT/spread --seed $VSEED --command-ramp 2 --perturb 1e-2 --perturb-seed $p"
   echo "== spread $p"
   $X --controllers cloned_policy --tag "${N}_spread_policy_seed${VSEED}_$p" 2>&1 | grep -v -i warp | tail -2
