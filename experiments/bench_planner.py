@@ -2,7 +2,7 @@
 
     python experiments/bench_planner.py [--batches 1 64 256 1024 4096] [--precision default highest bfloat16]
                                         [--other-batches 1 4096] [--sweep] [--unroll] [--repeats 30]
-                                        [--out FILE]
+                                        [--max-fleet [--fleet-memory-gib G] [--fleet-step 256]] [--out FILE]
 
 One call plans for ``batch`` robots (``jax.vmap`` of `Planner.plan`) over the NLM Dreamer with the
 paper's [512, 256, 128] networks and Table I settings, under joint-limit, roll/pitch and command
@@ -180,10 +180,11 @@ def footprint_bytes(plan, planner: Planner, params, batch: int) -> int:
     return m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes
 
 
-def largest_fleet(cfg: PlannerConfig, precision: str, free_bytes: float, probes=(256, 1024), step: int = 256) -> dict:
+def largest_fleet(cfg: PlannerConfig, precision: str, free_bytes: float, step: int = 256) -> dict:
     """The largest batch (a multiple of ``step``) whose compiled footprint fits in ``free_bytes``, from
-    the line through two probe batches' footprints, checked by compiling it (stepping down 5 % at a
-    time while it does not fit). Compiles only; runs nothing."""
+    the line through the footprints at ``step`` and 4 x ``step`` robots, checked by compiling it
+    (stepping down 5 % at a time while it does not fit). Compiles only; runs nothing."""
+    probes = (step, 4 * step)
     cfg, matmul = _setting(cfg, precision)
     planner, params, _ = make(cfg)
     plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))
@@ -239,11 +240,14 @@ def main() -> None:
     p.add_argument(
         "--fleet-memory-gib", type=float, default=None, help="memory to fit the fleet in (default: the device's free)"
     )
+    p.add_argument("--fleet-step", type=int, default=256, help="the largest fleet is a multiple of this")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--out", default=None)
     args = p.parse_args()
     if args.max_fleet and args.fleet_memory_gib is None and jax.devices()[0].memory_stats() is None:
         p.error("--max-fleet on a device without memory_stats (the CPU) needs --fleet-memory-gib")
+    if args.fleet_step < 1 or (args.fleet_memory_gib is not None and args.fleet_memory_gib <= 0):
+        p.error("--fleet-step and --fleet-memory-gib must be positive")
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     base = PlannerConfig()
@@ -293,7 +297,7 @@ def main() -> None:
             free = args.fleet_memory_gib * 2**30
         else:  # what this process has not taken yet, under the allocator's limit
             free = stats["bytes_limit"] - stats["bytes_in_use"]
-        fleet = largest_fleet(base, prec, free)
+        fleet = largest_fleet(base, prec, free, args.fleet_step)
         print("largest fleet: " + json.dumps(fleet), flush=True)
         save()
         add(dict(bench(base, fleet["batch"], prec, min(args.repeats, 5), peaks[prec]), max_fleet=True))
