@@ -125,6 +125,11 @@ def make(cfg: PlannerConfig, hidden=(512, 256, 128), heads: str = "stacked"):
     return planner, params, flops_per_plan(cfg, sizes)
 
 
+def batched_plan(planner: Planner):
+    """`Planner.plan` for a batch of robots (one parameter set), jitted: what every row times."""
+    return jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))
+
+
 def inputs(planner: Planner, batch: int):
     st = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), planner.init_state())
     obs = jnp.zeros((batch, OBS)).at[:, 8].set(-1.0)
@@ -144,7 +149,7 @@ def kernel_count(plan, *args) -> int:
 def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: float, heads: str = "stacked") -> dict:
     cfg, matmul = _setting(cfg, precision)
     planner, params, flops = make(cfg, heads=heads)
-    plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))
+    plan = batched_plan(planner)
     args = inputs(planner, batch)
     warm: list = []
     with jax.default_matmul_precision(matmul):
@@ -187,7 +192,7 @@ def largest_fleet(cfg: PlannerConfig, precision: str, free_bytes: float, step: i
     probes = (step, 4 * step)
     cfg, matmul = _setting(cfg, precision)
     planner, params, _ = make(cfg)
-    plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))
+    plan = batched_plan(planner)
     with jax.default_matmul_precision(matmul):
         (b0, b1), (f0, f1) = probes, [footprint_bytes(plan, planner, params, b) for b in probes]
         per_robot = (f1 - f0) / (b1 - b0)
@@ -209,11 +214,11 @@ def precision_error(cfg: PlannerConfig, precision: str, batch: int = 64) -> floa
     planner, params, _ = make(cfg)
     args = inputs(planner, batch)
     with jax.default_matmul_precision("highest"):
-        ref = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))(params, *args)[0]
+        ref = batched_plan(planner)(params, *args)[0]
     cfg, matmul = _setting(cfg, precision)
     planner = make(cfg)[0]
     with jax.default_matmul_precision(matmul):
-        got = jax.jit(jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0)))(params, *args)[0]
+        got = batched_plan(planner)(params, *args)[0]
     return float(jnp.max(jnp.abs(ref - got)))
 
 
@@ -292,10 +297,10 @@ def main() -> None:
         add(bench(base, b, args.precision[0], args.repeats, peaks[args.precision[0]], heads="separate"))
     if args.max_fleet:
         prec = args.precision[0]
-        stats = dev.memory_stats()
         if args.fleet_memory_gib is not None:
             free = args.fleet_memory_gib * 2**30
         else:  # what this process has not taken yet, under the allocator's limit
+            stats = dev.memory_stats()
             free = stats["bytes_limit"] - stats["bytes_in_use"]
         fleet = largest_fleet(base, prec, free, args.fleet_step)
         print("largest fleet: " + json.dumps(fleet), flush=True)
