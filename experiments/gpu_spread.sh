@@ -17,7 +17,7 @@ for v in "$SEEDS" "$PER" "$BUDGET"; do [[ "$v" =~ ^[1-9][0-9]*$ ]] || { echo "SE
 N=$(($# * PER)); [ "$N" -le 7 ] || { echo "$N streams: at most 7 (8 files come back)"; exit 2; }
 [ "$PER" -le "$SEEDS" ] || { echo "STREAMS_PER_RUN ($PER) exceeds SEEDS ($SEEDS)"; exit 2; }
 for TGZ in "$@"; do [ -f "$TGZ" ] || { echo "no such run archive: $TGZ"; exit 2; }; done
-python3 -c "import mujoco.mjx, brax" 2>/dev/null || [ -d /tmp/site/mujoco ] || python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl || exit 1
+source experiments/gpu_env.sh  # the wheels once, before the streams start
 A="--governor-iterations 6 --governor-elites 10 --search-near-limit 0.05 --command-weight 0.25 --action-trust-region 0.5"
 export XT=${XT:-300} EXPS=none VARIANTS=0 SPREAD_ARGS="${SPREAD_ARGS:-$A}"
 FRAC=$(python3 -c "print(round(0.6 / $N, 3))")
@@ -35,14 +35,13 @@ done
 wait "${PIDS[@]}"; kill $KILLER 2>/dev/null; sleep 2
 for t in "${TAGS[@]}"; do [ -d "/tmp/stage_$t" ] && tar czf "$FINAL/results_$t.tgz" -C "/tmp/stage_$t" .; done
 tar czf "$FINAL/spread_logs.tgz" -C "$LOGS" .
-export PYTHONPATH=/tmp/site:src
 for TGZ in "$@"; do
   NAME=$(basename "$TGZ" .tgz)
-  for c in policy planner; do
-    F=(/tmp/stage_s*/spread/"${NAME}"_spread_${c}_seed*.json)
+  for c in cloned_policy planner; do  # the results are tagged _spread_policy_ and _spread_planner_
+    F=(/tmp/stage_s*/spread/"${NAME}"_spread_${c#cloned_}_seed*.json)
     [ -f "${F[0]}" ] || { echo "== $NAME $c: no run finished"; continue; }
     [ ${#F[@]} -ge 2 ] || { echo "== $NAME $c: one run finished (${F[0]##*/}), no spread"; continue; }
     echo "== $NAME $c"
-    python3 experiments/noise_floor.py --controller "$([ $c = policy ] && echo cloned_policy || echo planner)" "${F[@]}" 2>&1 | grep -v -i warp
+    python3 experiments/noise_floor.py --controller $c "${F[@]}" 2>&1 | grep -v -i warp
   done
 done
