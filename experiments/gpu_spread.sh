@@ -18,8 +18,8 @@ N=$(($# * PER)); [ "$N" -le 7 ] || { echo "$N streams: at most 7 (8 files come b
 [ "$PER" -le "$SEEDS" ] || { echo "STREAMS_PER_RUN ($PER) exceeds SEEDS ($SEEDS)"; exit 2; }
 for TGZ in "$@"; do [ -f "$TGZ" ] || { echo "no such run archive: $TGZ"; exit 2; }; done
 source experiments/gpu_env.sh  # the wheels once, before the streams start
-A="--governor-iterations 6 --governor-elites 10 --search-near-limit 0.05 --command-weight 0.25 --action-trust-region 0.5"
-export XT=${XT:-300} EXPS=none VARIANTS=0 SPREAD_ARGS="${SPREAD_ARGS:-$A}"
+source experiments/planner_settings.sh  # GTR: setting A
+export XT=${XT:-300} EXPS=none VARIANTS=0 SPREAD_ARGS="${SPREAD_ARGS:-$GTR}"
 FRAC=$(python3 -c "print(round(0.6 / $N, 3))")
 FINAL=${OUT:-/tmp/out}; LOGS=/tmp/spread_logs; mkdir -p "$FINAL" "$LOGS"
 PIDS=(); TAGS=(); i=0
