@@ -47,3 +47,24 @@ def test_reproduce_refuses_bad_arguments_before_any_cell_runs(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error:"), err
     assert not (tmp_path / "r").exists()
+
+
+def test_table2_shows_himloco_in_its_h1_column_when_only_other_horizons_are_asked():
+    # The first slice: --variants himloco nlm --horizons 5. HIMLoco trains its one cell, H = 1.
+    protocol = dict(robots=64, iterations=150, steps=24, seeds=3, kind="reduced", preset="cpu", device="cpu")
+    protocol |= {"return_metric": "episode/mean_return", "table2_noise": "low"}
+
+    def cell(variant, horizon, mean, std):
+        return {
+            "variant": variant,
+            "horizon": horizon,
+            "noise": "low",
+            "final_return_mean": mean,
+            "final_return_std": std,
+        }
+
+    results = {"himloco_h1_low": cell("himloco", 1, -2.3, 0.48), "nlm_h5_low": cell("nlm", 5, -3.15, 2.84)}
+    rows = reproduce.tables(results, protocol, [5], ["low"]).splitlines()
+    assert "| model | H = 1 | H = 5 |" in rows
+    assert "| himloco | -2.30 ± 0.48 / 8.59 ± 0.30 | not run / not in the paper |" in rows
+    assert "| nlm | not run / 9.52 ± 0.38 | -3.15 ± 2.84 / 9.69 ± 0.28 |" in rows
