@@ -177,10 +177,11 @@ def tables(results: dict, protocol: dict, horizons: list[int], noises: list[str]
         "",
     ]
     variants = list(dict.fromkeys(r["variant"] for r in results.values()))
-    # Every horizon asked for, plus those of the cells trained: HIMLoco runs at H = 1 only (its single
-    # Table II cell), so a slice such as --variants himloco nlm --horizons 5 shows it in an H = 1 column.
-    horizons = sorted(set(horizons) | {r["horizon"] for r in results.values() if r["noise"] == base_noise})
-    if any(r["noise"] == base_noise for r in results.values()):
+    table2 = [r for r in results.values() if r["noise"] == base_noise]
+    if table2:
+        # Every horizon asked for, plus those of the cells trained: HIMLoco runs at H = 1 only (its single
+        # Table II cell), so a slice such as --variants himloco nlm --horizons 5 shows it in an H = 1 column.
+        horizons = sorted(set(horizons) | {r["horizon"] for r in table2})
         lines += [
             "Table II (noise " + base_noise + ")",
             "",
