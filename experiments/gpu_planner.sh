@@ -35,7 +35,8 @@
 # (--perturb 1e-2, perturbation seeds 0..K-1, spawn seed VSEED) for the cloned policy and for the planner
 # with SPREAD_ARGS (default: the per-call search with the guard inside it); experiments/noise_floor.py
 # reads the results. SPREAD_FROM=J starts at perturbation seed J (two calls of the script side by side
-# share one seed range).
+# share one seed range). SPREAD_EXP=step_down runs that noise floor on the 0.45 m step-down instead (6 s,
+# target (1, 0, 0), no ramp; tags <name>_spread_step_down_{policy,planner}_seed<V>_<p>).
 TAG=${PTAG:-planner}; source experiments/gpu_common.sh
 FIRST=""
 for TGZ in "$@"; do
@@ -98,10 +99,15 @@ if [ "$VARIANTS" != 0 ]; then
     echo "== $N $T$VT"; timeout ${XT:-170} $X "$@" --tag "${N}_$T$VT" 2>&1 | grep -v -i warp | tail -4; pack
   done
 fi
+case ${SPREAD_EXP:-extreme} in
+  extreme) SX="--command-ramp 2"; ST=spread ;;
+  step_down) SX="--terrain step_down --target 1 0 0 --seconds 6"; ST=spread_step_down ;;
+  *) echo "SPREAD_EXP must be extreme or step_down, got '$SPREAD_EXP'"; exit 2 ;;
+esac
 for ((p = ${SPREAD_FROM:-0}; p < ${SPREAD:-0}; p++)); do  # extreme_command.py makes $OUT/spread
-  X="timeout ${XT:-170} python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT/spread --seed $VSEED --command-ramp 2 --perturb 1e-2 --perturb-seed $p"
-  echo "== spread $p"
-  $X --controllers cloned_policy --tag "${N}_spread_policy_seed${VSEED}_$p" 2>&1 | grep -v -i warp | tail -2
-  $X --controllers planner ${SPREAD_ARGS:-$NLG} --tag "${N}_spread_planner_seed${VSEED}_$p" 2>&1 | grep -v -i warp | tail -2; pack
+  X="timeout ${XT:-170} python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT/spread --seed $VSEED $SX --perturb 1e-2 --perturb-seed $p"
+  echo "== $ST $p"
+  $X --controllers cloned_policy --tag "${N}_${ST}_policy_seed${VSEED}_$p" 2>&1 | grep -v -i warp | tail -2
+  $X --controllers planner ${SPREAD_ARGS:-$NLG} --tag "${N}_${ST}_planner_seed${VSEED}_$p" 2>&1 | grep -v -i warp | tail -2; pack
 done
 pack

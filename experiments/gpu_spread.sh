@@ -7,7 +7,9 @@
 # the first, to reuse its compiled programs). BUDGET_S (420) ends every stream; what finished by then
 # comes back as results_sN.tgz (stage spread/: <name>_spread_{policy,planner}_seed<V>_<p>.json), the
 # logs as spread_logs.tgz, and the spread per run and controller is printed (experiments/noise_floor.py).
-# SPREAD_ARGS: the planner's settings (default: setting A of docs/planner.md).
+# SPREAD_ARGS: the planner's settings (default: setting A of docs/planner.md). SPREAD_EXP=step_down: the
+# 0.45 m step-down (6 s, target (1, 0, 0)) instead of the extreme command (stage spread/:
+# <name>_spread_step_down_{policy,planner}_seed<V>_<p>.json).
 # Usage (device machine, the wheels carried in .whl/):
 #   [SEEDS=4] [STREAMS_PER_RUN=2] [BUDGET_S=420] bash experiments/gpu_spread.sh RUN_TGZ [RUN_TGZ ...]
 set -uo pipefail
@@ -17,6 +19,10 @@ for v in "$SEEDS" "$PER" "$BUDGET"; do [[ "$v" =~ ^[1-9][0-9]*$ ]] || { echo "SE
 N=$(($# * PER)); [ "$N" -le 7 ] || { echo "$N streams: at most 7 (8 files come back)"; exit 2; }
 [ "$PER" -le "$SEEDS" ] || { echo "STREAMS_PER_RUN ($PER) exceeds SEEDS ($SEEDS)"; exit 2; }
 for TGZ in "$@"; do [ -f "$TGZ" ] || { echo "no such run archive: $TGZ"; exit 2; }; done
+SPREAD_EXP=${SPREAD_EXP:-extreme}
+case $SPREAD_EXP in extreme) ST=spread ;; step_down) ST=spread_step_down ;;
+  *) echo "SPREAD_EXP must be extreme or step_down, got '$SPREAD_EXP'"; exit 2 ;; esac
+export SPREAD_EXP
 source experiments/gpu_env.sh  # the wheels once, before the streams start
 source experiments/planner_settings.sh  # GTR: setting A
 export XT=${XT:-300} EXPS=none VARIANTS=0 SPREAD_ARGS="${SPREAD_ARGS:-$GTR}"
@@ -37,8 +43,8 @@ for t in "${TAGS[@]}"; do [ -d "/tmp/stage_$t" ] && tar czf "$FINAL/results_$t.t
 tar czf "$FINAL/spread_logs.tgz" -C "$LOGS" .
 for TGZ in "$@"; do
   NAME=$(basename "$TGZ" .tgz)
-  for c in cloned_policy planner; do  # the results are tagged _spread_policy_ and _spread_planner_
-    F=(/tmp/stage_s*/spread/"${NAME}"_spread_${c#cloned_}_seed*.json)
+  for c in cloned_policy planner; do  # the results are tagged _${ST}_policy_ and _${ST}_planner_
+    F=(/tmp/stage_s*/spread/"${NAME}"_${ST}_${c#cloned_}_seed*.json)
     [ -f "${F[0]}" ] || { echo "== $NAME $c: no run finished"; continue; }
     [ ${#F[@]} -ge 2 ] || { echo "== $NAME $c: one run finished (${F[0]##*/}), no spread"; continue; }
     echo "== $NAME $c"
