@@ -160,10 +160,30 @@ def fmt(mean: float | None, std: float | None) -> str:
     return "no episode ended" if mean is None else f"{mean:.2f} ± {std:.2f}"
 
 
-def table_cell(result: dict | None, paper: tuple[float, float] | None) -> str:
-    """One table cell: ours / the paper's."""
+def table_cell(result: dict | None, paper: tuple[float, float] | None, iterations: int | None = None) -> str:
+    """One table cell: ours / the paper's; ours names its iterations where a time limit ended the cell
+    before the protocol's ``iterations``."""
     ours = fmt(result["final_return_mean"], result["final_return_std"]) if result else "not run"
+    done = result.get("iterations_done") if result else None
+    if result and iterations is not None and done is not None and done != iterations:
+        ours += f" ({done} it)"
     return f"{ours} / {fmt(*paper) if paper else 'not in the paper'}"
+
+
+def at_iteration(result: dict, iteration: int) -> dict:
+    """``result`` with its final return replaced by the last logged chunk at or before ``iteration``
+    (mean and std over the seeds whose episodes ended in it), and ``iterations_done`` by that chunk's."""
+    its = result["curve_iterations"]
+    i = max((j for j, it in enumerate(its) if it <= iteration), default=None)
+    if i is None:
+        return result | {"final_return_mean": None, "final_return_std": None, "iterations_done": iteration}
+    x = np.array([np.nan if v is None else v for v in result["curve_return_per_seed"][i]], float)
+    ok = np.isfinite(x).any()
+    return result | {
+        "final_return_mean": float(np.nanmean(x)) if ok else None,
+        "final_return_std": float(np.nanstd(x)) if ok else None,
+        "iterations_done": its[i],
+    }
 
 
 def tables(results: dict, protocol: dict, horizons: list[int], noises: list[str]) -> str:
@@ -171,7 +191,13 @@ def tables(results: dict, protocol: dict, horizons: list[int], noises: list[str]
     base_noise = protocol["table2_noise"]
     lines = [
         f"Protocol: {protocol['robots']} robots, {protocol['iterations']} iterations of {protocol['steps']} steps, "
-        f"{protocol['seeds']} seeds ({protocol['kind']}; the paper: 4096 robots, 2000 iterations, 5 seeds), "
+        f"{protocol['seeds']} seeds"
+        + (
+            f", at most {protocol['time_limit_s_per_cell']:.0f} s per cell"
+            if protocol.get("time_limit_s_per_cell")
+            else ""
+        )
+        + f" ({protocol['kind']}; the paper: 4096 robots, 2000 iterations, 5 seeds), "
         f"preset {protocol['preset']}, on {protocol['device']}. Each cell: ours / the paper's (final return, "
         f"`{protocol['return_metric']}`, mean ± std over seeds).",
         "",
@@ -189,15 +215,37 @@ def tables(results: dict, protocol: dict, horizons: list[int], noises: list[str]
         ]
         lines.append("|---|" + "---|" * len(horizons))
         for v in variants:
-            row = [table_cell(by.get((v, h, base_noise)), PAPER_TABLE2.get((v, h))) for h in horizons]
+            row = [
+                table_cell(by.get((v, h, base_noise)), PAPER_TABLE2.get((v, h)), protocol["iterations"])
+                for h in horizons
+            ]
             lines.append(f"| {v} | " + " | ".join(row) + " |")
         lines.append("")
+        done = {r.get("iterations_done") for r in table2} - {None}
+        if len(done) > 1 and all("curve_iterations" in r for r in table2):
+            # A time limit ended the cells at different iterations: the same table at the fewest any
+            # reached, where every cell has had the same samples.
+            common = min(done)
+            at = {key: at_iteration(r, common) for key, r in by.items() if r["noise"] == base_noise}
+            lines += [
+                f"Table II at iteration {common}, the fewest any cell reached (the same samples per cell)",
+                "",
+                "| model | " + " | ".join(f"H = {h}" for h in horizons) + " |",
+                "|---|" + "---|" * len(horizons),
+            ]
+            for v in variants:
+                row = [table_cell(at.get((v, h, base_noise)), PAPER_TABLE2.get((v, h))) for h in horizons]
+                lines.append(f"| {v} | " + " | ".join(row) + " |")
+            lines.append("")
     t3 = [(v, n) for v in variants for n in noises if (v, table3_horizon(v), n) in by]
     if t3 and any(n != base_noise for _, n in t3):
         lines += [f"Table III (NLM, PLM at H = {TABLE3_HORIZON})", "", "| model | " + " | ".join(noises) + " |"]
         lines.append("|---|" + "---|" * len(noises))
         for v in dict.fromkeys(v for v, _ in t3):
-            row = [table_cell(by.get((v, table3_horizon(v), n)), PAPER_TABLE3.get((v, n))) for n in noises]
+            row = [
+                table_cell(by.get((v, table3_horizon(v), n)), PAPER_TABLE3.get((v, n)), protocol["iterations"])
+                for n in noises
+            ]
             lines.append(f"| {v} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 

@@ -68,3 +68,39 @@ def test_table2_shows_himloco_in_its_h1_column_when_only_other_horizons_are_aske
     assert "| model | H = 1 | H = 5 |" in rows
     assert "| himloco | -2.30 ± 0.48 / 8.59 ± 0.30 | not run / not in the paper |" in rows
     assert "| nlm | not run / 9.52 ± 0.38 | -3.15 ± 2.84 / 9.69 ± 0.28 |" in rows
+
+
+def test_table2_names_cut_cells_and_compares_them_at_equal_iterations():
+    # A per-cell time limit ended HIMLoco at 30 iterations and NLM at 20 of the protocol's 40.
+    protocol = dict(robots=1024, iterations=40, steps=100, seeds=2, kind="reduced", preset="paper", device="gpu")
+    protocol |= {"return_metric": "episode/mean_return", "table2_noise": "medium"}
+
+    def cell(variant, horizon, curve):
+        last = [x for x in curve[-1] if x is not None]
+        return {
+            "variant": variant,
+            "horizon": horizon,
+            "noise": "medium",
+            "iterations_done": 10 * len(curve),
+            "final_return_mean": sum(last) / len(last),
+            "final_return_std": 0.0 if len(last) == 1 else abs(last[0] - last[1]) / 2,
+            "curve_iterations": [10 * (i + 1) for i in range(len(curve))],
+            "curve_return_per_seed": curve,
+        }
+
+    results = {
+        "himloco_h1_medium": cell("himloco", 1, [[-5.0, -7.0], [1.0, 3.0], [4.0, 6.0]]),
+        "nlm_h5_medium": cell("nlm", 5, [[-4.0, -6.0], [None, 2.5]]),
+    }
+    text = reproduce.tables(results, protocol, [5], ["medium"])
+    rows = text.splitlines()
+    assert "| himloco | 5.00 ± 1.00 (30 it) / 8.59 ± 0.30 | not run / not in the paper |" in rows
+    assert "| nlm | not run / 9.52 ± 0.38 | 2.50 ± 0.00 (20 it) / 9.69 ± 0.28 |" in rows
+    at = rows.index("Table II at iteration 20, the fewest any cell reached (the same samples per cell)")
+    # HIMLoco's chunk at iteration 20 (seeds 1.0 and 3.0); NLM's seed whose episodes ended (2.5).
+    assert rows[at + 4] == "| himloco | 2.00 ± 1.00 / 8.59 ± 0.30 | not run / not in the paper |"
+    assert rows[at + 5] == "| nlm | not run / 9.52 ± 0.38 | 2.50 ± 0.00 / 9.69 ± 0.28 |"
+    # Cells that all ran the protocol's iterations get neither the mark nor the second table.
+    full = {k: r | {"iterations_done": 40} for k, r in results.items()}
+    assert "Table II at iteration" not in reproduce.tables(full, protocol, [5], ["medium"])
+    assert " it)" not in reproduce.tables(full, protocol, [5], ["medium"])
