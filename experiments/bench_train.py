@@ -7,8 +7,11 @@ Both train the same piploco `Go1Env` (paper preset: mixed terrain, randomization
 same robots, rollout length (24), minibatches (4), epochs (5), networks ([512, 256, 128] ELU,
 asymmetric: actor on ``state``, critic on ``privileged_state``) and observation normalization.
 piploco's figure is the median of timed calls of one jitted chunk of ``--iterations`` iterations,
-after two warm-up calls. brax's is its own ``training/sps`` of the second training epoch (the first
-includes compilation), with evaluation off. Env steps per second = robots x steps x iterations / s.
+after two warm-up calls; its memory is the chunk program's compiled footprint (XLA's memory
+analysis) and the process's device high-water mark after the row (brax runs first, so its row's
+peak is its own; a later row's includes the earlier ones'). brax's is its own ``training/sps`` of
+the last of three training epochs (the first includes compilation, the second may retrace), with
+evaluation off. Env steps per second = robots x steps x iterations / s.
 brax runs the env under its own wrappers (EpisodeWrapper + AutoResetWrapper, which restores a
 cached first state), as a brax user would; piploco's trainer uses the env's own fresh-draw reset.
 
@@ -86,16 +89,17 @@ def config(envs: int, steps: int, variant: str):
 def bench_piploco(envs: int, steps: int, iterations: int, variant: str, repeats: int) -> dict:
     trainer = Trainer(config(envs, steps, variant))
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-    chunk = jax.jit(trainer.run_chunk, static_argnums=1, donate_argnums=0)
     t0 = time.perf_counter()
+    # Compiled once, ahead of the calls: its memory analysis is the chunk program's own footprint.
+    chunk = jax.jit(trainer.run_chunk, static_argnums=1, donate_argnums=0).lower(ts, iterations).compile()
     for _ in range(2):
-        ts, _ = chunk(ts, iterations)
+        ts, _ = chunk(ts)
         jax.block_until_ready(ts)
     warm = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        ts, m = chunk(ts, iterations)
+        ts, m = chunk(ts)
         jax.block_until_ready(ts)
         times.append(time.perf_counter() - t0)
     med = float(np.median(times))
@@ -105,7 +109,25 @@ def bench_piploco(envs: int, steps: int, iterations: int, variant: str, repeats:
         "steps_per_s": envs * steps * iterations / med,
         "median_chunk_s": med,
         "warmup_s": warm,
+        "footprint_gib": footprint_gib(chunk),
+        **peak_memory(),
     }
+
+
+def footprint_gib(compiled) -> float | None:
+    """XLA's compiled footprint of one call: arguments + outputs + temporaries - aliased (donated)."""
+    m = compiled.memory_analysis()
+    if m is None:
+        return None
+    return (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes) / 2**30
+
+
+def peak_memory() -> dict:
+    """The device's high-water mark so far in this process (None where the backend keeps none, e.g. the
+    CPU). Rows run in order in one process, so a later row's peak includes the earlier rows'."""
+    stats = jax.devices()[0].memory_stats() or {}
+    peak = stats.get("peak_bytes_in_use")
+    return {"process_peak_gib": None if peak is None else peak / 2**30}
 
 
 def bench_brax(envs: int, steps: int, iterations: int) -> dict:
@@ -165,6 +187,7 @@ def bench_brax(envs: int, steps: int, iterations: int) -> dict:
         "steps_per_s": float(sps[-1]) if sps else float("nan"),
         "all_sps": sps,
         "total_s": total,
+        **peak_memory(),  # brax runs first: the process's peak is its own
     }
 
 
@@ -210,9 +233,15 @@ def main() -> None:
         print(json.dumps(rows[-1]), flush=True)
         save()
     brax_sps = next((r["steps_per_s"] for r in rows if r["trainer"].startswith("brax")), float("nan"))
-    print(f"\n{'trainer':>15} {'variant':>8} {'steps/s':>12} {'vs brax':>8}")
+    gib = lambda x: "" if x is None else f"{x:.2f}"  # noqa: E731
+    print(
+        f"\n{'trainer':>15} {'variant':>8} {'steps/s':>12} {'vs brax':>8} {'program GiB':>12} {'process peak GiB':>17}"
+    )
     for r in rows:
-        print(f"{r['trainer']:>15} {r['variant']:>8} {r['steps_per_s']:>12,.0f} {r['steps_per_s'] / brax_sps:>7.2f}x")
+        print(
+            f"{r['trainer']:>15} {r['variant']:>8} {r['steps_per_s']:>12,.0f} {r['steps_per_s'] / brax_sps:>7.2f}x "
+            f"{gib(r.get('footprint_gib')):>12} {gib(r.get('process_peak_gib')):>17}"
+        )
 
 
 if __name__ == "__main__":
