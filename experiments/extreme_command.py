@@ -220,12 +220,6 @@ def parser() -> argparse.ArgumentParser:
         help="fall back to the policy where the last one-step prediction's MSE exceeds this (0: off); 0.004 "
         "sits between the median (0.0016) and the 90th percentile (0.006) measured on the shared checkpoint",
     )
-    ap.add_argument(
-        "--model-error-hold",
-        type=int,
-        default=0,
-        help="after the gate trips, the policy also acts on this many further calls (0: each call judged alone)",
-    )
     ap.add_argument("--feasible-only", action="store_true", help="apply only plans within the constraint budget")
     ap.add_argument(
         "--constraint-offset",
@@ -357,7 +351,6 @@ def checked_planner_config(args) -> PlannerConfig:
         init_std=args.init_std,
         action_prior=args.action_prior,
         model_error_gate=args.model_error_gate,
-        model_error_hold=args.model_error_hold,
         feasible_only=args.feasible_only,
         constraint_offset=args.constraint_offset,
         tilt_guard=args.tilt_guard,

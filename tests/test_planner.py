@@ -138,7 +138,7 @@ def test_on_the_nlm_dreamer_with_deployment_constraints_and_export():
         "import sys, jax, jax.numpy as jnp; from jax import export;"
         f"call = export.deserialize(bytearray(open({f.name!r}, 'rb').read())).call;"
         "s = (jnp.zeros((4, 12)), jnp.full((4, 12), 0.5), jnp.zeros(3), jnp.full(3, 0.3), jnp.zeros((), bool),"
-        " jnp.zeros(0), jnp.zeros((), jnp.int32));"
+        " jnp.zeros(0));"
         "a = call(*s, jnp.zeros(45).at[8].set(-1.0), jnp.array([2.0, 2.0, 0.5]), jax.random.PRNGKey(0))[0];"
         "print(a.shape)"
     )
@@ -414,30 +414,6 @@ def test_model_error_gate_falls_back_where_the_model_was_just_wrong():
     action, _, _, info = plan(None, state, surprise, jnp.zeros(3), key)
     assert not bool(info["used_plan"]) and float(info["model_error"]) == pytest.approx(18 / 8, rel=1e-5)
     np.testing.assert_array_equal(np.asarray(action), 0.0)
-
-
-def test_model_error_hold_keeps_the_policy_acting_for_the_calls_after_the_gate_trips():
-    with pytest.raises(ConfigError, match="model_error_hold"):
-        PlannerConfig(model_error_hold=2).validate()  # a hold needs the gate
-    with pytest.raises(ConfigError, match="model_error_hold"):
-        PlannerConfig(model_error_gate=0.5, model_error_hold=-1).validate()
-    cfg = PlannerConfig(num_samples=256, num_elites=16, model_error_gate=0.5, model_error_hold=2, **SMALL)
-    pl = Planner(QUAD, 2, cfg, set_command=ident, obs_size=8)
-    plan = fast_jit(pl.plan)
-    key = jax.random.PRNGKey(0)
-    _, _, state, info = plan(None, pl.init_state(), jnp.zeros(8), jnp.zeros(3), key)
-    assert bool(info["used_plan"]) and not bool(info["held"]) and int(state.hold) == 0
-    # A surprise: the gate trips, the policy acts (its action is 0 here) and a hold of 2 calls starts.
-    action, _, state, info = plan(None, state, state.predicted.at[3:5].add(3.0), jnp.zeros(3), key)
-    assert not bool(info["used_plan"]) and not bool(info["held"]) and int(state.hold) == 2
-    # The model is right again on the next calls, but the policy still acts on two of them.
-    for left in (1, 0):
-        action, _, state, info = plan(None, state, state.predicted, jnp.zeros(3), key)
-        assert float(info["model_error"]) < 1e-10 and bool(info["held"]) and not bool(info["used_plan"])
-        np.testing.assert_array_equal(np.asarray(action), 0.0)
-        assert int(state.hold) == left
-    _, _, state, info = plan(None, state, state.predicted, jnp.zeros(3), key)
-    assert bool(info["used_plan"]) and not bool(info["held"]) and int(state.hold) == 0
 
 
 def test_feasible_only_applies_the_policy_where_no_plan_is_safe():

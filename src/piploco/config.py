@@ -596,10 +596,6 @@ class PlannerConfig:
     one-step prediction missed the observed o_t by more than this (mean squared error over o_t, the
     command slots aside): plan only where the model has just been right. 0 turns it off; the error
     is reported (``model_error``) either way."""
-    model_error_hold: int = 0
-    """With ``model_error_gate``: after the gate trips, the policy also acts on this many further calls
-    (the model that was just surprised, e.g. by a drop it has never seen, is trusted again only after
-    that). 0: the gate judges each call on its own."""
     constraint_offset: float = 0.0
     """Offset-free constraints: if > 0, every constraint is evaluated on the dreamed o_{t+k} plus this
     times the last call's one-step prediction error d = o_t - o^_t (command slots aside), the
@@ -720,10 +716,6 @@ class PlannerConfig:
             and self.model_error_gate >= 0
             and self.constraint_offset >= 0,
             "planner.command_weight, action_prior, trust_region, model_error_gate and constraint_offset must be >= 0",
-        )
-        require(
-            self.model_error_hold >= 0 and (self.model_error_hold == 0 or self.model_error_gate > 0),
-            f"planner.model_error_hold must be >= 0 and needs model_error_gate > 0, got {self.model_error_hold}",
         )
         require(
             self.tilt_guard is None or math.isfinite(self.tilt_guard),

@@ -95,7 +95,6 @@ def planner_controller(planner: Planner, params_im) -> Controller:
             "model_error",
             "n_searched",
             "departed",
-            "held",
         )
         return action, command, carry, {k: info[k] for k in keep}
 

@@ -53,7 +53,6 @@ class PlanState:
     cmd_std: jax.Array  # [3]
     started: jax.Array  # [] bool: False until the first plan
     predicted: jax.Array  # [obs] the applied plan's dreamed o_{t+1} ([0] without an ``obs_size``)
-    hold: jax.Array  # [] int32: further calls on which the policy acts (``model_error_hold``)
 
 
 # ---- constraints (compose freely; chosen at deployment) -------------------------------------------
@@ -208,7 +207,6 @@ class Planner:
             cmd_std=jnp.full(3, self.cfg.command_std, jnp.float32),
             started=jnp.zeros((), bool),
             predicted=jnp.zeros(self.obs_size or 0),
-            hold=jnp.zeros((), jnp.int32),
         )
 
     def prediction_error(self, state: PlanState, obs: jax.Array) -> jax.Array:
@@ -342,7 +340,6 @@ class Planner:
             cmd_std=jnp.full(3, cfg.command_std, jnp.float32),
             started=jnp.ones((), bool),
             predicted=state.predicted,
-            hold=state.hold,
         )
         if cfg.warm_start == "policy":
             return fresh
@@ -430,11 +427,8 @@ class Planner:
             use_plan = use_plan & (viol[0] <= cfg.constraint_budget)
         if cfg.tilt_guard is not None:  # no dreamed peak of a guarded quantity above the policy plan's + margin
             use_plan = use_plan & (self.guard_excess(dreams[:1], guard_ref)[0] <= 0)
-        hold = state.hold
-        if cfg.model_error_gate > 0:  # plan only where the model has just been right (and, with a hold,
-            tripped = model_error > cfg.model_error_gate  # has been for model_error_hold calls)
-            use_plan = use_plan & ~tripped & (state.hold <= 0)
-            hold = jnp.where(tripped, cfg.model_error_hold, jnp.maximum(state.hold - 1, 0)).astype(jnp.int32)
+        if cfg.model_error_gate > 0:  # plan only where the model has just been right
+            use_plan = use_plan & (model_error <= cfg.model_error_gate)
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]
         # A sampled action, too, stays within the trust region and is the centre plan's outside the subspace.
         first = self.projection(searched, centre[0])(first)
@@ -458,12 +452,11 @@ class Planner:
             "mean": mean,
             "n_searched": jnp.asarray(A if searched is None else jnp.sum(searched), jnp.int32),
             "departed": departed,
-            "held": state.hold > 0,  # the policy acts because the gate tripped on an earlier call
         }
         # Warm start for the next call ('shift'): shift one step, repeat the last.
         shift = lambda x: jnp.concatenate([x[1:], x[-1:]])  # noqa: E731
         predicted = info["dream"][1] if self.obs_size is not None else state.predicted
-        new_state = PlanState(shift(mean), shift(std), cmd_mean, cmd_std, jnp.ones((), bool), predicted, hold)
+        new_state = PlanState(shift(mean), shift(std), cmd_mean, cmd_std, jnp.ones((), bool), predicted)
         return action, command, new_state, info
 
     def _search(
@@ -587,8 +580,8 @@ def export_planner(planner: Planner, params, batch: int | None = None, obs_size:
 
     obs_size = obs_size or planner.obs_size or ObsLayout().size
 
-    def flat(mean, std, cmd_mean, cmd_std, started, predicted, hold, obs, cmd, key):
-        st = PlanState(mean, std, cmd_mean, cmd_std, started, predicted, hold)
+    def flat(mean, std, cmd_mean, cmd_std, started, predicted, obs, cmd, key):
+        st = PlanState(mean, std, cmd_mean, cmd_std, started, predicted)
         action, command, new, info = planner.plan(params, st, obs, cmd, key)
         return action, command, tuple(jax.tree.leaves(new)), info
 
@@ -607,14 +600,14 @@ def export_planner(planner: Planner, params, batch: int | None = None, obs_size:
 def load_exported(blob: bytes) -> Callable:
     """The exported planner as ``(plan_state, obs, target_command, key) -> (action, command, plan_state, info)``.
 
-    Needs only jax and this module's `PlanState` (or any object with its seven fields)."""
+    Needs only jax and this module's `PlanState` (or any object with its six fields)."""
     from jax import export
 
     call = export.deserialize(bytearray(blob)).call
 
     def run(plan_state, obs, target_command, key):
         p = plan_state
-        leaves = (p.mean, p.std, p.cmd_mean, p.cmd_std, p.started, p.predicted, p.hold)
+        leaves = (p.mean, p.std, p.cmd_mean, p.cmd_std, p.started, p.predicted)
         action, command, new, info = call(*leaves, obs, target_command, key)
         return action, command, PlanState(*new), info
 
