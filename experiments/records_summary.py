@@ -9,7 +9,10 @@ Prints and (``--json``) writes, for one controller of the run:
 - for the planner, how often the plan is applied, how often that decision flips from one step to the
   next, and why the policy fallback acted: the model-error gate (with ``--result``, the run's own
   ``model_error_gate``), no advantage over the policy plan (with the gate passed), or another test
-  (constraint violation, the tilt guard, feasibility; the records do not tell these apart).
+  (constraint violation, the tilt guard, feasibility; the records do not tell these apart);
+- with ``--trace S``, per robot and per S-second window: its largest one-step model error (the
+  planner's), largest abs pitch and roll, and when it fell (e.g. whether the model is surprised where
+  a step-down tilts the robot, or only when a fallen robot re-spawns).
 """
 
 from __future__ import annotations
@@ -63,12 +66,33 @@ def summarize(rec: dict, dt: float, model_error_gate: float = 0.0, windows=WINDO
     return out
 
 
+def trace(rec: dict, dt: float, every: float) -> dict:
+    """Per ``every``-second window and robot: the largest model error (where recorded), abs pitch and abs
+    roll, and each robot's fall times. {"window_start_s": [W], "model_error" / "abs_pitch" / "abs_roll":
+    [robots][W], "falls_s": [robots][...]}."""
+    k = max(int(round(every / dt)), 1)
+    steps = np.asarray(rec["roll"]).shape[0]
+    starts = list(range(0, steps, k))
+
+    def peak(x):
+        x = np.abs(np.asarray(x, np.float64))
+        return [[float(x[i : i + k, j].max()) for i in starts] for j in range(x.shape[1])]
+
+    out = {"window_start_s": [i * dt for i in starts], "abs_pitch": peak(rec["pitch"]), "abs_roll": peak(rec["roll"])}
+    if "plan/model_error" in rec:
+        out["model_error"] = peak(rec["plan/model_error"])
+    fall = np.asarray(rec["fall"], bool)
+    out["falls_s"] = [[float(i * dt) for i in np.where(fall[:, j])[0]] for j in range(fall.shape[1])]
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("records", help="an extreme_command.py --records .npz")
     ap.add_argument("--controller", default="planner")
     ap.add_argument("--result", default="", help="the run's result JSON (its planner_config's model_error_gate)")
     ap.add_argument("--dt", type=float, default=None, help="the policy step, s (default: --result's, else the env's)")
+    ap.add_argument("--trace", type=float, default=0.0, help="also the per-robot trace in windows of this many s")
     ap.add_argument("--json", default="", help="also write the summary here")
     args = ap.parse_args()
     try:
@@ -81,7 +105,10 @@ def main() -> None:
         if args.result:  # the run's own gate, and its step: its seconds over the records' steps
             doc = json.loads(Path(args.result).read_text())
             gate, dt = float(doc["planner_config"]["model_error_gate"]), doc["seconds"] / rec["roll"].shape[0]
-        result = summarize(rec, dt if args.dt is None else args.dt, gate)
+        dt = dt if args.dt is None else args.dt
+        result = summarize(rec, dt, gate)
+        if args.trace > 0:
+            result["trace"] = trace(rec, dt, args.trace)
     except (OSError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
@@ -98,6 +125,14 @@ def main() -> None:
             f"fallbacks: gate {why['model_error_gate']:.3f}, no advantage {why['no_advantage']:.3f}, "
             f"other {why['other_test']:.3f}"
         )
+    if "trace" in result:
+        tr = result["trace"]
+        print("window start (s)   " + " ".join(f"{t:5.2f}" for t in tr["window_start_s"]))
+        for j, falls in enumerate(tr["falls_s"]):
+            print(f"robot {j}: falls at {[round(t, 2) for t in falls]} s")
+            for name in ("model_error", "abs_pitch", "abs_roll"):
+                if name in tr:
+                    print(f"  max {name:<12} " + " ".join(f"{x:5.3f}" for x in tr[name][j]))
     if args.json:
         Path(args.json).write_text(
             json.dumps({"records": args.records, "controller": args.controller} | result, indent=2)

@@ -318,6 +318,14 @@ def test_records_summary_matches_hand_values(tmp_path, capsys, monkeypatch):
     assert json.loads((tmp_path / "s.json").read_text())["fallback_because"] == s["fallback_because"]
     windows = json.loads((tmp_path / "s.json").read_text())["windows"]
     assert list(windows) == ["0-0.8 s", "0.8-1.6 s", "1.6-5 s"]  # steps at 0, 0.5, ..., 2 s: none in 5-10 s
+    # --trace: per robot and 1-s window (two steps each), the largest error, pitch and roll, and the falls
+    rec |= {"pitch": -2 * roll, "fall": np.zeros((5, 2), bool)}
+    rec["fall"][3, 1] = True
+    tr = rs.trace(rec, 0.5, 1.0)
+    assert tr["window_start_s"] == [0.0, 1.0, 2.0] and tr["falls_s"] == [[], [1.5]]
+    assert tr["abs_pitch"][0] == [0.6, 0.0, 0.0] and tr["abs_roll"][1] == [0.0, 0.2, 0.0]
+    assert tr["model_error"][0] == [0.01, 0.001, 0.001]
+    assert "model_error" not in rs.trace({k: rec[k] for k in ("roll", "pitch", "fall")}, 0.5, 1.0)
     assert windows["0-0.8 s"] == {"max_abs_roll": 0.3, "at_s": 0.5, "robot": 0}  # step 1 at 0.5 s, not 0.02 s
     monkeypatch.setattr(sys, "argv", ["records_summary.py", str(path), "--controller", "cloned_policy"])
     with pytest.raises(SystemExit) as exit_:
