@@ -135,6 +135,13 @@ def seed_returns(run_dir: Path, seeds: int, metric: str = RETURNS["full"]) -> tu
     return its, np.where(ended > 0, returns, np.nan)  # no episode ended in a chunk: no return
 
 
+def seed_stats(x: np.ndarray) -> tuple[float | None, float | None]:
+    """(mean, std) over the seeds whose return is not nan (None, None where none is)."""
+    if not np.isfinite(x).any():
+        return None, None
+    return float(np.nanmean(x)), float(np.nanstd(x))
+
+
 def run_cell(cfg: TrainConfig, metric: str = RETURNS["full"]) -> dict:
     run_dir = Path(cfg.run_dir)
     if not (run_dir / "summary.json").is_file():
@@ -144,13 +151,14 @@ def run_cell(cfg: TrainConfig, metric: str = RETURNS["full"]) -> dict:
     summary = json.loads((run_dir / "summary.json").read_text())
     its, returns = seed_returns(run_dir, cfg.num_seeds, metric)
     final = returns[-1]
+    mean, std = seed_stats(final)
     return {
         "run_dir": str(run_dir),
         "iterations_done": summary["iterations"],
         "wall_clock_s": summary["wall_clock_s"],
         "final_return_per_seed": [None if np.isnan(x) else float(x) for x in final],
-        "final_return_mean": float(np.nanmean(final)) if np.isfinite(final).any() else None,
-        "final_return_std": float(np.nanstd(final)) if np.isfinite(final).any() else None,
+        "final_return_mean": mean,
+        "final_return_std": std,
         "curve_iterations": its,
         "curve_return_per_seed": np.where(np.isnan(returns), None, returns).tolist(),
     }
@@ -177,13 +185,19 @@ def at_iteration(result: dict, iteration: int) -> dict:
     i = max((j for j, it in enumerate(its) if it <= iteration), default=None)
     if i is None:
         return result | {"final_return_mean": None, "final_return_std": None, "iterations_done": iteration}
-    x = np.array([np.nan if v is None else v for v in result["curve_return_per_seed"][i]], float)
-    ok = np.isfinite(x).any()
-    return result | {
-        "final_return_mean": float(np.nanmean(x)) if ok else None,
-        "final_return_std": float(np.nanstd(x)) if ok else None,
-        "iterations_done": its[i],
-    }
+    mean, std = seed_stats(np.array(result["curve_return_per_seed"][i], float))  # None -> nan
+    return result | {"final_return_mean": mean, "final_return_std": std, "iterations_done": its[i]}
+
+
+def table2_lines(title: str, by: dict, variants: list[str], horizons: list[int], noise: str, iterations=None):
+    """One Table II: its title, header and a row per variant (``by``: (variant, horizon, noise) -> result;
+    ``iterations``: the protocol's, to mark cells a time limit ended before it)."""
+    lines = [title, "", "| model | " + " | ".join(f"H = {h}" for h in horizons) + " |"]
+    lines.append("|---|" + "---|" * len(horizons))
+    for v in variants:
+        row = [table_cell(by.get((v, h, noise)), PAPER_TABLE2.get((v, h)), iterations) for h in horizons]
+        lines.append(f"| {v} | " + " | ".join(row) + " |")
+    return lines + [""]
 
 
 def tables(results: dict, protocol: dict, horizons: list[int], noises: list[str]) -> str:
@@ -208,35 +222,16 @@ def tables(results: dict, protocol: dict, horizons: list[int], noises: list[str]
         # Every horizon asked for, plus those of the cells trained: HIMLoco runs at H = 1 only (its single
         # Table II cell), so a slice such as --variants himloco nlm --horizons 5 shows it in an H = 1 column.
         horizons = sorted(set(horizons) | {r["horizon"] for r in table2})
-        lines += [
-            "Table II (noise " + base_noise + ")",
-            "",
-            "| model | " + " | ".join(f"H = {h}" for h in horizons) + " |",
-        ]
-        lines.append("|---|" + "---|" * len(horizons))
-        for v in variants:
-            row = [
-                table_cell(by.get((v, h, base_noise)), PAPER_TABLE2.get((v, h)), protocol["iterations"])
-                for h in horizons
-            ]
-            lines.append(f"| {v} | " + " | ".join(row) + " |")
-        lines.append("")
+        title = "Table II (noise " + base_noise + ")"
+        lines += table2_lines(title, by, variants, horizons, base_noise, protocol["iterations"])
         done = {r.get("iterations_done") for r in table2} - {None}
         if len(done) > 1 and all("curve_iterations" in r for r in table2):
             # A time limit ended the cells at different iterations: the same table at the fewest any
             # reached, where every cell has had the same samples.
             common = min(done)
             at = {key: at_iteration(r, common) for key, r in by.items() if r["noise"] == base_noise}
-            lines += [
-                f"Table II at iteration {common}, the fewest any cell reached (the same samples per cell)",
-                "",
-                "| model | " + " | ".join(f"H = {h}" for h in horizons) + " |",
-                "|---|" + "---|" * len(horizons),
-            ]
-            for v in variants:
-                row = [table_cell(at.get((v, h, base_noise)), PAPER_TABLE2.get((v, h))) for h in horizons]
-                lines.append(f"| {v} | " + " | ".join(row) + " |")
-            lines.append("")
+            title = f"Table II at iteration {common}, the fewest any cell reached (the same samples per cell)"
+            lines += table2_lines(title, at, variants, horizons, base_noise)
     t3 = [(v, n) for v in variants for n in noises if (v, table3_horizon(v), n) in by]
     if t3 and any(n != base_noise for _, n in t3):
         lines += [f"Table III (NLM, PLM at H = {TABLE3_HORIZON})", "", "| model | " + " | ".join(noises) + " |"]
