@@ -44,6 +44,7 @@ from piploco.planner import (
     joint_position_limits,
     roll_pitch_bounds,
 )
+from piploco.profiling import compiled_footprint_bytes
 
 OBS, ACT = 45, 12
 
@@ -181,8 +182,7 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
 
 def footprint_bytes(plan, planner: Planner, params, batch: int) -> int:
     """XLA's compiled footprint of one call at ``batch``: arguments + outputs + temporaries - aliased."""
-    m = plan.lower(params, *inputs(planner, batch)).compile().memory_analysis()
-    return m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes
+    return compiled_footprint_bytes(plan.lower(params, *inputs(planner, batch)).compile())
 
 
 def largest_fleet(cfg: PlannerConfig, precision: str, free_bytes: float, step: int = 256) -> dict:

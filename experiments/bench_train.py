@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from piploco.config import VARIANTS
+from piploco.profiling import compiled_footprint_bytes
 from piploco.train import PRESETS
 from piploco.trainer import Trainer
 from piploco.wrappers import KeepFirstTask
@@ -103,23 +104,16 @@ def bench_piploco(envs: int, steps: int, iterations: int, variant: str, repeats:
         jax.block_until_ready(ts)
         times.append(time.perf_counter() - t0)
     med = float(np.median(times))
+    footprint = compiled_footprint_bytes(chunk)
     return {
         "trainer": "piploco",
         "variant": variant,
         "steps_per_s": envs * steps * iterations / med,
         "median_chunk_s": med,
         "warmup_s": warm,
-        "footprint_gib": footprint_gib(chunk),
+        "footprint_gib": None if footprint is None else footprint / 2**30,
         **peak_memory(),
     }
-
-
-def footprint_gib(compiled) -> float | None:
-    """XLA's compiled footprint of one call: arguments + outputs + temporaries - aliased (donated)."""
-    m = compiled.memory_analysis()
-    if m is None:
-        return None
-    return (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes) / 2**30
 
 
 def peak_memory() -> dict:

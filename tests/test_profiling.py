@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from piploco.profiling import format_report, op_names, profile, scope_of
+from piploco.profiling import compiled_footprint_bytes, format_report, op_names, profile, scope_of
 
 
 def test_profile_splits_a_program_by_named_scope():
@@ -46,3 +46,10 @@ def test_hlo_op_names_and_scopes_are_parsed():
     assert scope_of("jit(f)/while/body/transpose(jvp(internal_model))/MLP/dot_general", scopes) == "internal_model"
     assert scope_of("jit(f)/env_step/vmap(physics)/add", scopes) == "env_step"
     assert scope_of("jit(f)/internal_model_x/add", scopes) == "other"
+
+
+def test_compiled_footprint_counts_arguments_outputs_and_temporaries_less_donated_buffers():
+    x = jnp.ones(3)  # 12 bytes in, 12 out
+    assert compiled_footprint_bytes(jax.jit(lambda a: a * 2).lower(x).compile()) == 24
+    # Donated: the output reuses the argument's buffer, which is counted once.
+    assert compiled_footprint_bytes(jax.jit(lambda a: a * 2, donate_argnums=0).lower(x).compile()) == 12

@@ -11,6 +11,9 @@ The trace is the Chrome-format ``*.trace.json.gz`` that ``jax.profiler`` writes 
 nothing beyond jax is needed to read it. On a GPU the ops are the device plane's "XLA Ops" line
 (kernel time). On a CPU they are the host thunks, which run on several threads at once, so their sum
 can exceed the wall time.
+
+``compiled_footprint_bytes(compiled)`` is the memory side: XLA's footprint of one call of a compiled
+program (the benchmarks' fleet and training-program memory figures).
 """
 
 from __future__ import annotations
@@ -125,6 +128,16 @@ def profile(fn, args: tuple, repeats: int = 3, scopes: Sequence[str] = (), top: 
             for op, us in ranked[:top]
         ],
     }
+
+
+def compiled_footprint_bytes(compiled) -> int | None:
+    """XLA's memory footprint of one call of a compiled program (``jax.jit(f).lower(...).compile()``):
+    arguments + outputs + temporaries - aliased (donated) buffers; None where the backend gives no
+    memory analysis."""
+    m = compiled.memory_analysis()
+    if m is None:
+        return None
+    return m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes
 
 
 def format_report(name: str, report: dict, top: int = 12) -> str:
