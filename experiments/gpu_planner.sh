@@ -55,7 +55,7 @@ for TGZ in "$@"; do
 done
 VARIANTS=${VARIANTS:-all}; [ "$VARIANTS" = 1 ] && VARIANTS=all
 VSEED=${VSEED:-0}
-source experiments/planner_settings.sh  # GUARD, NLG, GOV, GNU, GNS, GNL, GTR
+source experiments/planner_settings.sh  # GUARD, NLG, GOV, GNU, GNS, GNL, GTR; the spread's SX, ST
 if [ "$VARIANTS" != 0 ]; then
   X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --seed $VSEED --controllers ${VCTRL:-planner}"
   VT=$([ "$VSEED" = 0 ] || echo "_seed$VSEED")
@@ -99,11 +99,6 @@ if [ "$VARIANTS" != 0 ]; then
     echo "== $N $T$VT"; timeout ${XT:-170} $X "$@" --tag "${N}_$T$VT" 2>&1 | grep -v -i warp | tail -4; pack
   done
 fi
-case ${SPREAD_EXP:-extreme} in
-  extreme) SX="--command-ramp 2"; ST=spread ;;
-  step_down) SX="--terrain step_down --target 1 0 0 --seconds 6"; ST=spread_step_down ;;
-  *) echo "SPREAD_EXP must be extreme or step_down, got '$SPREAD_EXP'"; exit 2 ;;
-esac
 for ((p = ${SPREAD_FROM:-0}; p < ${SPREAD:-0}; p++)); do  # extreme_command.py makes $OUT/spread
   X="timeout ${XT:-170} python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT/spread --seed $VSEED $SX --perturb 1e-2 --perturb-seed $p"
   echo "== $ST $p"

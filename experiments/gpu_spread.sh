@@ -19,12 +19,9 @@ for v in "$SEEDS" "$PER" "$BUDGET"; do [[ "$v" =~ ^[1-9][0-9]*$ ]] || { echo "SE
 N=$(($# * PER)); [ "$N" -le 7 ] || { echo "$N streams: at most 7 (8 files come back)"; exit 2; }
 [ "$PER" -le "$SEEDS" ] || { echo "STREAMS_PER_RUN ($PER) exceeds SEEDS ($SEEDS)"; exit 2; }
 for TGZ in "$@"; do [ -f "$TGZ" ] || { echo "no such run archive: $TGZ"; exit 2; }; done
-SPREAD_EXP=${SPREAD_EXP:-extreme}
-case $SPREAD_EXP in extreme) ST=spread ;; step_down) ST=spread_step_down ;;
-  *) echo "SPREAD_EXP must be extreme or step_down, got '$SPREAD_EXP'"; exit 2 ;; esac
-export SPREAD_EXP
+export SPREAD_EXP=${SPREAD_EXP:-extreme}
+source experiments/planner_settings.sh  # GTR: setting A; ST: the spread's tag (checks SPREAD_EXP)
 source experiments/gpu_env.sh  # the wheels once, before the streams start
-source experiments/planner_settings.sh  # GTR: setting A
 export XT=${XT:-300} EXPS=none VARIANTS=0 SPREAD_ARGS="${SPREAD_ARGS:-$GTR}"
 FRAC=$(python3 -c "print(round(0.6 / $N, 3))")
 FINAL=${OUT:-/tmp/out}; LOGS=/tmp/spread_logs; mkdir -p "$FINAL" "$LOGS"
