@@ -25,6 +25,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import math
 import sys
 import time
 
@@ -232,8 +233,9 @@ def main() -> None:
         f"\n{'trainer':>15} {'variant':>8} {'steps/s':>12} {'vs brax':>8} {'program GiB':>12} {'process peak GiB':>17}"
     )
     for r in rows:
+        ratio = f"{r['steps_per_s'] / brax_sps:>7.2f}x" if math.isfinite(brax_sps) else f"{'-':>8}"  # --no-brax
         print(
-            f"{r['trainer']:>15} {r['variant']:>8} {r['steps_per_s']:>12,.0f} {r['steps_per_s'] / brax_sps:>7.2f}x "
+            f"{r['trainer']:>15} {r['variant']:>8} {r['steps_per_s']:>12,.0f} {ratio} "
             f"{gib(r.get('footprint_gib')):>12} {gib(r.get('process_peak_gib')):>17}"
         )
 

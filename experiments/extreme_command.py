@@ -10,9 +10,10 @@
 * ``--command-ramp R``: every controller gets the target through a slew-rate limit of R per second
   and axis from rest (`deploy.rate_limited`), a command filter in front of each, so that the
   controllers still compare under equal commands;
-* ``--perturb EPS --perturb-seed S``: EPS * N(0, 1) added to every action (a key of its own, the spawns
-  unchanged), for the spread of a figure over runs that differ in nothing that matters
-  (`experiments/noise_floor.py`).
+* ``--perturb EPS --perturb-seed S [S ...]``: EPS * N(0, 1) added to every action (a key of its own, the
+  spawns unchanged), for the spread of a figure over runs that differ in nothing that matters
+  (`experiments/noise_floor.py`); several seeds run one after another on one compiled program (the seed
+  is an argument of it), each written as ``<tag>_<S>``.
 
 Runs a trained NLM run's robots in closed loop (nominal dynamics, the run's noise) under the
 constrained MPPI planner (Table I sizes; joint limits with a 0.1 rad margin and |roll|, |pitch|
@@ -242,6 +243,13 @@ def parser() -> argparse.ArgumentParser:
         "(rad; a negative margin asks for a peak that much below the policy plan's; not given: off)",
     )
     ap.add_argument(
+        "--tilt-gate",
+        type=float,
+        default=None,
+        help="the policy acts wherever the observed abs roll or pitch exceeds this (rad; PlannerConfig.tilt_gate; "
+        "not given: off)",
+    )
+    ap.add_argument(
         "--guard-samples",
         action="store_true",
         help="with --tilt-guard: rank every candidate by the guard too (its excess counts as a violation)",
@@ -311,7 +319,14 @@ def parser() -> argparse.ArgumentParser:
         help="add this std of Gaussian noise to every controller's actions (e.g. 1e-4, a 2.5e-5 rad joint target "
         "at the Go1's action scale): repeated runs with different --perturb-seed give a figure's noise floor",
     )
-    ap.add_argument("--perturb-seed", type=int, default=0, help="the --perturb noise's seed (spawns stay --seed's)")
+    ap.add_argument(
+        "--perturb-seed",
+        type=int,
+        nargs="+",
+        default=[0],
+        help="the --perturb noise's seed (spawns stay --seed's); several run one after another on one compiled "
+        "program, each written as <tag>_<seed>",
+    )
     ap.add_argument("--controllers", nargs="+", default=["planner", "cloned_policy", "expert"])
     ap.add_argument("--records", default="", help="also save every controller's per-step records (.npz)")
     ap.add_argument("--seed", type=int, default=0, help="spawns, noise and the planner's samples")
@@ -339,6 +354,8 @@ def checked_planner_config(args) -> PlannerConfig:
         raise ConfigError(f"--command-ramp must be >= 0, got {args.command_ramp}")
     if not 0 <= args.perturb < float("inf"):
         raise ConfigError(f"--perturb must be a finite std >= 0, got {args.perturb}")
+    if len(set(args.perturb_seed)) != len(args.perturb_seed) or min(args.perturb_seed) < 0:
+        raise ConfigError(f"--perturb-seed takes distinct seeds >= 0, got {args.perturb_seed}")
     pcfg = PlannerConfig(
         horizon=args.horizon,
         iterations=args.iterations,
@@ -354,6 +371,7 @@ def checked_planner_config(args) -> PlannerConfig:
         feasible_only=args.feasible_only,
         constraint_offset=args.constraint_offset,
         tilt_guard=args.tilt_guard,
+        tilt_gate=args.tilt_gate,
         guard_samples=args.guard_samples,
         searched_actions=None if args.searched_joints is None else joint_indices(args.searched_joints),
         search_near_limit=args.search_near_limit,
@@ -398,10 +416,7 @@ def run(args) -> None:
     controllers = {name: builders[name]() for name in args.controllers}
     if args.command_ramp > 0:  # the same command filter in front of every controller
         controllers = {n: rate_limited(c, args.command_ramp * env.dt) for n, c in controllers.items()}
-    if args.perturb > 0:
-        controllers = {n: perturbed(c, args.perturb, args.perturb_seed) for n, c in controllers.items()}
     steps = int(round(args.seconds / env.dt))
-    records, saved = {}, {}
     result = {"target": target, "robots": args.robots, "seconds": args.seconds, "terrain": args.terrain}
     if args.terrain == "step_down":
         result["step_height"] = args.step_height
@@ -410,39 +425,68 @@ def run(args) -> None:
     result["trained_commands"] = trained_commands(args.run_dir, read_config(args.run_dir))
     result["command"] = " ".join(["python", *sys.argv])
     result["command_ramp_per_s"] = args.command_ramp
-    result["perturb_std_seed"] = [args.perturb, args.perturb_seed]
-    for name, ctrl in controllers.items():
-        fn = jax.jit(lambda key, c=ctrl: closed_loop(env, c, jnp.asarray(target), key, steps, args.robots, cons))
+
+    def program(ctrl):
+        """The closed loop of one controller as a function of (spawn key, perturbation seed): one program
+        for every seed (the seed is traced), compiled on the first."""
+
+        def loop(key, pseed):
+            c = perturbed(ctrl, args.perturb, pseed) if args.perturb > 0 else ctrl
+            return closed_loop(env, c, jnp.asarray(target), key, steps, args.robots, cons)
+
+        return jax.jit(loop)
+
+    programs = {name: program(ctrl) for name, ctrl in controllers.items()}
+    several = len(args.perturb_seed) > 1
+    for pseed in args.perturb_seed:
+        name_of_run = f"{tag}_{pseed}" if several else tag
+        records = run_seed(args, env, programs, dict(result, perturb_std_seed=[args.perturb, pseed]), out, name_of_run)
+        plot(records, env.dt, out / f"{name_of_run}.png", target)
+
+
+def run_seed(args, env, programs, result: dict, out: Path, name_of_run: str) -> dict:
+    """Every controller's closed loop at one perturbation seed: writes ``<name_of_run>.json`` (and the
+    records, if asked for) and prints the table; returns the records to plot."""
+    records, saved = {}, {}
+    pseed = result["perturb_std_seed"][1]
+    for name, fn in programs.items():
         t0 = time.perf_counter()
-        rec = jax.block_until_ready(fn(jax.random.PRNGKey(args.seed)))
+        rec = jax.block_until_ready(fn(jax.random.PRNGKey(args.seed), jnp.asarray(pseed, jnp.int32)))
         wall = time.perf_counter() - t0
         if args.records:
             saved.update({f"{name}/{k}": np.asarray(v) for k, v in rec.items() if k != "qpos"})
         records[name] = {k: v for k, v in rec.items() if k not in ("qpos", "dream", "obs", "next_obs")}
-        result[name] = summarize(rec, env.dt) | diagnostics(rec) | {"wall_s_incl_compile": wall}
+        # The first seed's wall time includes the compile; a later seed reuses the program.
+        first = pseed == args.perturb_seed[0]
+        result[name] = summarize(rec, env.dt) | diagnostics(rec) | {"wall_s": wall, "wall_includes_compile": first}
         if args.terrain == "step_down":
             result[name]["survival"] = float(np.mean(np.asarray(rec["fall"]).sum(0) == 0))
         print(name, json.dumps(result[name]), flush=True)
-    (out / f"{tag}.json").write_text(json.dumps(result, indent=2))
+    (out / f"{name_of_run}.json").write_text(json.dumps(result, indent=2))
     if args.records:
-        np.savez_compressed(args.records, **saved)
-    plot(records, env.dt, out / f"{tag}.png", target)
+        path = Path(args.records)
+        if len(args.perturb_seed) > 1:
+            path = path.with_name(f"{path.stem}_{pseed}{path.suffix}")
+        np.savez_compressed(path, **saved)
     print(
-        f"\n{'controller':>14} {'vx':>6} {'vy':>6} {'wz':>6} {'max|roll|':>9} {'max|pitch|':>10} "
+        f"\n{name_of_run}\n{'controller':>14} {'vx':>6} {'vy':>6} {'wz':>6} {'max|roll|':>9} {'max|pitch|':>10} "
         f"{'near limit':>10} {'falls':>5} {'feasible':>8} {'pi elites':>9} {'|a-pi|':>7} {'plan used':>9} "
-        f"{'departed':>8} {'adv':>7}"
+        f"{'departed':>8} {'tilted':>6} {'adv':>7}"
     )
-    for name in controllers:
+    nan = float("nan")
+    for name in programs:
         r = result[name]
         v = r["vx_vy_wz_last_half"]
         print(
             f"{name:>14} {v[0]:>6.2f} {v[1]:>6.2f} {v[2]:>6.2f} {r['max_abs_roll']:>9.3f} "
             f"{r['max_abs_pitch']:>10.3f} {r['steps_within_0.1rad_of_a_limit']:>10.3f} {r['falls']:>5} "
-            f"{r.get('n_feasible_mean', float('nan')):>8.1f} {r.get('elite_policy_share_mean', float('nan')):>9.2f} "
-            f"{r.get('policy_gap_mean', float('nan')):>7.3f} {r.get('used_plan_mean', float('nan')):>9.2f} "
-            f"{r.get('departed_mean', float('nan')):>8.2f} {r.get('advantage_mean', float('nan')):>7.3f}"
+            f"{r.get('n_feasible_mean', nan):>8.1f} {r.get('elite_policy_share_mean', nan):>9.2f} "
+            f"{r.get('policy_gap_mean', nan):>7.3f} {r.get('used_plan_mean', nan):>9.2f} "
+            f"{r.get('departed_mean', nan):>8.2f} {r.get('tilted_mean', nan):>6.2f} "
+            f"{r.get('advantage_mean', nan):>7.3f}"
         )
     print(f"trained on: {json.dumps(result['trained_commands'])}")
+    return records
 
 
 if __name__ == "__main__":

@@ -30,13 +30,8 @@
 # (results_$PTAG.tgz, default planner), for two runs of this script in one call;
 # EXPS="extreme nominal" runs only those of the three experiments (EXPS=none: none of them).
 # VCTRL="cloned_policy planner" runs the variants for those controllers (default: the planner only).
-# VSEED=1 spawns the variants from seed 1 (their names end in _seed1). SPREAD=K then runs, on the first
-# run, the noise floor of docs/planner.md: the ramped extreme command with every action perturbed
-# (--perturb 1e-2, perturbation seeds 0..K-1, spawn seed VSEED) for the cloned policy and for the planner
-# with SPREAD_ARGS (default: the per-call search with the guard inside it); experiments/noise_floor.py
-# reads the results. SPREAD_FROM=J starts at perturbation seed J (two calls of the script side by side
-# share one seed range). SPREAD_EXP=step_down runs that noise floor on the 0.45 m step-down instead (6 s,
-# target (1, 0, 0), no ramp; tags <name>_spread_step_down_{policy,planner}_seed<V>_<p>).
+# VSEED=1 spawns the variants from seed 1 (their names end in _seed1). The noise floor of docs/planner.md
+# (perturbed runs side by side) is experiments/gpu_spread.sh's.
 TAG=${PTAG:-planner}; source experiments/gpu_common.sh
 FIRST=""
 for TGZ in "$@"; do
@@ -55,7 +50,7 @@ for TGZ in "$@"; do
 done
 VARIANTS=${VARIANTS:-all}; [ "$VARIANTS" = 1 ] && VARIANTS=all
 VSEED=${VSEED:-0}
-source experiments/planner_settings.sh  # GUARD, NLG, GOV, GNU, GNS, GNL, GTR; the spread's SX, ST
+source experiments/planner_settings.sh  # GUARD, NLG, GOV, GNU, GNS, GNL, GTR
 if [ "$VARIANTS" != 0 ]; then
   X="python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT --seed $VSEED --controllers ${VCTRL:-planner}"
   VT=$([ "$VSEED" = 0 ] || echo "_seed$VSEED")
@@ -99,10 +94,4 @@ if [ "$VARIANTS" != 0 ]; then
     echo "== $N $T$VT"; timeout ${XT:-170} $X "$@" --tag "${N}_$T$VT" 2>&1 | grep -v -i warp | tail -4; pack
   done
 fi
-for ((p = ${SPREAD_FROM:-0}; p < ${SPREAD:-0}; p++)); do  # extreme_command.py makes $OUT/spread
-  X="timeout ${XT:-170} python3 experiments/extreme_command.py $FIRST --robots ${ROBOTS:-16} --out $OUT/spread --seed $VSEED $SX --perturb 1e-2 --perturb-seed $p"
-  echo "== $ST $p"
-  $X --controllers cloned_policy --tag "${N}_${ST}_policy_seed${VSEED}_$p" 2>&1 | grep -v -i warp | tail -2
-  $X --controllers planner ${SPREAD_ARGS:-$NLG} --tag "${N}_${ST}_planner_seed${VSEED}_$p" 2>&1 | grep -v -i warp | tail -2; pack
-done
 pack

@@ -1,50 +1,75 @@
 #!/usr/bin/env bash
-# Issue 11's same-card spread in one GPU call: for each RUN_TGZ (a packed run directory, as for
-# gpu_planner.sh), the cloned policy and the planner side by side on the ramped extreme command with
-# every action perturbed (--perturb 1e-2), perturbation seeds 0..SEEDS-1, spawn seed VSEED (0).
-# STREAMS_PER_RUN (2) gpu_planner.sh streams per run split its seed range; all streams share the one
-# GPU (XLA_PYTHON_CLIENT_MEM_FRACTION 0.6 / streams each; the second stream of a run starts 25 s after
-# the first, to reuse its compiled programs). BUDGET_S (420) ends every stream; what finished by then
-# comes back as results_sN.tgz (stage spread/: <name>_spread_{policy,planner}_seed<V>_<p>.json), the
-# logs as spread_logs.tgz, and the spread per run and controller is printed (experiments/noise_floor.py).
-# SPREAD_ARGS: the planner's settings (default: setting A of docs/planner.md). SPREAD_EXP=step_down: the
-# 0.45 m step-down (6 s, target (1, 0, 0)) instead of the extreme command (stage spread/:
-# <name>_spread_step_down_{policy,planner}_seed<V>_<p>.json).
+# Issue 11's same-card spreads in one GPU call. For each RUN_TGZ (a packed run directory, e.g.
+# .cache/nlm_paper_840it.tgz), each experiment of SPREAD_EXP and each controller (the cloned policy and
+# every planner setting of SPREAD_VARIANTS), one experiments/extreme_command.py process runs perturbation
+# seeds 0..SEEDS-1 (--perturb 1e-2, 16 robots, spawn seed VSEED) one after another on one compiled
+# program; all processes run side by side on the one GPU.
+#   SPREAD_EXP: "extreme" (the extreme command (2, 2, 0.5) ramped at 2/s, 10 s; tag spread) and / or
+#     "step_down" (the 0.45 m drop 1 m ahead, target (1, 0, 0), 6 s; tag spread_step_down). Default extreme.
+#   SPREAD_VARIANTS: "NAME=FLAGS;NAME=FLAGS": the planner settings, as extreme_command.py flags
+#     (planner_settings.sh's GTR is setting A of docs/planner.md). Default "planner=$SPREAD_ARGS",
+#     SPREAD_ARGS defaulting to setting A. A variant's results are tagged _planner_NAME_ (_planner_ for
+#     the name planner), the policy's _policy_.
+#   BUDGET_S (420) ends every process; what finished by then is in results_spread.tgz (stage spread/:
+#   <name>_<tag>_<controller>_seed<VSEED>_<p>.json, packed as they land), the logs in spread_logs.tgz,
+#   and the spread per run, experiment and controller (experiments/noise_floor.py) is printed and
+#   written to spread_summary.txt (PTAG=x: results_x.tgz, x_logs.tgz, x_summary.txt, for two runs of
+#   the script in one call). ROBOTS (16): robots per run; VSEED (0): the spawn seed.
 # Usage (device machine, the wheels carried in .whl/):
-#   [SEEDS=4] [STREAMS_PER_RUN=2] [BUDGET_S=420] bash experiments/gpu_spread.sh RUN_TGZ [RUN_TGZ ...]
+#   [SEEDS=4] [BUDGET_S=420] [SPREAD_EXP="step_down extreme"] [SPREAD_VARIANTS="A=...;cw1=..."] \
+#     bash experiments/gpu_spread.sh RUN_TGZ [RUN_TGZ ...]
 set -uo pipefail
 [ $# -ge 1 ] || { echo "usage: bash experiments/gpu_spread.sh RUN_TGZ [RUN_TGZ ...]"; exit 2; }
-SEEDS=${SEEDS:-4}; PER=${STREAMS_PER_RUN:-2}; BUDGET=${BUDGET_S:-420}
-for v in "$SEEDS" "$PER" "$BUDGET"; do [[ "$v" =~ ^[1-9][0-9]*$ ]] || { echo "SEEDS, STREAMS_PER_RUN and BUDGET_S must be positive integers, got '$v'"; exit 2; }; done
-N=$(($# * PER)); [ "$N" -le 7 ] || { echo "$N streams: at most 7 (8 files come back)"; exit 2; }
-[ "$PER" -le "$SEEDS" ] || { echo "STREAMS_PER_RUN ($PER) exceeds SEEDS ($SEEDS)"; exit 2; }
+SEEDS=${SEEDS:-4}; BUDGET=${BUDGET_S:-420}; VSEED=${VSEED:-0}
+for v in "$SEEDS" "$BUDGET"; do [[ "$v" =~ ^[1-9][0-9]*$ ]] || { echo "SEEDS and BUDGET_S must be positive integers, got '$v'"; exit 2; }; done
+[[ "$VSEED" =~ ^[0-9]+$ ]] || { echo "VSEED must be an integer >= 0, got '$VSEED'"; exit 2; }
 for TGZ in "$@"; do [ -f "$TGZ" ] || { echo "no such run archive: $TGZ"; exit 2; }; done
-export SPREAD_EXP=${SPREAD_EXP:-extreme}
-source experiments/planner_settings.sh  # GTR: setting A; ST: the spread's tag (checks SPREAD_EXP)
-source experiments/gpu_env.sh  # the wheels once, before the streams start
-export XT=${XT:-300} EXPS=none VARIANTS=0 SPREAD_ARGS="${SPREAD_ARGS:-$GTR}"
-FRAC=$(python3 -c "print(round(0.6 / $N, 3))")
-FINAL=${OUT:-/tmp/out}; LOGS=/tmp/spread_logs; mkdir -p "$FINAL" "$LOGS"
-PIDS=(); TAGS=(); i=0
+source experiments/planner_settings.sh  # GTR: setting A
+EXPS=(${SPREAD_EXP:-extreme})
+for e in "${EXPS[@]}"; do [[ "$e" == extreme || "$e" == step_down ]] || { echo "SPREAD_EXP: extreme and / or step_down, got '$e'"; exit 2; }; done
+IFS=';' read -ra VARS <<< "${SPREAD_VARIANTS:-planner=${SPREAD_ARGS:-$GTR}}"
+NAMES=()
+for v in "${VARS[@]}"; do
+  n=${v%%=*}
+  [[ "$v" == *=* && "$n" =~ ^[A-Za-z0-9.-]+$ ]] || { echo "SPREAD_VARIANTS: NAME=FLAGS entries (NAME of letters, digits, '.', '-'), got '$v'"; exit 2; }
+  [[ " ${NAMES[*]} " != *" $n "* ]] || { echo "SPREAD_VARIANTS: the name '$n' twice"; exit 2; }
+  NAMES+=("$n")
+done
+exp_flags() { [ "$1" = extreme ] && echo "--command-ramp 2" || echo "--terrain step_down --target 1 0 0 --seconds 6"; }
+exp_tag() { [ "$1" = extreme ] && echo spread || echo spread_step_down; }
+ctrl_tag() { [ "$1" = planner ] && echo planner || echo "planner_$1"; }
+TAG=${PTAG:-spread}; source experiments/gpu_common.sh  # the wheels; OUT: the stage folder, packed into results_$TAG.tgz
+export XLA_PYTHON_CLIENT_PREALLOCATE=false  # many small processes share the GPU
+LOGS=/tmp/${TAG}_logs; rm -rf "$OUT/spread" "$LOGS"; mkdir -p "$LOGS" "$OUT/spread"  # this call's results only
+SEED_LIST=$(seq -s ' ' 0 $((SEEDS - 1)))
+PIDS=()
 for TGZ in "$@"; do
-  for ((j = 0; j < PER; j++)); do
-    TAGS+=("s$i")
-    (sleep $((j * 25)); XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC OUT=$FINAL PTAG=s$i SPREAD_FROM=$((j * SEEDS / PER)) \
-      SPREAD=$(((j + 1) * SEEDS / PER)) bash experiments/gpu_planner.sh "$TGZ" > "$LOGS/s$i.log" 2>&1) &
-    PIDS+=($!); i=$((i + 1))
+  NAME=$(basename "$TGZ" .tgz); mkdir -p "runs/$NAME" && tar xzf "$TGZ" -C "runs/$NAME"
+  RUN=runs/$NAME/$(tar tzf "$TGZ" | head -1 | cut -d/ -f1)
+  for e in "${EXPS[@]}"; do
+    X="timeout $BUDGET python3 experiments/extreme_command.py $RUN --robots ${ROBOTS:-16} --out $OUT/spread --seed $VSEED $(exp_flags "$e") --perturb 1e-2 --perturb-seed $SEED_LIST"
+    T=${NAME}_$(exp_tag "$e")
+    ($X --controllers cloned_policy --tag "${T}_policy_seed$VSEED" > "$LOGS/${T}_policy.log" 2>&1) & PIDS+=($!)
+    for v in "${VARS[@]}"; do
+      n=${v%%=*}; c=$(ctrl_tag "$n")
+      ($X --controllers planner ${v#*=} --tag "${T}_${c}_seed$VSEED" > "$LOGS/${T}_$c.log" 2>&1) & PIDS+=($!)
+    done
   done
 done
-(sleep "$BUDGET"; pkill -f "experiments/gpu_planner.s[h]"; pkill -f "experiments/extreme_command.p[y]") & KILLER=$!
-wait "${PIDS[@]}"; kill $KILLER 2>/dev/null; sleep 2
-for t in "${TAGS[@]}"; do [ -d "/tmp/stage_$t" ] && tar czf "$FINAL/results_$t.tgz" -C "/tmp/stage_$t" .; done
-tar czf "$FINAL/spread_logs.tgz" -C "$LOGS" .
+echo "${#PIDS[@]} processes, seeds $SEED_LIST each, at most $BUDGET s"
+wait "${PIDS[@]}"
+SUMMARY=$FINAL/${TAG}_summary.txt; : > "$SUMMARY"
 for TGZ in "$@"; do
   NAME=$(basename "$TGZ" .tgz)
-  for c in cloned_policy planner; do  # the results are tagged _${ST}_policy_ and _${ST}_planner_
-    F=(/tmp/stage_s*/spread/"${NAME}"_${ST}_${c#cloned_}_seed*.json)
-    [ -f "${F[0]}" ] || { echo "== $NAME $c: no run finished"; continue; }
-    [ ${#F[@]} -ge 2 ] || { echo "== $NAME $c: one run finished (${F[0]##*/}), no spread"; continue; }
-    echo "== $NAME $c"
-    python3 experiments/noise_floor.py --controller $c "${F[@]}" 2>&1 | grep -v -i warp
+  for e in "${EXPS[@]}"; do
+    for c in policy "${NAMES[@]}"; do
+      ct=$([ "$c" = policy ] && echo policy || ctrl_tag "$c"); ctrl=$([ "$c" = policy ] && echo cloned_policy || echo planner)
+      F=("$OUT"/spread/"${NAME}_$(exp_tag "$e")_${ct}_seed${VSEED}"_[0-9]*.json)
+      if [ ! -f "${F[0]}" ]; then echo "== $NAME $e $ct: no run finished"
+      elif [ ${#F[@]} -lt 2 ]; then echo "== $NAME $e $ct: one run finished (${F[0]##*/}), no spread"
+      else echo "== $NAME $e $ct (${#F[@]} runs)"; python3 experiments/noise_floor.py --controller $ctrl "${F[@]}" 2>&1 | grep -v -i warp
+      fi
+    done
   done
-done
+done 2>&1 | tee -a "$SUMMARY"
+tar czf "$FINAL/${TAG}_logs.tgz" -C "$LOGS" .

@@ -9,10 +9,3 @@ GNU="--governor-iterations 6 --governor-elites 10 --search-near-limit 0.05"
 GNS="$GNU $GUARD"
 GNL="$GNS --command-weight 0.5"
 GTR="$GNU --command-weight 0.25 --action-trust-region 0.5"  # setting A: that without the guard, within 0.5 of the centre plan
-# The spread's experiment (gpu_planner.sh's SPREAD loop, gpu_spread.sh's summary): SPREAD_EXP names it,
-# SX is its extreme_command.py flags, ST the tag its results carry.
-case ${SPREAD_EXP:-extreme} in
-  extreme) SX="--command-ramp 2"; ST=spread ;;
-  step_down) SX="--terrain step_down --target 1 0 0 --seconds 6"; ST=spread_step_down ;;
-  *) echo "SPREAD_EXP must be extreme or step_down, got '$SPREAD_EXP'"; exit 2 ;;
-esac

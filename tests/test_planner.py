@@ -493,6 +493,25 @@ def test_tilt_guard_applies_only_plans_that_dream_no_higher_peak_than_the_policy
     np.testing.assert_allclose(tilt(layout)(o), [np.arctan(np.sin(0.1)), np.arctan(np.sin(0.2))], rtol=1e-5)
 
 
+def test_tilt_gate_hands_a_robot_tilted_beyond_it_to_the_policy_under_the_target():
+    """The gate reads the observed o_t, not a dream: with guard |o[6]|, a robot at o[6] = 0.5 is past a
+    0.4 gate, so the policy's action (0) and the target act, while the same plan acts at o[6] = 0.3
+    (QUAD's plan moves only o[3:5], so the dreams alone never trip it)."""
+    cfg = PlannerConfig(num_samples=256, num_elites=16, tilt_gate=0.4, **SMALL)
+    with pytest.raises(ConfigError, match="guard"):
+        Planner(QUAD, 2, cfg, set_command=ident)
+    pl = Planner(QUAD, 2, cfg, set_command=ident, guard=lambda o: jnp.abs(o[6:7]))
+    action, cmd, _, info = _plan(pl, obs=jnp.zeros(8).at[6].set(-0.3))
+    assert bool(info["used_plan"]) and not bool(info["tilted"]) and float(action[0]) > 0.8
+    action, cmd, _, info = _plan(pl, obs=jnp.zeros(8).at[6].set(-0.5))
+    assert not bool(info["used_plan"]) and bool(info["tilted"])
+    np.testing.assert_array_equal(np.asarray(action), 0.0)
+    np.testing.assert_array_equal(np.asarray(cmd), 0.0)
+    for bad in (0.0, -0.1, float("nan")):
+        with pytest.raises(ConfigError, match="tilt_gate"):
+            PlannerConfig(tilt_gate=bad).validate()
+
+
 def test_searched_actions_vary_only_those_dimensions_and_the_rest_follow_the_policy_plan():
     """QUAD's optimum is a* = (1, -0.5); the policy plays (0.2, 0.3). Searching only dimension 0, the
     plan is (1, 0.3) at every step: the constrained optimum, with dimension 1 exactly the policy's."""

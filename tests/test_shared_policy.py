@@ -145,44 +145,76 @@ def test_experiment_script_reports_bad_input_in_one_line(shared_run, tmp_path, m
         assert exit_.value.code == 2 and len(lines) == 1 and "Traceback" not in err, err[-1500:]
 
 
-def test_gpu_planner_script_asks_only_for_runs_the_experiment_script_accepts(tmp_path):
-    """experiments/gpu_planner.sh with every stage on (all variants, seed 1, a two-run spread), python3
-    and nvidia-smi stubbed: every extreme_command.py call it would make on the GPU parses, passes the
-    script's own checks (a typo there costs a device call), and writes under a name of its own."""
+def stubbed_gpu_script(tmp_path, script: str, env: dict, *args: str):
+    """experiments/<script> run on a packed stub run with python3 and nvidia-smi stubbed (each python3
+    call logged, nothing run): (the finished process, every extreme_command.py call's arguments)."""
     bin_ = tmp_path / "bin"
-    bin_.mkdir()
+    bin_.mkdir(exist_ok=True)
     log = tmp_path / "calls.txt"
+    log.write_text("")
     (bin_ / "python3").write_text(f'#!/usr/bin/env bash\nprintf "%q " "$@" >> {log}; echo >> {log}\n')
     (bin_ / "nvidia-smi").write_text("#!/usr/bin/env bash\necho stub\n")
     for f in bin_.iterdir():
         f.chmod(0o755)
     run_dir = tmp_path / "pack" / "nlm"
-    run_dir.mkdir(parents=True)
+    run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text("{}")
     subprocess.run(["tar", "czf", str(tmp_path / "run.tgz"), "-C", str(tmp_path / "pack"), "nlm"], check=True)
     work = tmp_path / "work"
-    work.mkdir()
-    (work / "experiments").symlink_to(SCRIPT.parent)
+    work.mkdir(exist_ok=True)
+    if not (work / "experiments").exists():
+        (work / "experiments").symlink_to(SCRIPT.parent)
     tag = f"test_{tmp_path.name}"
-    env = {"PATH": f"{bin_}:/usr/bin:/bin", "OUT": str(tmp_path / "out"), "PTAG": tag, "VSEED": "1", "SPREAD": "2"}
+    env = {"PATH": f"{bin_}:/usr/bin:/bin", "OUT": str(tmp_path / "out"), "PTAG": tag, **env}
     try:
-        done = subprocess.run(
-            ["bash", "experiments/gpu_planner.sh", str(tmp_path / "run.tgz")], cwd=work, env=env, capture_output=True
-        )
+        cmd = ["bash", f"experiments/{script}", *(args or [str(tmp_path / "run.tgz")])]
+        done = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True)
     finally:
         shutil.rmtree(f"/tmp/stage_{tag}", ignore_errors=True)  # gpu_common.sh's staging folder
-    assert done.returncode == 0, done.stderr.decode()[-1500:]
-    extreme_command = import_script()
     calls = [shlex.split(ln)[1:] for ln in log.read_text().splitlines() if "extreme_command.py" in ln]
-    assert len(calls) == 3 + 35 + 2 * 2  # three experiments, every variant, the spread's two controllers
+    return done, calls
+
+
+def checked_tags(calls) -> list[str]:
+    """Each extreme_command.py call parsed and checked as the script checks it (a typo in a GPU script
+    costs a device call); the output paths it would write, which must all differ."""
+    extreme_command = import_script()
     tags = []
     for argv in calls:
         args = extreme_command.parser().parse_args(argv)
         extreme_command.checked_planner_config(args)
-        tags.append(str(Path(args.out) / args.tag))
+        tags += [str(Path(args.out) / f"{args.tag}_{p}") for p in args.perturb_seed]
     assert len(set(tags)) == len(tags)
-    spread = [a for a in calls if "--perturb" in a]
-    assert all(a[a.index("--seed") + 1] == "1" and a[a.index("--perturb") + 1] == "1e-2" for a in spread)
+    return tags
+
+
+def test_gpu_planner_script_asks_only_for_runs_the_experiment_script_accepts(tmp_path):
+    """experiments/gpu_planner.sh with every stage on (all variants, seed 1): every extreme_command.py call
+    it would make on the GPU parses, passes the script's own checks, and writes under a name of its own."""
+    done, calls = stubbed_gpu_script(tmp_path, "gpu_planner.sh", {"VSEED": "1"})
+    assert done.returncode == 0, done.stderr[-1500:]
+    assert len(calls) == 3 + 35  # three experiments, every variant
+    checked_tags(calls)
+    assert all(a[a.index("--seed") + 1] == "1" for a in calls[3:])
+
+
+def test_gpu_spread_script_runs_every_controller_and_experiment_on_all_seeds(tmp_path):
+    """experiments/gpu_spread.sh with two experiments and two planner settings: one call per experiment
+    and controller (the policy and each setting), each over perturbation seeds 0..SEEDS-1, all accepted by
+    extreme_command.py and written under names of their own; bad settings stop it with one line."""
+    variants = "A=--governor-iterations 6 --command-weight 0.25;gate-0.3=--tilt-gate 0.3"
+    env = {"SPREAD_EXP": "step_down extreme", "SPREAD_VARIANTS": variants, "SEEDS": "3"}
+    done, calls = stubbed_gpu_script(tmp_path, "gpu_spread.sh", env)
+    assert done.returncode == 0, done.stderr[-1500:]
+    assert len(calls) == 2 * 3
+    tags = checked_tags(calls)
+    assert all(a[a.index("--perturb-seed") + 1 : a.index("--perturb-seed") + 4] == ["0", "1", "2"] for a in calls)
+    names = {Path(t).name for t in tags}
+    assert {"run_spread_step_down_planner_gate-0.3_seed0_2", "run_spread_policy_seed0_0"} <= names
+    assert "no run finished" in done.stdout  # the stub wrote no results: said per controller, no traceback
+    for bad in ({"SPREAD_EXP": "stairs"}, {"SPREAD_VARIANTS": "A --tilt-gate 1"}, {"SEEDS": "0"}):
+        done, calls = stubbed_gpu_script(tmp_path, "gpu_spread.sh", bad)
+        assert done.returncode == 2 and len(done.stdout.strip().splitlines()) == 1 and not calls, done.stdout
 
 
 def test_perturbed_controller_adds_seeded_noise_and_keeps_the_inner_keys():
@@ -257,6 +289,8 @@ def test_bfloat16_planner_moves_the_first_action_less_than_resampling_does(share
     cfg = PlannerConfig(command_low=(-2.5, -2.5, -1.5), command_high=(2.5, 2.5, 1.5))
     cons = (joint_position_limits(layout),)
     f32, bf16 = (make_planner(policy, dataclasses.replace(cfg, compute_dtype=d), cons) for d in ("float32", "bfloat16"))
+    # The fleet's planner runs the two heads one after the other (the plans are the same: test_planner.py).
+    assert f32.fns.prepare is not None and make_planner(policy, cfg, cons, stacked_heads=False).fns.prepare is None
     assert "bf16" in str(jax.make_jaxpr(bf16.plan)(params, bf16.init_state(), obs[0], target, jax.random.PRNGKey(0)))
 
     def first_actions(planner, seeds):  # one compile per planner, every seed through it

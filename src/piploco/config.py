@@ -611,6 +611,13 @@ class PlannerConfig:
     the policy's. A negative margin asks for a dreamed peak that much *below* the policy plan's
     (with ``guard_samples``: the search looks for plans that tilt less than the policy). None
     (default) turns it off."""
+    tilt_gate: float | None = None
+    """If set (rad): the policy's action and the target act (the fallback) wherever the *observed* o_t
+    is tilted beyond this, a guarded quantity (the Planner's ``guard``: abs roll and pitch) above it.
+    There the robot is outside the roll / pitch bound the plans are held to, where the blind model
+    has least data (a fall, a drop off a step): the policy the model was distilled from acts, and the
+    planner resumes once the robot is back inside. A test on the real state, unlike ``tilt_guard``'s
+    on two dreams. None (default) turns it off."""
     guard_samples: bool = False
     """With ``tilt_guard`` set: the guard also ranks every candidate in the search. A candidate whose
     dreamed peak of a guarded quantity exceeds the noise-free policy plan's by more than
@@ -723,6 +730,10 @@ class PlannerConfig:
         )
         require(
             not self.guard_samples or self.tilt_guard is not None, "planner.guard_samples needs tilt_guard (the margin)"
+        )
+        require(
+            self.tilt_gate is None or (math.isfinite(self.tilt_gate) and self.tilt_gate > 0),
+            f"planner.tilt_gate must be None or a finite angle > 0 (rad), got {self.tilt_gate}",
         )
         require(
             self.searched_actions is None

@@ -50,12 +50,18 @@ def layout_of(policy: Policy) -> ObsLayout:
     return ObsLayout(policy.config.env.use_ang_vel)
 
 
-def dreamer_fns(policy: Policy) -> ModelFns:
-    """The NLM Dreamer's (dynamics, reward, value, cloned policy), the very functions trained."""
+def dreamer_fns(policy: Policy, stacked_heads: bool = True) -> ModelFns:
+    """The NLM Dreamer's (dynamics, reward, value, cloned policy), the very functions trained.
+
+    ``stacked_heads``: the search runs dynamics and reward as one stacked network
+    (`InternalModel.stack_heads`), fewer launches for one robot; False runs them one after the other,
+    faster for fleets (one H200, 4096 robots: 3,103 against 2,551 plans/s; docs/benchmarks.md). Same plans.
+    """
     im = policy.im
     if im.cfg.variant != "nlm":
         raise ValueError(f"the planner plans over the NLM Dreamer; this run trained {im.cfg.variant!r}")
-    return ModelFns(im.dynamics, im.reward, im.value, im.policy, im.stack_heads, im.dynamics_reward)
+    fns = ModelFns(im.dynamics, im.reward, im.value, im.policy)
+    return fns._replace(prepare=im.stack_heads, dynamics_reward=im.dynamics_reward) if stacked_heads else fns
 
 
 def tracking_scales(policy: Policy) -> tuple[float, float]:
@@ -64,15 +70,18 @@ def tracking_scales(policy: Policy) -> tuple[float, float]:
     return (r.tracking_lin_vel * dt, r.tracking_ang_vel * dt)
 
 
-def make_planner(policy: Policy, config: PlannerConfig | None = None, constraints=(), **kw) -> Planner:
-    """The planner over a run's NLM Dreamer, with the run's observation layout and tracking scales."""
+def make_planner(
+    policy: Policy, config: PlannerConfig | None = None, constraints=(), stacked_heads: bool = True, **kw
+) -> Planner:
+    """The planner over a run's NLM Dreamer, with the run's observation layout and tracking scales
+    (``stacked_heads``: `dreamer_fns`'; False for fleets)."""
     layout = layout_of(policy)
     kw = {"set_command": layout.set_command, "set_last_action": layout.set_last_action} | kw
     kw.setdefault("tracking_scales", tracking_scales(policy))
     kw.setdefault("obs_size", policy.obs_size)
     kw.setdefault("guard", tilt(layout))
     kw.setdefault("limit_distance", joint_limit_distance(layout))
-    return Planner(dreamer_fns(policy), policy.action_size, config, constraints=constraints, **kw)
+    return Planner(dreamer_fns(policy, stacked_heads), policy.action_size, config, constraints=constraints, **kw)
 
 
 def planner_controller(planner: Planner, params_im) -> Controller:
@@ -95,6 +104,7 @@ def planner_controller(planner: Planner, params_im) -> Controller:
             "model_error",
             "n_searched",
             "departed",
+            "tilted",
         )
         return action, command, carry, {k: info[k] for k in keep}
 

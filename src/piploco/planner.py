@@ -167,8 +167,9 @@ class Planner:
     ):
         config = config or PlannerConfig()
         config.validate()
-        if config.tilt_guard is not None and guard is None:
-            raise ConfigError("planner.tilt_guard needs the Planner's guard (make_planner passes abs roll and pitch)")
+        for name in ("tilt_guard", "tilt_gate"):
+            if getattr(config, name) is not None and guard is None:
+                raise ConfigError(f"planner.{name} needs the Planner's guard (make_planner passes abs roll and pitch)")
         self.guard = guard
         if config.search_near_limit is not None and limit_distance is None:
             raise ConfigError(
@@ -357,9 +358,9 @@ class Planner:
         ``policy_gap`` (||action - pi(o; command)||), ``used_plan`` (False: the policy fallback),
         ``advantage`` (the plan's R - lambda C minus the noise-free policy plan's),
         ``command``, ``mean`` (the optimized action sequence), ``n_searched`` (how many action
-        dimensions the search varied) and ``departed`` (the applied action differs from the policy
+        dimensions the search varied), ``departed`` (the applied action differs from the policy
         plan's first; ``used_plan`` is True also for a plan whose actions equal it and whose command
-        scores higher).
+        scores higher) and ``tilted`` (``tilt_gate`` handed the step to the policy).
         """
         cfg = self.cfg
         H, A, M = cfg.horizon, self.action_size, cfg.num_samples
@@ -429,6 +430,10 @@ class Planner:
             use_plan = use_plan & (self.guard_excess(dreams[:1], guard_ref)[0] <= 0)
         if cfg.model_error_gate > 0:  # plan only where the model has just been right
             use_plan = use_plan & (model_error <= cfg.model_error_gate)
+        tilted = jnp.zeros((), bool)
+        if cfg.tilt_gate is not None:  # the real robot outside the tilt the plans are held to: the policy acts
+            tilted = jnp.any(self.guard(obs) > cfg.tilt_gate)
+            use_plan = use_plan & jnp.logical_not(tilted)
         first = mean[0] + std[0] * jax.random.normal(k_out, (A,)) if cfg.sample_output else mean[0]
         # A sampled action, too, stays within the trust region and is the centre plan's outside the subspace.
         first = self.projection(searched, centre[0])(first)
@@ -452,6 +457,7 @@ class Planner:
             "mean": mean,
             "n_searched": jnp.asarray(A if searched is None else jnp.sum(searched), jnp.int32),
             "departed": departed,
+            "tilted": tilted,  # the tilt gate handed this step to the policy
         }
         # Warm start for the next call ('shift'): shift one step, repeat the last.
         shift = lambda x: jnp.concatenate([x[1:], x[-1:]])  # noqa: E731
