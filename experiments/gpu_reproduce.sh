@@ -7,6 +7,7 @@
 # Usage (device machine, the wheels carried in .whl/):
 #   [VARIANTS="himloco nlm"] [REPRO_T=480] bash experiments/gpu_reproduce.sh [reproduce.py flags...]
 #   default flags: --what table2 --horizons 5 --seeds 3 --robots 1024 --iterations 100 --time-limit-s 300
+#   (add --resume to a second run on the same warm machine: the time-cut cells in runs/reproduce continue)
 TAG=reproduce; source experiments/gpu_common.sh
 VARIANTS=${VARIANTS:-himloco nlm}
 ARGS=${*:---what table2 --horizons 5 --seeds 3 --robots 1024 --iterations 100 --time-limit-s 300}
@@ -25,7 +26,8 @@ DONE=""  # the variants whose cells all finished (a killed cell has no summary.j
 for V in $VARIANTS; do
   S=(runs/reproduce/cells/${V}_h*/summary.json); [ -f "${S[0]}" ] && DONE="$DONE $V"
 done
-[ -n "$DONE" ] && timeout 60 python3 experiments/reproduce.py $ARGS --variants $DONE --out runs/reproduce 2>&1 \
+# (without --resume: this pass only reads the cells, it never trains one further)
+[ -n "$DONE" ] && timeout 60 python3 experiments/reproduce.py ${ARGS//--resume/} --variants $DONE --out runs/reproduce 2>&1 \
   | grep -v -i warp | tee "$OUT/reproduce.log"
 for f in reproduce.json reproduce.md fig3.png; do cp "runs/reproduce/$f" "$OUT/" 2>/dev/null; done
 pack

@@ -3,7 +3,7 @@ noise) and Fig. 3 (training curves), with the paper's values beside ours.
 
     python experiments/reproduce.py [--what table2 table3] [--full | --robots N --iterations N --seeds N]
         [--variants himloco nlm plm flm] [--horizons 1 5 10] [--noise low medium high]
-        [--preset paper|cpu] [--time-limit-s S] [--out DIR]
+        [--preset paper|cpu] [--time-limit-s S] [--resume] [--out DIR]
 
 Every cell is one `piploco.train` run of the preset with that cell's variant, horizon and noise level;
 its seeds are vmapped in one program (`num_seeds`). The paper's protocol is 4096 robots, 2000 iterations
@@ -14,7 +14,9 @@ its last logged chunk, per seed (none where no episode ended in it); the
 table gives mean +- std over seeds.
 
 Writes into ``--out`` (default runs/reproduce): ``cells/<cell>/`` (each run directory; a cell whose
-``summary.json`` exists is reused, so an interrupted driver picks up where it stopped),
+``summary.json`` exists is reused, so an interrupted driver picks up where it stopped; with ``--resume``
+a cell that stopped short of ``--iterations``, cut by ``--time-limit-s`` or run at fewer iterations,
+continues from its last checkpoint: a time-cut slice grows over several GPU calls),
 ``reproduce.json`` (protocol, per-seed returns, mean, std, the paper's value), ``reproduce.md`` (the
 tables) and ``fig3.png`` (return against iteration per Table II cell, mean +- std over seeds).
 Bad arguments give one line and exit code 2 before anything compiles.
@@ -142,13 +144,20 @@ def seed_stats(x: np.ndarray) -> tuple[float | None, float | None]:
     return float(np.nanmean(x)), float(np.nanstd(x))
 
 
-def run_cell(cfg: TrainConfig, metric: str = RETURNS["full"]) -> dict:
+def run_cell(cfg: TrainConfig, metric: str = RETURNS["full"], resume: bool = False) -> dict:
+    """Train the cell (a finished one is reused; with ``resume`` one that stopped short of
+    ``cfg.num_iterations``, cut by the time limit or run at fewer iterations, continues from its last
+    checkpoint) and read its returns."""
     run_dir = Path(cfg.run_dir)
-    if not (run_dir / "summary.json").is_file():
+    summary_path = run_dir / "summary.json"
+    done = json.loads(summary_path.read_text())["iterations"] if summary_path.is_file() else None
+    if done is None or (resume and done < cfg.num_iterations):
         t0 = time.time()
-        Run(cfg)()
+        if done is not None:
+            print(f"  resuming at iteration {done} of {cfg.num_iterations}", flush=True)
+        Run(dataclasses.replace(cfg, resume=done is not None))()
         print(f"  trained in {time.time() - t0:.0f} s", flush=True)
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = json.loads(summary_path.read_text())
     its, returns = seed_returns(run_dir, cfg.num_seeds, metric)
     final = returns[-1]
     mean, std = seed_stats(final)
@@ -296,6 +305,12 @@ def parse(argv: list[str]) -> argparse.Namespace:
         default="full",
         help="the episode return (full) or the return without the barrier term (task)",
     )
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue every cell that stopped short of --iterations (a --time-limit-s cut it, or it ran at "
+        "fewer) from its last checkpoint, instead of reusing it as it is; the time limit applies again",
+    )
     ap.add_argument("--out", default="runs/reproduce")
     return ap.parse_args(argv)
 
@@ -330,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
         results: dict = {}
         for cell, cfg in configs:
             print(f"== {cell.name}: {protocol['seeds']} seeds x {protocol['robots']} robots", flush=True)
-            r = run_cell(cfg, protocol["return_metric"])
+            r = run_cell(cfg, protocol["return_metric"], args.resume)
             paper = PAPER_TABLE2.get((cell.variant, cell.horizon)) if cell.noise == base.env.noise_level else None
             paper3 = PAPER_TABLE3.get((cell.variant, cell.noise))
             results[cell.name] = dataclasses.asdict(cell) | r | {"paper_table2": paper, "paper_table3": paper3}

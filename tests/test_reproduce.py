@@ -39,6 +39,19 @@ def test_reproduce_writes_the_tables_and_curves_and_reuses_finished_cells(tmp_pa
     assert reproduce.main(args) == 0  # an interrupted driver picks up: the finished cell is not retrained
     assert summary.stat().st_mtime_ns == stamp
     assert json.loads((tmp_path / "reproduce.json").read_text())["cells"]["nlm_h1_low"] == cell
+    # A cell short of the protocol's iterations (here run at 2 of 3) continues with --resume, its curve kept,
+    # and its wall clock counts both runs; without --resume it is reused as it is.
+    more = list(args)
+    more[more.index("--iterations") + 1] = "3"
+    assert reproduce.main(more) == 0 and summary.stat().st_mtime_ns == stamp
+    cmd = [sys.executable, str(script), *more, "--resume"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=fast_compile_env())
+    assert res.returncode == 0 and "resuming at iteration 2 of 3" in res.stdout, res.stderr[-2000:]
+    grown = json.loads((tmp_path / "reproduce.json").read_text())["cells"]["nlm_h1_low"]
+    assert grown["iterations_done"] == 3 and grown["curve_iterations"] == [1, 2, 3]
+    assert grown["curve_return_per_seed"][:2] == cell["curve_return_per_seed"]
+    s = json.loads(summary.read_text())
+    assert s["wall_clock_s"] == cell["wall_clock_s"] + s["wall_clock_s_this_run"]
 
 
 def test_reproduce_refuses_bad_arguments_before_any_cell_runs(tmp_path, capsys):

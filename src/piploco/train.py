@@ -246,6 +246,15 @@ class Run:
             return []
         return [h for h in json.loads(path.read_text()) if h.get("iteration", 0) <= self.start]
 
+    def _prior_wall_clock(self) -> float:
+        """The wall clock of the run this one resumes, where its summary ended at the step resumed from
+        (0 for a fresh run, or one resumed from an earlier checkpoint than its summary's last)."""
+        path = Path(self.config.run_dir, "summary.json")
+        if not self.config.resume or not path.is_file():
+            return 0.0
+        prior = json.loads(path.read_text())
+        return float(prior.get("wall_clock_s", 0.0)) if prior.get("iterations") == self.start else 0.0
+
     def _train(self) -> dict:
         cfg = self.config
         ts = self.initial_state()
@@ -295,7 +304,10 @@ class Run:
             bar.close()
         if writer is not None:
             writer.close()
-        summary = {"wall_clock_s": time.time() - t_start, "iterations": it, "final": last}
+        # A run resumed where it ended counts its earlier wall clock too (this run's own: wall_clock_s_this_run).
+        this_run = time.time() - t_start
+        summary = {"wall_clock_s": self._prior_wall_clock() + this_run, "iterations": it, "final": last}
+        summary["wall_clock_s_this_run"] = this_run
         if history:
             summary["steps_per_second_median"] = float(
                 np.median([h["perf/steps_per_second"] for h in history[1:] or history])
