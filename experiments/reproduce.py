@@ -16,7 +16,7 @@ table gives mean +- std over seeds.
 Writes into ``--out`` (default runs/reproduce): ``cells/<cell>/`` (each run directory; a cell whose
 ``summary.json`` exists is reused, so an interrupted driver picks up where it stopped; with ``--resume``
 a cell that stopped short of ``--iterations``, cut by ``--time-limit-s`` or run at fewer iterations,
-continues from its last checkpoint: a time-cut slice grows over several GPU calls),
+continues from its last checkpoint: a time-cut slice grows over several runs of the driver),
 ``reproduce.json`` (protocol, per-seed returns, mean, std, the paper's value), ``reproduce.md`` (the
 tables) and ``fig3.png`` (return against iteration per Table II cell, mean +- std over seeds).
 Bad arguments give one line and exit code 2 before anything compiles.
