@@ -437,48 +437,46 @@ def run(args) -> None:
         return jax.jit(loop)
 
     programs = {name: program(ctrl) for name, ctrl in controllers.items()}
-    several = len(args.perturb_seed) > 1
     for pseed in args.perturb_seed:
-        name_of_run = f"{tag}_{pseed}" if several else tag
-        records = run_seed(args, env, programs, dict(result, perturb_std_seed=[args.perturb, pseed]), out, name_of_run)
-        plot(records, env.dt, out / f"{name_of_run}.png", target)
+        suffix = f"_{pseed}" if len(args.perturb_seed) > 1 else ""  # each seed's outputs: <tag>_<seed>
+        result["perturb_std_seed"] = [args.perturb, pseed]
+        records = run_seed(args, env, programs, result, pseed, out, f"{tag}{suffix}", suffix)
+        plot(records, env.dt, out / f"{tag}{suffix}.png", target)
 
 
-def run_seed(args, env, programs, result: dict, out: Path, name_of_run: str) -> dict:
-    """Every controller's closed loop at one perturbation seed: writes ``<name_of_run>.json`` (and the
-    records, if asked for) and prints the table; returns the records to plot."""
+def run_seed(args, env, programs, result: dict, pseed: int, out: Path, name: str, suffix: str) -> dict:
+    """Every controller's closed loop at perturbation seed ``pseed``: writes ``out/<name>.json`` (and the
+    records, ``--records`` with ``suffix`` before its extension) and prints the table; returns the
+    records to plot."""
     records, saved = {}, {}
-    pseed = result["perturb_std_seed"][1]
-    for name, fn in programs.items():
+    for ctrl, fn in programs.items():
         t0 = time.perf_counter()
         rec = jax.block_until_ready(fn(jax.random.PRNGKey(args.seed), jnp.asarray(pseed, jnp.int32)))
         wall = time.perf_counter() - t0
         if args.records:
-            saved.update({f"{name}/{k}": np.asarray(v) for k, v in rec.items() if k != "qpos"})
-        records[name] = {k: v for k, v in rec.items() if k not in ("qpos", "dream", "obs", "next_obs")}
+            saved.update({f"{ctrl}/{k}": np.asarray(v) for k, v in rec.items() if k != "qpos"})
+        records[ctrl] = {k: v for k, v in rec.items() if k not in ("qpos", "dream", "obs", "next_obs")}
         # The first seed's wall time includes the compile; a later seed reuses the program.
         first = pseed == args.perturb_seed[0]
-        result[name] = summarize(rec, env.dt) | diagnostics(rec) | {"wall_s": wall, "wall_includes_compile": first}
+        result[ctrl] = summarize(rec, env.dt) | diagnostics(rec) | {"wall_s": wall, "wall_includes_compile": first}
         if args.terrain == "step_down":
-            result[name]["survival"] = float(np.mean(np.asarray(rec["fall"]).sum(0) == 0))
-        print(name, json.dumps(result[name]), flush=True)
-    (out / f"{name_of_run}.json").write_text(json.dumps(result, indent=2))
+            result[ctrl]["survival"] = float(np.mean(np.asarray(rec["fall"]).sum(0) == 0))
+        print(ctrl, json.dumps(result[ctrl]), flush=True)
+    (out / f"{name}.json").write_text(json.dumps(result, indent=2))
     if args.records:
         path = Path(args.records)
-        if len(args.perturb_seed) > 1:
-            path = path.with_name(f"{path.stem}_{pseed}{path.suffix}")
-        np.savez_compressed(path, **saved)
+        np.savez_compressed(path.with_name(f"{path.stem}{suffix}{path.suffix}"), **saved)
     print(
-        f"\n{name_of_run}\n{'controller':>14} {'vx':>6} {'vy':>6} {'wz':>6} {'max|roll|':>9} {'max|pitch|':>10} "
+        f"\n{name}\n{'controller':>14} {'vx':>6} {'vy':>6} {'wz':>6} {'max|roll|':>9} {'max|pitch|':>10} "
         f"{'near limit':>10} {'falls':>5} {'feasible':>8} {'pi elites':>9} {'|a-pi|':>7} {'plan used':>9} "
         f"{'departed':>8} {'tilted':>6} {'adv':>7}"
     )
     nan = float("nan")
-    for name in programs:
-        r = result[name]
+    for ctrl in programs:
+        r = result[ctrl]
         v = r["vx_vy_wz_last_half"]
         print(
-            f"{name:>14} {v[0]:>6.2f} {v[1]:>6.2f} {v[2]:>6.2f} {r['max_abs_roll']:>9.3f} "
+            f"{ctrl:>14} {v[0]:>6.2f} {v[1]:>6.2f} {v[2]:>6.2f} {r['max_abs_roll']:>9.3f} "
             f"{r['max_abs_pitch']:>10.3f} {r['steps_within_0.1rad_of_a_limit']:>10.3f} {r['falls']:>5} "
             f"{r.get('n_feasible_mean', nan):>8.1f} {r.get('elite_policy_share_mean', nan):>9.2f} "
             f"{r.get('policy_gap_mean', nan):>7.3f} {r.get('used_plan_mean', nan):>9.2f} "

@@ -37,39 +37,34 @@ for v in "${VARS[@]}"; do
 done
 exp_flags() { [ "$1" = extreme ] && echo "--command-ramp 2" || echo "--terrain step_down --target 1 0 0 --seconds 6"; }
 exp_tag() { [ "$1" = extreme ] && echo spread || echo spread_step_down; }
-ctrl_tag() { [ "$1" = planner ] && echo planner || echo "planner_$1"; }
+ctrl_tag() { case $1 in "") echo policy ;; planner) echo planner ;; *) echo "planner_$1" ;; esac; }  # "": the policy
 TAG=${PTAG:-spread}; source experiments/gpu_common.sh  # the wheels; OUT: the stage folder, packed into results_$TAG.tgz
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # many small processes share the GPU
 LOGS=/tmp/${TAG}_logs; rm -rf "$OUT/spread" "$LOGS"; mkdir -p "$LOGS" "$OUT/spread"  # this call's results only
 SEED_LIST=$(seq -s ' ' 0 $((SEEDS - 1)))
-PIDS=()
+PIDS=(); RUNS=()  # RUNS: "<controller> <tag> <label>" of every process, for the summary
 for TGZ in "$@"; do
   NAME=$(basename "$TGZ" .tgz); mkdir -p "runs/$NAME" && tar xzf "$TGZ" -C "runs/$NAME"
   RUN=runs/$NAME/$(tar tzf "$TGZ" | head -1 | cut -d/ -f1)
   for e in "${EXPS[@]}"; do
     X="timeout $BUDGET python3 experiments/extreme_command.py $RUN --robots ${ROBOTS:-16} --out $OUT/spread --seed $VSEED $(exp_flags "$e") --perturb 1e-2 --perturb-seed $SEED_LIST"
     T=${NAME}_$(exp_tag "$e")
-    ($X --controllers cloned_policy --tag "${T}_policy_seed$VSEED" > "$LOGS/${T}_policy.log" 2>&1) & PIDS+=($!)
-    for v in "${VARS[@]}"; do
-      n=${v%%=*}; c=$(ctrl_tag "$n")
-      ($X --controllers planner ${v#*=} --tag "${T}_${c}_seed$VSEED" > "$LOGS/${T}_$c.log" 2>&1) & PIDS+=($!)
+    for v in "=" "${VARS[@]}"; do  # the cloned policy (no name, no flags), then each planner setting
+      n=${v%%=*}; c=$(ctrl_tag "$n"); ctrl=$([ -z "$n" ] && echo cloned_policy || echo planner)
+      ($X --controllers $ctrl ${v#*=} --tag "${T}_${c}_seed$VSEED" > "$LOGS/${T}_$c.log" 2>&1) & PIDS+=($!)
+      RUNS+=("$ctrl ${T}_${c}_seed$VSEED $NAME $e $c")
     done
   done
 done
 echo "${#PIDS[@]} processes, seeds $SEED_LIST each, at most $BUDGET s"
 wait "${PIDS[@]}"
 SUMMARY=$FINAL/${TAG}_summary.txt; : > "$SUMMARY"
-for TGZ in "$@"; do
-  NAME=$(basename "$TGZ" .tgz)
-  for e in "${EXPS[@]}"; do
-    for c in policy "${NAMES[@]}"; do
-      ct=$([ "$c" = policy ] && echo policy || ctrl_tag "$c"); ctrl=$([ "$c" = policy ] && echo cloned_policy || echo planner)
-      F=("$OUT"/spread/"${NAME}_$(exp_tag "$e")_${ct}_seed${VSEED}"_[0-9]*.json)
-      if [ ! -f "${F[0]}" ]; then echo "== $NAME $e $ct: no run finished"
-      elif [ ${#F[@]} -lt 2 ]; then echo "== $NAME $e $ct: one run finished (${F[0]##*/}), no spread"
-      else echo "== $NAME $e $ct (${#F[@]} runs)"; python3 experiments/noise_floor.py --controller $ctrl "${F[@]}" 2>&1 | grep -v -i warp
-      fi
-    done
-  done
+for r in "${RUNS[@]}"; do
+  read -r ctrl tag label <<< "$r"
+  F=("$OUT"/spread/"${tag}"_[0-9]*.json)
+  if [ ! -f "${F[0]}" ]; then echo "== $label: no run finished"
+  elif [ ${#F[@]} -lt 2 ]; then echo "== $label: one run finished (${F[0]##*/}), no spread"
+  else echo "== $label (${#F[@]} runs)"; python3 experiments/noise_floor.py --controller $ctrl "${F[@]}" 2>&1 | grep -v -i warp
+  fi
 done 2>&1 | tee -a "$SUMMARY"
 tar czf "$FINAL/${TAG}_logs.tgz" -C "$LOGS" .
