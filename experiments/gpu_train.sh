@@ -5,7 +5,11 @@
 # policy (params + normalizers, config, summary, history) comes back as VARIANT_policy.tgz for
 # `piploco.evaluate` anywhere. EVAL=1 also runs piploco.evaluate (flat, MJX + sim2sim; SIM2SIM=0: MJX
 # only) here; XC=0
-# skips the extreme-command run (gpu_planner.sh runs the closed-loop experiments).
+# skips the extreme-command run (gpu_planner.sh runs the closed-loop experiments). TRAIN_T: the hard
+# limit per training process (s, default 540; pass --time-limit-s below it so the run ends on a saved
+# checkpoint). RESUME=1: a variant whose runs/VARIANT already holds a checkpoint continues it
+# (--resume): runs/ is git-ignored, so it survives from one call to the next on a machine still warm
+# (queue the next call at once); on a fresh machine the run starts from iteration 0, and says so.
 # Usage (device machine): bash experiments/gpu_train.sh "VARIANT [VARIANT...]" [piploco.train overrides...]
 #   e.g. bash experiments/gpu_train.sh "nlm himloco" --num-iterations 350
 VARIANTS=$1; shift
@@ -15,8 +19,14 @@ N=$(echo $VARIANTS | wc -w)
 [ "$N" -gt 1 ] && export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $N, 2))")
 PIDS=()
 for V in $VARIANTS; do
-  timeout 540 python3 -m piploco.train --preset paper --model.variant "$V" --run-dir "runs/$V" \
-    --checkpoint-every 250 --log-every 10 --no-progress --no-tensorboard "$@" > "$OUT/train_$V.log" 2>&1 &
+  CONT=()
+  if [ "${RESUME:-0}" = 1 ] && [ -n "$(ls "runs/$V/checkpoints" 2>/dev/null)" ]; then
+    CONT=(--resume); echo "$V: resuming runs/$V at iteration $(ls "runs/$V/checkpoints" | sort -n | tail -1)"
+  elif [ "${RESUME:-0}" = 1 ]; then
+    echo "$V: RESUME=1 but runs/$V holds no checkpoint (a fresh machine?): starting at iteration 0"
+  fi
+  timeout "${TRAIN_T:-540}" python3 -m piploco.train --preset paper --model.variant "$V" --run-dir "runs/$V" \
+    --checkpoint-every 250 --log-every 10 --no-progress --no-tensorboard "${CONT[@]}" "$@" > "$OUT/train_$V.log" 2>&1 &
   PIDS+=($!)
 done
 wait "${PIDS[@]}"  # not a bare wait: the packer runs in the background too

@@ -217,6 +217,33 @@ def test_gpu_spread_script_runs_every_controller_and_experiment_on_all_seeds(tmp
         assert done.returncode == 2 and len(done.stdout.strip().splitlines()) == 1 and not calls, done.stdout
 
 
+def test_gpu_train_script_resumes_a_run_left_on_a_warm_machine(tmp_path):
+    """experiments/gpu_train.sh with RESUME=1: a variant whose runs/VARIANT holds a checkpoint (left by the
+    previous call on a machine still warm) trains on with --resume; one without starts afresh and says so;
+    without RESUME the script never resumes."""
+
+    def train_calls(env, checkpoint: bool):
+        ckpt = tmp_path / "work" / "runs" / "nlm" / "checkpoints" / "250"
+        shutil.rmtree(tmp_path / "work" / "runs", ignore_errors=True)
+        if checkpoint:
+            ckpt.mkdir(parents=True)
+        done, _ = stubbed_gpu_script(tmp_path, "gpu_train.sh", {"XC": "0", **env}, "nlm", "--time-limit-s", "450")
+        calls = [shlex.split(ln) for ln in (tmp_path / "calls.txt").read_text().splitlines() if "piploco.train" in ln]
+        assert len(calls) == 1, done.stdout + done.stderr
+        return done, calls[0]
+
+    done, argv = train_calls({"RESUME": "1"}, checkpoint=True)
+    assert (
+        "--resume" in argv
+        and argv[-2:] == ["--time-limit-s", "450"]
+        and "resuming runs/nlm at iteration 250" in done.stdout
+    )
+    done, argv = train_calls({"RESUME": "1"}, checkpoint=False)
+    assert "--resume" not in argv and "starting at iteration 0" in done.stdout
+    _, argv = train_calls({}, checkpoint=True)
+    assert "--resume" not in argv
+
+
 def test_perturbed_controller_adds_seeded_noise_and_keeps_the_inner_keys():
     """extreme_command.perturbed: eps * N(0, 1) on every action, the same for one seed and different for
     another, while the wrapped controller sees exactly the keys it would see alone."""
