@@ -47,8 +47,6 @@ def test_gpu_checkpoint_loads_and_evaluates_on_the_cpu(shared_run):
     assert policy.config.model.variant == "nlm"
     assert policy.config.env.barrier_bounds == "urdf"  # its config predates the field: what it trained with
     assert weights["params"]["im"]["dyn"]["params"]["Dense_0"]["kernel"].shape[-1] == 512
-    # The bundled policy is this checkpoint's: the same evaluation (and program: conftest's cache) walks.
-    chex.assert_trees_all_equal(weights, load_policy(PRETRAINED)[1])
     out = evaluate(dataclasses.replace(WALK, run_dir=str(shared_run)))["mjx"]
     assert out["fall_rate"] == 0.0 and out["lin_rmse"] < 0.5, out
 
@@ -56,8 +54,12 @@ def test_gpu_checkpoint_loads_and_evaluates_on_the_cpu(shared_run):
 def test_the_bundled_policy_walks_on_the_cpu():
     """The policy that ships with the package: 1 robot, flat ground, nominal dynamics, 5 s, no fall."""
     assert (PRETRAINED_RUN / "TRAINED.md").is_file()
-    _, weights = load_policy(PRETRAINED)
+    policy, weights = load_policy(PRETRAINED)
     chex.assert_tree_all_finite(weights)
+    cfg = policy.config  # what TRAINED.md says: the paper preset in the HIMLoco-fidelity env, 750 iterations
+    assert (cfg.ppo.num_envs, cfg.ppo.num_steps, cfg.model.variant, cfg.model.horizon) == (4096, 100, "nlm", 5)
+    assert cfg.env.barrier_bounds == "data" and cfg.env.commands.high_vel_share == 0.2
+    assert json.loads((PRETRAINED_RUN / "summary.json").read_text())["iterations"] == 750
     out = evaluate(WALK)["mjx"]
     assert out["fall_rate"] == 0.0 and out["robots"] == 1
     assert out["lin_rmse"] < 0.5, out  # it tracks its commands: it walks, not merely stands
