@@ -1,7 +1,7 @@
 """Training throughput: piploco's trainer against brax's ``ppo.train`` on the same Go1 env, one run.
 
     python experiments/bench_train.py [--envs 4096] [--steps 24] [--iterations 10]
-                                      [--variants none nlm] [--no-brax] [--out FILE]
+                                      [--variants none nlm] [--dynamics-stride 1 5] [--no-brax] [--out FILE]
 
 Both train the same piploco `Go1Env` (paper preset: mixed terrain, randomization on) with the
 same robots, rollout length (24), minibatches (4), epochs (5), networks ([512, 256, 128] ELU,
@@ -11,7 +11,8 @@ after two warm-up calls; its memory is the chunk program's compiled footprint (X
 analysis) and the process's device high-water mark after the row (brax runs first, so its row's
 peak is its own; a later row's includes the earlier ones'). brax's is its own ``training/sps`` of
 the last of three training epochs (the first includes compilation, the second may retrace), with
-evaluation off. Env steps per second = robots x steps x iterations / s.
+evaluation off. Env steps per second = robots x steps x iterations / s. ``--dynamics-stride``: one
+row per ``model.dynamics_stride`` for each Dreamer variant (NLM / PLM / FLM), the same run.
 brax runs the env under its own wrappers (EpisodeWrapper + AutoResetWrapper, which restores a
 cached first state), as a brax user would; piploco's trainer uses the env's own fresh-draw reset.
 
@@ -33,11 +34,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from piploco.config import VARIANTS
+from piploco.config import VARIANTS, ConfigError
 from piploco.profiling import compiled_footprint_bytes
 from piploco.train import PRESETS
 from piploco.trainer import Trainer
 from piploco.wrappers import KeepFirstTask
+
+DREAMERS = ("nlm", "plm", "flm")  # the variants with a multi-step dynamics loss
 
 
 def _shim_device_put() -> None:
@@ -82,14 +85,17 @@ class BraxObs:
         return self._keep(self.env.step(state, action))  # the env's step never reads state.obs
 
 
-def config(envs: int, steps: int, variant: str):
+def config(envs: int, steps: int, variant: str, dynamics_stride: int = 1):
     cfg = PRESETS["paper"]
     ppo = dataclasses.replace(cfg.ppo, num_envs=envs, num_steps=steps)
-    return dataclasses.replace(cfg, ppo=ppo, model=dataclasses.replace(cfg.model, variant=variant))
+    model = dataclasses.replace(cfg.model, variant=variant, dynamics_stride=dynamics_stride)
+    cfg = dataclasses.replace(cfg, ppo=ppo, model=model)
+    cfg.validate()
+    return cfg
 
 
-def bench_piploco(envs: int, steps: int, iterations: int, variant: str, repeats: int) -> dict:
-    trainer = Trainer(config(envs, steps, variant))
+def bench_piploco(envs: int, steps: int, iterations: int, variant: str, repeats: int, dynamics_stride: int = 1):
+    trainer = Trainer(config(envs, steps, variant, dynamics_stride))
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
     # Compiled once, ahead of the calls: its memory analysis is the chunk program's own footprint.
@@ -109,6 +115,7 @@ def bench_piploco(envs: int, steps: int, iterations: int, variant: str, repeats:
     return {
         "trainer": "piploco",
         "variant": variant,
+        "dynamics_stride": dynamics_stride,
         "steps_per_s": envs * steps * iterations / med,
         "median_chunk_s": med,
         "warmup_s": warm,
@@ -193,9 +200,16 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=10)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--variants", nargs="+", default=["none", "nlm"], choices=list(VARIANTS))
+    ap.add_argument("--dynamics-stride", type=int, nargs="+", default=[1], help="model.dynamics_stride per row")
     ap.add_argument("--no-brax", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    try:  # bad settings stop here in one line, before brax's minutes
+        for v in args.variants:
+            for stride in args.dynamics_stride:
+                config(args.envs, args.steps, v, stride)
+    except ConfigError as e:
+        sys.exit(f"bench_train.py: {e}")
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     rows = []
@@ -224,9 +238,10 @@ def main() -> None:
         print(json.dumps(rows[-1]), flush=True)
         save()
     for v in args.variants:
-        rows.append(bench_piploco(args.envs, args.steps, args.iterations, v, args.repeats))
-        print(json.dumps(rows[-1]), flush=True)
-        save()
+        for stride in args.dynamics_stride if v in DREAMERS else [1]:
+            rows.append(bench_piploco(args.envs, args.steps, args.iterations, v, args.repeats, stride))
+            print(json.dumps(rows[-1]), flush=True)
+            save()
     brax_sps = next((r["steps_per_s"] for r in rows if r["trainer"].startswith("brax")), float("nan"))
     gib = lambda x: "" if x is None else f"{x:.2f}"  # noqa: E731
     print(
@@ -234,8 +249,9 @@ def main() -> None:
     )
     for r in rows:
         ratio = f"{r['steps_per_s'] / brax_sps:>7.2f}x" if math.isfinite(brax_sps) else f"{'-':>8}"  # --no-brax
+        name = r["variant"] + (f"/s{r['dynamics_stride']}" if r.get("dynamics_stride", 1) != 1 else "")
         print(
-            f"{r['trainer']:>15} {r['variant']:>8} {r['steps_per_s']:>12,.0f} {ratio} "
+            f"{r['trainer']:>15} {name:>8} {r['steps_per_s']:>12,.0f} {ratio} "
             f"{gib(r.get('footprint_gib')):>12} {gib(r.get('process_peak_gib')):>17}"
         )
 

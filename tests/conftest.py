@@ -19,8 +19,9 @@ from piploco.train import PRESETS
 NUM = 4
 
 # One persistent compilation cache for the run's workers and child processes: a program two tests build
-# alike compiles once, e.g. the shared checkpoint's evaluation rollout in two tests. A fresh folder per run (made where pytest starts, before the xdist workers, which inherit
-# the variable; removed at the end), so nothing carries over between runs.
+# alike compiles once, e.g. the shared checkpoint's evaluation rollout in two tests. A fresh folder per
+# run (made where pytest starts, before the xdist workers, which inherit the variable; removed at the
+# end), so nothing carries over between runs.
 if "PIPLOCO_TEST_JAX_CACHE" not in os.environ:  # workers find it set: they make no folder of their own
     os.environ["PIPLOCO_TEST_JAX_CACHE"] = tempfile.mkdtemp(prefix="piploco-tests-jax-")
 JAX_CACHE = os.environ["PIPLOCO_TEST_JAX_CACHE"]

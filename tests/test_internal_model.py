@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -84,6 +86,25 @@ def test_masks_stop_gradients_across_resets():
     # the same observation in a continuing episode is a target and does get gradient
     b = b._replace(dones=jnp.zeros((T, B)))
     assert float(jnp.max(jnp.abs(grad(b.obs[6, 0], b)))) > 0
+
+
+def test_dynamics_stride_dreams_from_every_strided_start_only():
+    """model.dynamics_stride = 3 (T = 8, H = 3: starts 0 and 3 of 0..5): each step's dynamics error and the
+    reward error are the mean of the two one-start losses, each the loss on the rollout cut to that start's
+    H steps (nothing masked, so every start weighs the same)."""
+    b = _batch(jax.random.PRNGKey(1))
+    im = _model("nlm", horizon=3)
+    strided = InternalModel(dataclasses.replace(im.cfg, dynamics_stride=3), OBS, A)
+    p = im.init(jax.random.PRNGKey(0))
+
+    def cut(t):  # the rollout from step t, H steps long: its one start is t
+        return ModelBatch(*(x[t : t + 3 + (x.shape[0] > T)] for x in b))
+
+    got = strided.loss(p, b)[1]
+    one = [im.loss(p, cut(t))[1] for t in (0, 3)]
+    for name in ["model/reward_error"] + [f"model/dynamics_error_step{k}" for k in (1, 2, 3)]:
+        np.testing.assert_allclose(got[name], (one[0][name] + one[1][name]) / 2, rtol=1e-5)
+    assert abs(float(got["model/dynamics_loss"]) - float(im.loss(p, b)[1]["model/dynamics_loss"])) > 1e-6
 
 
 def test_sinkhorn_marginals():

@@ -159,6 +159,9 @@ def test_cli_presets_and_overrides():
         parse_args(["--preset", "cpu", "--ppo.num-envs", "63"]).validate()
     with pytest.raises(ConfigError, match="model.variant"):
         parse_args(["--preset", "cpu", "--model.variant", "dreamer9"]).validate()
+    assert parse_args(["--preset", "cpu", "--model.dynamics-stride", "5"]).model.dynamics_stride == 5
+    with pytest.raises(ConfigError, match="model.dynamics_stride must be >= 1"):
+        parse_args(["--preset", "cpu", "--model.dynamics-stride", "0"]).validate()
     # The env's history must cover the model's window; it is never lengthened behind the user's back.
     with pytest.raises(ConfigError, match="--env.history-len 8"):
         parse_args(["--preset", "cpu", "--model.variant", "flm", "--model.horizon", "8"]).validate()

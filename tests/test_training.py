@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import threading
 from pathlib import Path
 
@@ -88,6 +89,42 @@ def test_kill_and_resume_reproduces_the_uninterrupted_run_exactly(trained, tmp_p
     assert [h["iteration"] for h in hb] == [10, 20, 30, 40]  # the curve before the kill is kept
     assert hb[:3] == logged  # 40 recomputed, as the uninterrupted run logged it:
     assert ha[-1]["reward/total"] == hb[-1]["reward/total"] and ha[-1]["train/kl"] == hb[-1]["train/kl"]
+
+
+def test_a_new_run_starts_from_another_runs_weights(trained, tmp_path):
+    """init_from: the new run's first weights are the source's latest policy item, seed by seed, while its
+    optimizers and iteration start afresh; it trains on the same compiled chunk, starting where the source
+    ended (its action std). Another seed count or other layers stop it in one line before any compile."""
+    run_a, _ = trained
+    cfg = tiny(tmp_path / "b", init_from=str(run_a), num_iterations=10)
+    ts = Run(cfg).initial_state()
+    for i in (0, 2):
+        src = load_policy(run_a, seed_index=i)[1]
+        mine = jax.tree.map(lambda x, i=i: x[i], {"params": ts.params, "norm_state": ts.norm_state})
+        chex.assert_trees_all_equal(mine, {k: src[k] for k in mine})
+    fresh = Run(tiny(tmp_path / "c")).initial_state()
+    chex.assert_trees_all_equal(
+        (ts.opt_ac, ts.opt_im, ts.lr, ts.iteration), (fresh.opt_ac, fresh.opt_im, fresh.lr, fresh.iteration)
+    )
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["init_from"] == str(run_a)
+    shutil.rmtree(tmp_path / "b")
+    Run(cfg)()
+    _, _, chunk, _ = programs(cfg)
+    assert chunk._cache_size() == 1  # the source's weights reach the chunk as a fresh run's do
+    std = lambda d: json.loads((d / "history.json").read_text())  # noqa: E731
+    a, b = std(run_a), std(tmp_path / "b")
+    a_first, a_last, b_first = (h["train/action_std"] for h in (a[0], a[-1], b[0]))
+    assert abs(b_first - a_last) < abs(b_first - a_first), (a_first, a_last, b_first)
+    with pytest.raises(CheckpointError, match="trained 4 seeds: start 1 or 4 from it, not 3"):
+        Run(tiny(tmp_path / "d", init_from=str(run_a), num_seeds=3))
+    wider = dataclasses.replace(cfg.model, hidden=(64, 32))
+    with pytest.raises(
+        CheckpointError, match=r"networks differ from this run's \(.*Dense_1.* is \(64,\) there, \(32,\) here"
+    ):
+        Run(dataclasses.replace(cfg, run_dir=str(tmp_path / "e"), model=wider))
+    with pytest.raises(CheckpointError, match="not a piploco run directory"):
+        Run(tiny(tmp_path / "f", init_from=str(tmp_path / "nothing")))
+    assert not (tmp_path / "e").exists() and not (tmp_path / "f" / "config.json").exists()
 
 
 def test_a_run_directory_in_use_is_refused(trained):

@@ -182,17 +182,53 @@ def load_policy(run_dir: str | Path, config_overrides=None, seed_index: int = 0)
     if config_overrides is not None:
         config = config_overrides(config)
     config.validate()
-    keys, many = _seeds(config)
-    if many and not 0 <= seed_index < config.num_seeds:
+    if config.num_seeds > 1 and not 0 <= seed_index < config.num_seeds:
         raise CheckpointError(f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seeds")
     policy = Policy.for_go1(config)
-    init = lambda k: _policy_of(policy.init(k))  # noqa: E731
-    abstract = jax.eval_shape(jax.vmap(init) if many else init, keys)
-    with Checkpointer(run_dir) as ckpt:
-        weights = ckpt.restore_policy(abstract)
-    if many:
+    weights = _restore_weights(run_dir, config)
+    if config.num_seeds > 1:
         weights = jax.tree.map(lambda x: x[seed_index], weights)
     return policy, weights
+
+
+def initial_weights(config: TrainConfig) -> dict:
+    """The weights a run with ``init_from`` starts from: that run's latest ``policy`` item (actor-critic and
+    internal-model parameters, observation normalizers), stacked over this run's seeds where it trains
+    several (each seed its own where the source trained as many, else the source's one for all). Raises a
+    one-line `CheckpointError` where the source is no run, has no checkpoint or its networks differ."""
+    src = config.init_from
+    source = read_config(src)
+    if source.num_seeds not in (1, config.num_seeds):
+        raise CheckpointError(
+            f"init_from {src} trained {source.num_seeds} seeds: start 1 or {source.num_seeds} from it, "
+            f"not {config.num_seeds}"
+        )
+    shapes = [
+        jax.eval_shape(lambda k, c=c: _policy_of(Policy.for_go1(c).init(k)), jax.random.PRNGKey(0))
+        for c in (config, source)
+    ]
+    (mine, tree_a), (theirs, tree_b) = (jax.tree_util.tree_flatten_with_path(x) for x in shapes)
+    if tree_a != tree_b:
+        raise CheckpointError(f"init_from {src}: its networks differ from this run's (another variant or layers)")
+    for (path, a), (_, b) in zip(mine, theirs):
+        if a.shape != b.shape:
+            raise CheckpointError(
+                f"init_from {src}: its networks differ from this run's "
+                f"({jax.tree_util.keystr(path)} is {b.shape} there, {a.shape} here)"
+            )
+    weights = _restore_weights(src, source)
+    if config.num_seeds > 1 and source.num_seeds == 1:
+        weights = jax.tree.map(lambda x: jnp.broadcast_to(x, (config.num_seeds, *x.shape)), weights)
+    return weights
+
+
+def _restore_weights(run_dir, config: TrainConfig) -> dict:
+    """The latest ``policy`` item of the run ``config`` describes (stacked over its seeds)."""
+    keys, many = _seeds(config)
+    init = lambda k: _policy_of(Policy.for_go1(config).init(k))  # noqa: E731
+    abstract = jax.eval_shape(jax.vmap(init) if many else init, keys)
+    with Checkpointer(run_dir) as ckpt:
+        return ckpt.restore_policy(abstract)
 
 
 def _policy_of(p):

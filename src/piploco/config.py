@@ -448,6 +448,11 @@ class ModelConfig:
     """Sinkhorn iterations."""
     swav_temperature: float = 3.0
     """Temperature of the swapped prediction's softmax (HIMLoco's estimator)."""
+    dynamics_stride: int = 1
+    """The multi-step dynamics and reward losses dream H steps from every ``dynamics_stride``-th step of
+    the rollout (1: from every step with a full horizon, T - H + 1 starts). The dreams from neighbouring
+    starts overlap in all but one step; a stride of H still uses each transition about once, at one
+    depth, for about 1/H of the cost (the TD-MPC family cited by the paper samples subsequences, not every start)."""
 
     @property
     def history_len(self) -> int:
@@ -463,6 +468,7 @@ class ModelConfig:
         require(self.latent_dim >= 1 and self.num_prototypes >= 2, "model.latent_dim >= 1 and num_prototypes >= 2")
         require(self.sinkhorn_eps > 0 and self.sinkhorn_iters >= 1, "model sinkhorn eps > 0 and iters >= 1")
         require(self.max_grad_norm > 0 and self.swav_temperature > 0, "model grad norm and temperature must be > 0")
+        require(self.dynamics_stride >= 1, f"model.dynamics_stride must be >= 1, got {self.dynamics_stride}")
 
 
 @dataclass(frozen=True)
@@ -488,6 +494,11 @@ class TrainConfig:
     """Where checkpoints, TensorBoard events and the summary go."""
     resume: bool = host_field(False)
     """Continue from the latest checkpoint in run_dir."""
+    init_from: str = host_field("")
+    """Start a new run from another run's latest weights (its checkpoint's ``policy`` item: actor-critic and
+    internal-model parameters, observation normalizers; ``pretrained`` names the bundled policy). The
+    optimizers, learning rate, robots and curricula start afresh at iteration 0. The networks must have
+    this run's shapes; ignored on --resume, which continues the run's own checkpoint."""
     tensorboard: bool = host_field(True)
     """Write TensorBoard event files."""
     progress: bool = host_field(True)

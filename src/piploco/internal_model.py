@@ -243,9 +243,10 @@ class InternalModel:
         metrics["model/velocity_rmse"] = jnp.sqrt(vel_err / 3)
         loss = vel_err
 
-        # Multi-step dynamics and reward, from every start t with a full horizon in the rollout.
+        # Multi-step dynamics and reward, from every dynamics_stride-th start t with a full horizon in the
+        # rollout.
         H = min(self.cfg.horizon, T)
-        starts = jnp.arange(T - H + 1)
+        starts = jnp.arange(0, T - H + 1, self.cfg.dynamics_stride)
         idx = starts[:, None] + jnp.arange(H)[None]  # [S, H]
         windows = batch.obs[starts][:, :, None] if v == "nlm" else batch.history[starts][:, :, : self.window]
         acts = jnp.swapaxes(batch.actions[idx], 1, 2)  # [S, B, H, A]

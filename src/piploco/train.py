@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from piploco.checkpoint import Checkpointer, CheckpointError, check_resumable, read_config
+from piploco.checkpoint import Checkpointer, CheckpointError, check_resumable, initial_weights, read_config
 from piploco.config import (
     ConfigError,
     EnvConfig,
@@ -199,6 +199,9 @@ class Run:
         if config.num_devices > len(jax.devices()):
             raise ConfigError(f"num_devices {config.num_devices} > the {len(jax.devices())} devices jax sees")
         self.config = config
+        # init_from is read and checked before anything is written or compiled (a resumed run has its own
+        # weights).
+        self._weights = initial_weights(config) if config.init_from and not config.resume else None
         self.lock = RunLock(config.run_dir)
         self.lock.acquire().release()  # refuse a directory in use before anything compiles
         self.ckpt = Checkpointer(config.run_dir)
@@ -228,7 +231,13 @@ class Run:
             # the chunk program a second time; hand it uncommitted arrays, like a fresh run's.
             return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), ts)
         self.ckpt.write_config(self.config)
-        return self._init(self._keys)
+        ts = self._init(self._keys)
+        if self._weights is None:
+            return ts
+        # Uncommitted arrays, as for a resumed run: restored ones would compile the chunk a second time.
+        weights = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), self._weights)
+        ts = ts.replace(**weights)
+        return ts if self._shardings is None else jax.device_put(ts, self._shardings)
 
     def __call__(self) -> dict:
         self.lock.acquire()
