@@ -1,0 +1,113 @@
+"""Which robots piploco's fall test ends before their trunk touches the terrain (HIMLoco ends an episode on
+trunk contact only; with feet-only collisions piploco tests base height and tilt instead).
+
+    python experiments/termination_check.py RUN [--robots 64] [--seconds 20] [--max-level 9] [--json FILE]
+
+Rolls the run's deterministic actor out on its training terrain and randomization without auto-reset
+(robots spread over levels 0..--max-level, the run's initial command ranges, no command curriculum), and
+records for every robot the first step piploco's test ends it and the first step a trunk-box proxy
+touches: the collision box's (0.25 x 0.196 x 0.116 m) 35 bottom and 35 top face points against the
+terrain height under them. A robot ended while the proxy is still clear is one HIMLoco would have kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from piploco import terrain as terrain_lib
+from piploco.checkpoint import load_policy
+from piploco.env import Go1Env, quat_to_mat
+
+HALF = (0.125, 0.098, 0.058)  # piploco.go1.model's trunk collision box (half sizes)
+
+
+def box_points() -> np.ndarray:
+    gx, gy = np.meshgrid(np.linspace(-HALF[0], HALF[0], 7), np.linspace(-HALF[1], HALF[1], 5))
+    bottom = np.stack([gx.ravel(), gy.ravel(), -HALF[2] * np.ones(gx.size)], -1)
+    return np.concatenate([bottom, bottom * np.array([1.0, 1.0, -1.0])])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("run")
+    ap.add_argument("--robots", type=int, default=64)
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--max-level", type=int, default=9)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default="")
+    args = ap.parse_args()
+    policy, weights = load_policy(args.run)
+    cfg = policy.config.env
+    env_cfg = dataclasses.replace(
+        cfg,
+        auto_reset=False,
+        terrain=dataclasses.replace(cfg.terrain, max_init_level=min(args.max_level, cfg.terrain.num_rows - 1)),
+        commands=dataclasses.replace(cfg.commands, curriculum=False),
+    )
+    env_cfg.validate()
+    env = Go1Env(env_cfg)
+    act = policy.make_act(**weights)
+    pts = jnp.asarray(box_points())
+    n, steps = args.robots, int(round(args.seconds / env.dt))
+
+    def clearance(qpos):
+        p = qpos[:3] + pts @ quat_to_mat(qpos[3:7]).T
+        return jnp.min(p[:, 2] - terrain_lib.height_at(env.terrain, p[:, :2]))
+
+    def rollout(key):
+        state = jax.vmap(env.reset)(jax.random.split(key, n))
+
+        def step(carry, _):
+            state, alive = carry
+            nxt = jax.vmap(env.step)(state, act(state.obs, key))
+            fell = (nxt.metrics["episode/fall"] > 0) & alive
+            rec = {"fell": fell, "clearance": jax.vmap(clearance)(nxt.pipeline_state.qpos), "alive": alive}
+            alive = alive & ~fell
+            keep = lambda a, b: jnp.where(alive.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+            return (jax.tree.map(keep, nxt, state), alive), rec  # a fallen robot stays where it fell
+
+        _, recs = jax.lax.scan(step, (state, jnp.ones(n, bool)), None, steps)
+        return state.task.level, recs
+
+    levels, recs = jax.jit(rollout)(jax.random.PRNGKey(args.seed))
+    levels, recs = np.asarray(levels), jax.tree.map(np.asarray, recs)
+    touched = (recs["clearance"] < 0) & recs["alive"]
+    robots = []
+    for i in range(n):
+        fell = int(recs["fell"][:, i].argmax()) if recs["fell"][:, i].any() else None
+        touch = int(touched[:, i].argmax()) if touched[:, i].any() else None
+        clear = None if fell is None else float(recs["clearance"][fell, i])
+        robots.append(
+            {"level": int(levels[i]), "fell_step": fell, "trunk_touch_step": touch, "clearance_at_fall_m": clear}
+        )
+    fallen = [r for r in robots if r["fell_step"] is not None]
+    early = [r for r in fallen if r["trunk_touch_step"] is None or r["trunk_touch_step"] > r["fell_step"]]
+    out = {
+        "command": " ".join(["python", *sys.argv]),
+        "robots": n,
+        "seconds": args.seconds,
+        "fell": len(fallen),
+        "fell_with_trunk_clear": len(early),
+        "trunk_touched_while_alive": int(touched.any(0).sum()),
+        "per_robot": robots,
+    }
+    print(
+        f"{n} robots, {args.seconds:g} s: {len(fallen)} fell by piploco's test, "
+        f"{len(early)} of them with the trunk clear"
+    )
+    for r in fallen:
+        print(f"  level {r['level']}: fell at step {r['fell_step']}, trunk clearance {r['clearance_at_fall_m']:+.3f} m")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
