@@ -5,9 +5,11 @@ trunk contact only; with feet-only collisions piploco tests base height and tilt
 
 Rolls the run's deterministic actor out on its training terrain and randomization without auto-reset
 (robots spread over levels 0..--max-level, the run's initial command ranges, no command curriculum), and
-records for every robot the first step piploco's test ends it and the first step a trunk-box proxy
-touches: the collision box's (0.25 x 0.196 x 0.116 m) 35 bottom and 35 top face points against the
-terrain height under them. A robot ended while the proxy is still clear is one HIMLoco would have kept.
+records for every robot the first step piploco's test ends it and the first step its trunk touches the
+terrain as the 'trunk' termination tests it (`piploco.go1.control.trunk_clearance`: the collision box's
+surface points against the terrain height under them). A robot ended while the trunk is still clear is
+one HIMLoco would have kept. The run's own termination is used for the first (pass a run trained with
+'height_tilt').
 """
 
 from __future__ import annotations
@@ -24,14 +26,7 @@ import numpy as np
 from piploco import terrain as terrain_lib
 from piploco.checkpoint import load_policy
 from piploco.env import Go1Env, quat_to_mat
-
-HALF = (0.125, 0.098, 0.058)  # piploco.go1.model's trunk collision box (half sizes)
-
-
-def box_points() -> np.ndarray:
-    gx, gy = np.meshgrid(np.linspace(-HALF[0], HALF[0], 7), np.linspace(-HALF[1], HALF[1], 5))
-    bottom = np.stack([gx.ravel(), gy.ravel(), -HALF[2] * np.ones(gx.size)], -1)
-    return np.concatenate([bottom, bottom * np.array([1.0, 1.0, -1.0])])
+from piploco.go1 import control
 
 
 def main() -> None:
@@ -54,12 +49,11 @@ def main() -> None:
     env_cfg.validate()
     env = Go1Env(env_cfg)
     act = policy.make_act(**weights)
-    pts = jnp.asarray(box_points())
     n, steps = args.robots, int(round(args.seconds / env.dt))
 
     def clearance(qpos):
-        p = qpos[:3] + pts @ quat_to_mat(qpos[3:7]).T
-        return jnp.min(p[:, 2] - terrain_lib.height_at(env.terrain, p[:, :2]))
+        height = lambda xy: terrain_lib.height_at(env.terrain, xy)  # noqa: E731
+        return control.trunk_clearance(qpos[:3], quat_to_mat(qpos[3:7]), height)
 
     def rollout(key):
         state = jax.vmap(env.reset)(jax.random.split(key, n))

@@ -366,6 +366,54 @@ def test_full_collision_env_terminates_on_trunk_contact():
     assert np.asarray(out.metrics["episode/fall"]).tolist() == [1.0, 0.0]
 
 
+def test_trunk_clearance_on_known_poses():
+    """control.trunk_clearance: the trunk box's lowest surface point over the terrain. Upright at height z
+    it is z - 0.058 (the box's half height); rolled 90 deg, z - 0.098 (its half width); over a 0.1 m
+    step under half the box, that much less; the points cover every corner and lie on the faces."""
+    from piploco.env import quat_to_mat
+    from piploco.go1 import control
+
+    pts, half = control.TRUNK_POINTS, np.array(C.TRUNK_BOX_HALF)
+    assert np.all(np.isclose(np.abs(pts), half).any(-1)) and np.all(np.abs(pts) <= half + 1e-6)
+    corners = np.array(np.meshgrid(*[[-h, h] for h in half])).reshape(3, -1).T
+    assert all(np.any(np.all(np.isclose(pts, c), -1)) for c in corners)
+    flat = lambda xy: np.zeros(xy.shape[:-1])  # noqa: E731
+    up, rolled = np.eye(3), np.asarray(quat_to_mat(jnp.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0])))
+    np.testing.assert_allclose(control.trunk_clearance(np.array([1.0, 2.0, 0.3]), up, flat), 0.3 - 0.058, atol=1e-6)
+    np.testing.assert_allclose(control.trunk_clearance(np.array([0.0, 0.0, 0.3]), rolled, flat), 0.3 - 0.098, atol=1e-5)
+    step = lambda xy: np.where(xy[..., 0] > 0.05, 0.1, 0.0)  # noqa: E731
+    np.testing.assert_allclose(
+        control.trunk_clearance(np.zeros(3) + [0, 0, 0.3], up, step), 0.3 - 0.058 - 0.1, atol=1e-6
+    )
+
+
+def test_trunk_termination_ends_only_a_trunk_in_the_ground():
+    """termination='trunk' (HIMLoco's rule, kinematic): on flat ground a robot on its side with its trunk
+    box 8 mm into the ground ends; a standing one, one tilted 70 deg with the trunk well clear (which the
+    'height_tilt' test ends) and one crouched with the trunk clear do not."""
+    from piploco.go1 import control
+
+    cfg = EnvConfig(
+        terrain=TerrainConfig(kind="flat"),
+        randomization=RandomizationConfig(enabled=False),
+        noise_level="none",
+        termination="trunk",
+    )
+    env = Go1Env(cfg)
+    reset, step = fast_jit(jax.vmap(env.reset)), fast_jit(jax.vmap(env.step))
+    s = reset(jax.random.split(jax.random.PRNGKey(0), 4))
+    rolls = np.deg2rad([85.0, 0.0, 70.0, 0.0]) / 2
+    quat = jnp.stack([jnp.cos(rolls), jnp.sin(rolls), jnp.zeros(4), jnp.zeros(4)], -1)
+    qpos = s.pipeline_state.qpos.at[:, 3:7].set(quat).at[:, :2].set(0.0).at[:, 7:].set(jnp.asarray(C.NOMINAL_Q))
+    qpos = qpos.at[:, 2].set(jnp.array([0.095, 0.29, 0.40, 0.20]))
+    s = s.replace(pipeline_state=s.pipeline_state.replace(qpos=qpos, qvel=jnp.zeros_like(s.pipeline_state.qvel)))
+    out = step(s, jnp.zeros((4, 12)))
+    assert np.asarray(out.metrics["episode/fall"]).tolist() == [1.0, 0.0, 0.0, 0.0]
+    assert control.has_fallen(0.40, -np.cos(np.deg2rad(70.0)), 0.15, 0.5)  # 'height_tilt' would end robot 2
+    with pytest.raises(ConfigError, match="env.termination must be"):
+        EnvConfig(termination="contact").validate()
+
+
 @pytest.mark.parametrize("suffix", [".mp4", ".gif"])
 def test_render_two_robots_headless(tmp_path, suffix):
     from piploco.go1.model import go1_model

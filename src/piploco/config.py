@@ -291,10 +291,16 @@ class EnvConfig:
     joint_limits: bool = True
     """Hard joint range limits in the physics (one constraint row per joint); the rewards and planner
     constraints use the ranges either way."""
+    termination: str = "height_tilt"
+    """What ends an episode before its time-out. 'height_tilt': the trunk lower than ``min_base_height``
+    over the terrain or tilted past arccos(``max_tilt_cos``), or (collision='full') a trunk or hip contact.
+    'trunk': HIMLoco's rule, the trunk touching the terrain, tested kinematically (any point of the trunk
+    collision box's surface below the terrain under it), since with feet-only collisions the trunk passes
+    through the ground."""
     min_base_height: float = 0.15
-    """Terminate when the trunk is lower than this above the terrain (m)."""
+    """Terminate when the trunk is lower than this above the terrain (m; termination 'height_tilt')."""
     max_tilt_cos: float = 0.5
-    """Terminate when the projected gravity's z exceeds -this (tilt past 60 degrees)."""
+    """Terminate when the projected gravity's z exceeds -this (tilt past 60 degrees; 'height_tilt')."""
     auto_reset: bool = True
     """Reset finished robots inside step (off for brax's own AutoResetWrapper)."""
     reset_joint_scale: tuple[float, float] = (0.5, 1.5)
@@ -344,6 +350,10 @@ class EnvConfig:
         require(1 <= self.history_len <= 64, f"env.history_len must be in 1..64, got {self.history_len}")
         require(self.solver_iterations >= 1 and self.ls_iterations >= 1, "env solver iterations must be >= 1")
         require(0 < self.max_tilt_cos <= 1, "env.max_tilt_cos must be in (0, 1]")
+        require(
+            self.termination in ("height_tilt", "trunk"),
+            f"env.termination must be 'height_tilt' or 'trunk', got {self.termination!r}",
+        )
         require_range("env.reset_joint_scale", self.reset_joint_scale)
         require(self.reset_xy >= 0 and self.reset_yaw >= 0, "env.reset_xy and reset_yaw must be >= 0")
         self.terrain.validate()

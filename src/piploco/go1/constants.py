@@ -33,6 +33,8 @@ _NOMINAL_LEG = {
 }
 NOMINAL_Q = np.array([v for leg in LEGS for v in _NOMINAL_LEG[leg]], np.float32)
 START_HEIGHT = 0.42
+TRUNK_BOX_HALF = (0.125, 0.098, 0.058)
+"""Half sizes (m) of the trunk's collision box: the `full` model's trunk geom and the `trunk` termination's proxy."""
 TOTAL_MASS = float(FACTS["total_mass"])
 
 # The barrier reward's 'data' bounds of q - q_nominal, fitted from a trained policy's walking by

@@ -44,6 +44,26 @@ def heading_yaw_rate(heading, yaw):
     return xp.clip(HEADING_GAIN * wrap_to_pi(heading - yaw), -MAX_HEADING_YAW_RATE, MAX_HEADING_YAW_RATE)
 
 
+def trunk_surface_points(spacing: float = 0.05) -> np.ndarray:
+    """Points [P, 3] on the trunk collision box's six faces (trunk frame), at most ``spacing`` apart along
+    each axis: the box's corners and edges included, so on flat ground its lowest point is among them."""
+    axes = [np.linspace(-h, h, int(np.ceil(2 * h / spacing)) + 1) for h in C.TRUNK_BOX_HALF]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    on_face = np.any(np.isclose(np.abs(grid), np.array(C.TRUNK_BOX_HALF)), -1)
+    return grid[on_face].astype(np.float32)
+
+
+TRUNK_POINTS = trunk_surface_points()
+
+
+def trunk_clearance(base_pos, rot, height_at):
+    """The lowest height of the trunk box's surface points over the terrain below each (m; < 0: the
+    trunk is in the ground). ``rot`` is the trunk's rotation matrix; ``height_at(xy [P, 2]) -> [P]``."""
+    xp = _xp(base_pos, rot)
+    p = base_pos + xp.asarray(TRUNK_POINTS) @ rot.T
+    return xp.min(p[:, 2] - height_at(p[:, :2]))
+
+
 def has_fallen(base_height, gravity_z, min_base_height: float, max_tilt_cos: float):
     """The fall test: the base below ``min_base_height`` above the ground, or tilted past
     arccos(``max_tilt_cos``) (``gravity_z``: the projected gravity's z, -1 upright)."""

@@ -17,7 +17,15 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from piploco.go1.constants import FACTS, FOOT_GEOMS, JOINT_NAMES, NOMINAL_Q, START_HEIGHT, TORQUE_LIMIT
+from piploco.go1.constants import (
+    FACTS,
+    FOOT_GEOMS,
+    JOINT_NAMES,
+    NOMINAL_Q,
+    START_HEIGHT,
+    TORQUE_LIMIT,
+    TRUNK_BOX_HALF,
+)
 
 COLLISIONS = ("feet", "full")
 
@@ -54,7 +62,8 @@ def _collision_geom_xml(g: dict, variant: str) -> str:
 def _trunk_box(variant: str) -> str:
     flags = 'contype="1" conaffinity="0"' if variant == "full" else 'contype="0" conaffinity="0"'
     return (
-        f'<geom name="trunk_collision" type="box" size="0.125 0.098 0.058" {flags} group="3" rgba="0.2 0.2 0.22 0.3"/>'
+        f'<geom name="trunk_collision" type="box" size="{" ".join(map(str, TRUNK_BOX_HALF))}" {flags} group="3" '
+        'rgba="0.2 0.2 0.22 0.3"/>'
     )
 
 
