@@ -246,6 +246,25 @@ def test_gpu_train_script_resumes_a_run_left_on_a_warm_machine(tmp_path):
     assert "--resume" not in argv
 
 
+def test_gpu_train_script_runs_named_runs_side_by_side(tmp_path):
+    """RUNS="NAME=VARIANT [FLAGS];...": one piploco.train per run, each in runs/NAME with its own flags
+    before the shared overrides, every call accepted by piploco.train's parser; bad entries stop in one line."""
+    from piploco.train import parse_args
+
+    runs = "nlm=nlm;nlm_s5=nlm --model.dynamics-stride 5;trunk=himloco --env.termination trunk"
+    done, _ = stubbed_gpu_script(tmp_path, "gpu_train.sh", {"XC": "0", "RUNS": runs}, "-", "--time-limit-s", "450")
+    lines = (tmp_path / "calls.txt").read_text().splitlines()
+    calls = [shlex.split(ln)[2:] for ln in lines if "piploco.train" in ln]  # without "-m piploco.train"
+    assert done.returncode == 0 and len(calls) == 3, done.stdout + done.stderr
+    cfgs = [parse_args(a) for a in calls]
+    assert [c.run_dir for c in cfgs] == ["runs/nlm", "runs/nlm_s5", "runs/trunk"]
+    assert [c.model.dynamics_stride for c in cfgs] == [1, 5, 1] and cfgs[2].model.variant == "himloco"
+    assert cfgs[2].env.termination == "trunk" and all(c.time_limit_s == 450 for c in cfgs)
+    for bad in ("nlm", "a=nlm;a=himloco", "b c=nlm"):
+        done, _ = stubbed_gpu_script(tmp_path, "gpu_train.sh", {"RUNS": bad}, "-")
+        assert done.returncode == 2 and len(done.stdout.strip().splitlines()) == 1, done.stdout
+
+
 def test_perturbed_controller_adds_seeded_noise_and_keeps_the_inner_keys():
     """extreme_command.perturbed: eps * N(0, 1) on every action, the same for one seed and different for
     another, while the wrapped controller sees exactly the keys it would see alone."""
