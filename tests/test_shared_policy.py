@@ -256,7 +256,7 @@ def test_gpu_train_script_runs_named_runs_side_by_side(tmp_path):
     lines = (tmp_path / "calls.txt").read_text().splitlines()
     calls = [shlex.split(ln)[2:] for ln in lines if "piploco.train" in ln]  # without "-m piploco.train"
     assert done.returncode == 0 and len(calls) == 3, done.stdout + done.stderr
-    cfgs = [parse_args(a) for a in calls]
+    cfgs = sorted((parse_args(a) for a in calls), key=lambda c: c.run_dir)  # launched side by side: any order
     assert [c.run_dir for c in cfgs] == ["runs/nlm", "runs/nlm_s5", "runs/trunk"]
     assert [c.model.dynamics_stride for c in cfgs] == [1, 5, 1] and cfgs[2].model.variant == "himloco"
     assert cfgs[2].env.termination == "trunk" and all(c.time_limit_s == 450 for c in cfgs)
