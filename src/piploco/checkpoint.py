@@ -185,7 +185,7 @@ def load_policy(run_dir: str | Path, config_overrides=None, seed_index: int = 0)
     if config.num_seeds > 1 and not 0 <= seed_index < config.num_seeds:
         raise CheckpointError(f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seeds")
     policy = Policy.for_go1(config)
-    weights = _restore_weights(run_dir, config)
+    weights = _restore_weights(run_dir, _weight_shapes(policy), config.num_seeds)
     if config.num_seeds > 1:
         weights = jax.tree.map(lambda x: x[seed_index], weights)
     return policy, weights
@@ -203,10 +203,7 @@ def initial_weights(config: TrainConfig) -> dict:
             f"init_from {src} trained {source.num_seeds} seeds: start 1 or {source.num_seeds} from it, "
             f"not {config.num_seeds}"
         )
-    shapes = [
-        jax.eval_shape(lambda k, c=c: _policy_of(Policy.for_go1(c).init(k)), jax.random.PRNGKey(0))
-        for c in (config, source)
-    ]
+    shapes = [_weight_shapes(Policy.for_go1(c)) for c in (config, source)]
     (mine, tree_a), (theirs, tree_b) = (jax.tree_util.tree_flatten_with_path(x) for x in shapes)
     if tree_a != tree_b:
         raise CheckpointError(f"init_from {src}: its networks differ from this run's (another variant or layers)")
@@ -216,19 +213,23 @@ def initial_weights(config: TrainConfig) -> dict:
                 f"init_from {src}: its networks differ from this run's "
                 f"({jax.tree_util.keystr(path)} is {b.shape} there, {a.shape} here)"
             )
-    weights = _restore_weights(src, source)
+    weights = _restore_weights(src, shapes[1], source.num_seeds)
     if config.num_seeds > 1 and source.num_seeds == 1:
         weights = jax.tree.map(lambda x: jnp.broadcast_to(x, (config.num_seeds, *x.shape)), weights)
     return weights
 
 
-def _restore_weights(run_dir, config: TrainConfig) -> dict:
-    """The latest ``policy`` item of the run ``config`` describes (stacked over its seeds)."""
-    keys, many = _seeds(config)
-    init = lambda k: _policy_of(Policy.for_go1(config).init(k))  # noqa: E731
-    abstract = jax.eval_shape(jax.vmap(init) if many else init, keys)
+def _weight_shapes(policy: Policy):
+    """The abstract ``policy`` item (params and normalizers) of one seed of ``policy``."""
+    return jax.eval_shape(lambda k: _policy_of(policy.init(k)), jax.random.PRNGKey(0))
+
+
+def _restore_weights(run_dir, shapes, num_seeds: int) -> dict:
+    """A run's latest ``policy`` item, one seed's ``shapes`` stacked over its ``num_seeds`` where it has several."""
+    if num_seeds > 1:
+        shapes = jax.tree.map(lambda s: jax.ShapeDtypeStruct((num_seeds, *s.shape), s.dtype), shapes)
     with Checkpointer(run_dir) as ckpt:
-        return ckpt.restore_policy(abstract)
+        return ckpt.restore_policy(shapes)
 
 
 def _policy_of(p):

@@ -385,13 +385,10 @@ class Go1Env:
         first = task.step == 0
         feet_vel_w = jnp.where(first, 0.0, (kin["feet_pos"] - task.last_feet_pos) / self.dt)
         rot = kin["rot"]
-        if cfg.termination == "trunk":  # HIMLoco's: the trunk touches the terrain
-            height = lambda xy: terrain_lib.height_at(self.terrain, xy)  # noqa: E731
-            fallen = control.trunk_clearance(kin["base_pos"], rot, height) < 0
-        else:
-            fatal = self._count_contacts(data, self._fatal_geoms) > 0
-            base_height, gravity_z = kin["base_height"], kin["gravity"][2]
-            fallen = control.has_fallen(base_height, gravity_z, cfg.min_base_height, cfg.max_tilt_cos) | fatal
+        height = lambda xy: terrain_lib.height_at(self.terrain, xy)  # noqa: E731
+        fallen = control.ended(cfg, kin["base_pos"], rot, kin["base_height"], height)
+        if cfg.termination == "height_tilt":
+            fallen = fallen | (self._count_contacts(data, self._fatal_geoms) > 0)
         quantities = StepQuantities(
             command=task.command,
             lin_vel=kin["lin_vel"],

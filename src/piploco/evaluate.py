@@ -161,10 +161,7 @@ class Sim2Sim:
                 self.qpos.append(d.qpos.copy())
             _, vel, _ = (np.asarray(x) for x in self.obs(d.qpos, d.qvel, command, last_action))
             rot = np.asarray(quat_to_mat(d.qpos[3:7] / np.linalg.norm(d.qpos[3:7])))
-            if cfg.termination == "trunk":  # flat ground: the terrain is at 0 everywhere
-                fallen = control.trunk_clearance(d.qpos[:3], rot, lambda xy: np.zeros(xy.shape[:-1])) < 0
-            else:
-                fallen = control.has_fallen(d.qpos[2], -rot[2, 2], cfg.min_base_height, cfg.max_tilt_cos)
+            fallen = control.ended(cfg, d.qpos[:3], rot, d.qpos[2], lambda xy: np.zeros(xy.shape[:-1]))  # flat
             if fallen or not np.all(np.isfinite(d.qpos)):
                 fell = True
                 break

@@ -147,6 +147,12 @@ def _keys(config: TrainConfig):
     return jax.random.split(jax.random.PRNGKey(config.seed), n) if n > 1 else jax.random.PRNGKey(config.seed)
 
 
+def _uncommitted(tree):
+    """Restored arrays come committed to a device and fresh ones do not, which would compile the chunk
+    program a second time: the same values as uncommitted arrays, like a fresh run's."""
+    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), tree)
+
+
 _DISTRIBUTED = []
 
 
@@ -223,20 +229,13 @@ class Run:
 
     def initial_state(self):
         if self.config.resume:
-            abstract = jax.eval_shape(self._init, self._keys)
-            ts = self.ckpt.restore_state(abstract, self.start)
-            if self._shardings is not None:
-                return jax.device_put(ts, self._shardings)
-            # Restored arrays come committed to a device and fresh ones do not, which would compile
-            # the chunk program a second time; hand it uncommitted arrays, like a fresh run's.
-            return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), ts)
+            ts = self.ckpt.restore_state(jax.eval_shape(self._init, self._keys), self.start)
+            return _uncommitted(ts) if self._shardings is None else jax.device_put(ts, self._shardings)
         self.ckpt.write_config(self.config)
         ts = self._init(self._keys)
         if self._weights is None:
             return ts
-        # Uncommitted arrays, as for a resumed run: restored ones would compile the chunk a second time.
-        weights = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), self._weights)
-        ts = ts.replace(**weights)
+        ts = ts.replace(**_uncommitted(self._weights))  # init_from's restored weights
         return ts if self._shardings is None else jax.device_put(ts, self._shardings)
 
     def __call__(self) -> dict:

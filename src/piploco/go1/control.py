@@ -70,6 +70,16 @@ def has_fallen(base_height, gravity_z, min_base_height: float, max_tilt_cos: flo
     return (base_height < min_base_height) | (gravity_z > -max_tilt_cos)
 
 
+def ended(cfg, base_pos, rot, base_height, height_at):
+    """``cfg.termination``'s test (``cfg`` an EnvConfig) of a robot with its trunk at ``base_pos``, rotation
+    ``rot``, ``base_height`` over the terrain (``height_at`` as for `trunk_clearance`): 'trunk', the trunk in
+    the ground; 'height_tilt', `has_fallen` (the projected gravity's z is -rot[2, 2]). The env adds its
+    trunk and hip contacts to 'height_tilt' with collision='full'."""
+    if cfg.termination == "trunk":
+        return trunk_clearance(base_pos, rot, height_at) < 0
+    return has_fallen(base_height, -rot[2, 2], cfg.min_base_height, cfg.max_tilt_cos)
+
+
 def push_history(history, obs, reset=False):
     """The observation history [M, obs], newest first, after ``obs``; on ``reset`` filled with it."""
     xp = _xp(history, obs, reset)
