@@ -13,7 +13,7 @@ import pytest
 from mujoco import mjx
 
 from piploco.config import ConfigError, EnvConfig, RandomizationConfig, TerrainConfig
-from piploco.env import PRIVILEGED_EXTRA, Go1Env
+from piploco.env import PRIVILEGED_EXTRA, Go1Env, command_curriculum
 from piploco.go1 import constants as C
 
 from .conftest import NUM, fast_jit
@@ -211,7 +211,7 @@ def test_curriculum_statistics_accumulate_per_episode(randomized):
     s2 = randomized.step(s1, a)
     track = np.asarray(s1.metrics["reward/tracking_lin_vel"] + s2.metrics["reward/tracking_lin_vel"])
     np.testing.assert_allclose(np.asarray(s2.task.ep_tracking), track, rtol=1e-6)
-    np.testing.assert_array_equal(np.asarray(s2.task.curriculum), [[0.0, 0.0, 2.0]] * NUM)
+    np.testing.assert_array_equal(np.asarray(s2.task.curriculum), [[0.0, 0.0, 2.0, 0.0, 0.0]] * NUM)
     # The next step times every episode out: its score joins the statistics, which outlive the reset.
     s2 = s2.replace(task=s2.task.replace(step=jnp.full(NUM, cfg.episode_steps - 1, jnp.int32)))
     s3 = randomized.step(s2, a)
@@ -219,7 +219,36 @@ def test_curriculum_statistics_accumulate_per_episode(randomized):
     total = track + np.asarray(s3.metrics["reward/tracking_lin_vel"])
     score = total / (cfg.episode_steps * cfg.rewards.tracking_lin_vel * env.dt)
     np.testing.assert_allclose(np.asarray(s3.task.curriculum[:, 0]), score, rtol=1e-5)
-    np.testing.assert_array_equal(np.asarray(s3.task.curriculum[:, 1:]), [[1.0, 3.0]] * NUM)
+    # Not a check's step (3 steps since the last check): HIMLoco's sample stays empty.
+    np.testing.assert_array_equal(np.asarray(s3.task.curriculum[:, 1:]), [[1.0, 3.0, 0.0, 0.0]] * NUM)
+    # On a check's step (an episode length since the last one) the ending episodes join HIMLoco's sample too,
+    # and only those: robot 0's episode ends there, the others' go on.
+    due = s2.task.curriculum.at[:, 2].set(cfg.episode_steps - 1)
+    steps = jnp.full(NUM, 10, jnp.int32).at[0].set(cfg.episode_steps - 1)
+    s4 = randomized.step(s2.replace(task=s2.task.replace(curriculum=due, step=steps)), a)
+    stats = np.asarray(s4.task.curriculum)
+    np.testing.assert_allclose(stats[0, [0, 3]], score[0], rtol=1e-5)
+    np.testing.assert_array_equal(stats[0, [1, 2, 4]], [1.0, cfg.episode_steps, 1.0])
+    np.testing.assert_array_equal(stats[1:, [0, 1, 3, 4]], 0.0)
+
+
+def test_training_starts_episodes_at_random_steps(randomized):
+    env, cfg = randomized.env, randomized.env.config
+    s = randomized.fresh(seed=2)
+    late = fast_jit(jax.vmap(env.with_episode_step))(s, jnp.full(NUM, cfg.episode_steps - 1))
+    assert np.all(np.asarray(late.task.step) == cfg.episode_steps - 1)
+    # The feet's last positions are the reset pose's (a foot velocity from the origin would be ~50 m/s).
+    feet = np.asarray(late.task.last_feet_pos)
+    nominal = np.asarray(s.pipeline_state.qpos[:, None, :3])
+    assert np.all(np.linalg.norm(feet[..., :2] - nominal[..., :2], axis=-1) < 0.6)
+    assert np.all(feet[..., 2] < nominal[..., 2] - 0.15)  # under the trunk, not at the origin
+    nxt = randomized.step(late, jnp.zeros((NUM, 12)))
+    assert np.all(np.asarray(nxt.done) == 1.0)  # the next step times them out
+    # Against the reset's placeholder feet (the origin): the foot-velocity penalty would be far larger.
+    placeholder = late.replace(task=late.task.replace(last_feet_pos=s.task.last_feet_pos))
+    stale = randomized.step(placeholder, jnp.zeros((NUM, 12)))
+    right, wrong = (np.abs(np.asarray(x.metrics["reward/foot_clearance"])) for x in (nxt, stale))
+    assert np.all(right < 0.1 * wrong), (right, wrong)
 
 
 def test_command_curriculum_widens_once_per_episode_length_when_both_groups_pass(randomized):
@@ -228,8 +257,11 @@ def test_command_curriculum_widens_once_per_episode_length_when_both_groups_pass
     task = six.task.replace(high_vel=jnp.array([True, True, False, False, False, False]))
     check = fast_jit(lambda t: env.update_curriculum(six.replace(task=t), {}).task)
 
-    def with_stats(scores, counts, steps):
-        return task.replace(curriculum=jnp.stack([jnp.array(scores), jnp.array(counts), jnp.full(6, steps)], -1))
+    def with_stats(scores, counts, steps, window=None):
+        # HIMLoco's sample (episodes ending on the check's step) is `scores`; the window's, when not given, too.
+        w_scores, w_counts = window if window is not None else (scores, counts)
+        cols = [w_scores, w_counts, jnp.full(6, steps), scores, counts]
+        return task.replace(curriculum=jnp.stack([jnp.asarray(c, jnp.float32) for c in cols], -1))
 
     n = float(cfg.episode_steps)
     passing = ([1.7, 0.0, 0.9, 0.85, 0.0, 0.0], [2.0, 0.0, 1.0, 1.0, 0.0, 0.0])  # means 0.85 and 0.875
@@ -240,6 +272,16 @@ def test_command_curriculum_widens_once_per_episode_length_when_both_groups_pass
     np.testing.assert_allclose(np.asarray(grown.vx_range), [[-1.2, 1.2]] * 6, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(grown.tracking_score[0]), [0.875, 0.85], rtol=1e-6)
     assert np.all(np.asarray(grown.curriculum) == 0.0)  # the statistics start over
+    # The step count keeps its remainder past the episode length: checks stay an episode length apart.
+    np.testing.assert_array_equal(np.asarray(check(with_stats(*passing, n + 7)).curriculum[:, 2]), 7.0)
+    # The decision reads HIMLoco's check-step sample, the logged score the window's mean.
+    window = ([0.5, 0.0, 0.5, 0.0, 0.0, 0.0], [1.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    lucky = check(with_stats(*passing, n, window=window))
+    np.testing.assert_allclose(np.asarray(lucky.vx_range), [[-1.2, 1.2]] * 6, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(lucky.tracking_score[0]), [0.5, 0.5], rtol=1e-6)
+    windowed = dataclasses.replace(cfg, commands=dataclasses.replace(cfg.commands, curriculum_sample="window"))
+    by_window = fast_jit(lambda t: command_curriculum(t, windowed))(with_stats(*passing, n, window=window))
+    np.testing.assert_array_equal(np.asarray(by_window.vx_range), np.asarray(task.vx_range))
     one_fails = check(with_stats([1.7, 0.0, 0.9, 0.5, 0.0, 0.0], passing[1], n))  # low group: 0.7
     np.testing.assert_array_equal(np.asarray(one_fails.vx_range), np.asarray(task.vx_range))
     no_high_episode = check(with_stats([0.0, 0.0, 0.9, 0.85, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0, 0.0, 0.0], n))

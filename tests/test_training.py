@@ -295,3 +295,16 @@ def test_chunk_summary_logs_the_mean_over_seeds_with_per_seed_values_and_std():
     assert entry["x"] == 1.0 and entry["x/seed_std"] == 0.0
     single = chunk_summary({"reward/total": np.array([1.0, 3.0])}, num_seeds=1)
     assert single == {"reward/total": 2.0}
+
+
+def test_training_spreads_the_first_episodes_over_the_episode_length(tmp_path):
+    from piploco.trainer import Trainer
+
+    cfg = tiny(tmp_path / "r", num_seeds=1)
+    spread = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, random_initial_step=True))
+    for config, random in ((cfg, False), (spread, True)):
+        steps = np.asarray(jax.jit(Trainer(config).init)(jax.random.PRNGKey(0)).env_state.task.step)
+        if random:  # HIMLoco's init_at_random_ep_len: uniform over [0, episode steps)
+            assert steps.min() >= 0 and steps.max() < config.env.episode_steps and len(set(steps)) > 20
+        else:
+            assert np.all(steps == 0)

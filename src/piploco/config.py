@@ -195,6 +195,12 @@ class CommandConfig:
     """HIMLoco's command curriculum: once per episode length, widen the high-velocity group's vx range
     by 0.2 per side when the finished episodes' linear-tracking sum over the maximum episode length
     exceeds 80 % of its maximum in both groups."""
+    curriculum_sample: str = "check_step"
+    """Which finished episodes a curriculum check scores: 'check_step' (HIMLoco: only the episodes that
+    end on the check's policy step, a handful of robots, so the 0.8 threshold is crossed by chance long
+    before the mean reaches it, and a widening is never undone) or 'window' (every episode finished
+    since the last check: the same mean with little noise, so the range widens only once the mean
+    itself passes 0.8)."""
     max_vx: float = 2.0
     """Curriculum limit of |vx| (m/s) (HIMLoco's Go1 max_curriculum)."""
     high_vel_share: float = 0.2
@@ -209,6 +215,10 @@ class CommandConfig:
         require(self.zero_below >= 0, "commands.zero_below must be >= 0")
         require(self.max_vx >= max(abs(v) for v in self.vx_range), "commands.max_vx must cover vx_range")
         require(0 <= self.high_vel_share <= 1, "commands.high_vel_share must be in [0, 1]")
+        require(
+            self.curriculum_sample in ("check_step", "window"),
+            f"commands.curriculum_sample must be 'check_step' or 'window', got {self.curriculum_sample!r}",
+        )
 
 
 @dataclass(frozen=True)
@@ -265,6 +275,11 @@ class EnvConfig:
     """Physics steps per policy step (policy at 50 Hz)."""
     episode_length_s: float = 20.0
     """Episode length (s) before a time-out."""
+    random_initial_step: bool = True
+    """Training starts every robot's first episode at a random step in [0, episode steps) (HIMLoco's
+    ``init_at_random_ep_len``), so that time-outs, and the episodes a command-curriculum check scores,
+    spread over the steps instead of all falling on multiples of the episode length. Applied once, by
+    the trainer at its first reset (``Go1Env.with_episode_step``)."""
     kp: float = 40.0
     """PD stiffness (N m / rad)."""
     kd: float = 1.0

@@ -53,6 +53,7 @@ sys.stdout.write(
 
 NUM_HEIGHTS = terrain_lib.SCAN_POINTS.shape[0]
 PRIVILEGED_EXTRA = 3 + 3 + NUM_HEIGHTS + 1 + 1 + 3 + 4
+CURRICULUM_STATS = 5  # TaskState.curriculum's columns
 
 
 @struct.dataclass
@@ -91,8 +92,9 @@ class TaskState:
     ep_return: jax.Array  # []
     ep_barrier: jax.Array  # [] this episode's sum of the barrier reward term
     ep_tracking: jax.Array  # [] this episode's sum of the tracking_lin_vel reward term
-    curriculum: jax.Array  # [3] since the last curriculum check: finished episodes' tracking sums over
-    #                        (max episode length x the term's maximum), their count, policy steps
+    curriculum: jax.Array  # [5] since the last curriculum check: finished episodes' tracking sums over
+    #                        (max episode length x the term's maximum) and their count; policy steps;
+    #                        the sum and count of the episodes that ended on a check's step (HIMLoco's sample)
     tracking_score: jax.Array  # [2] the last check's mean score (low group, high-velocity group)
 
 
@@ -308,7 +310,7 @@ class Go1Env:
             ep_return=jnp.zeros(()),
             ep_barrier=jnp.zeros(()),
             ep_tracking=jnp.zeros(()),
-            curriculum=jnp.zeros(3),
+            curriculum=jnp.zeros(CURRICULUM_STATS),
             tracking_score=jnp.zeros(2),
         )
         return data, task
@@ -430,7 +432,11 @@ class Go1Env:
         ep_barrier = task.ep_barrier + jnp.where(bad, 0.0, terms.get("barrier", 0.0))
         ep_tracking = task.ep_tracking + terms.get("tracking_lin_vel", 0.0)
         score = ep_tracking / (cfg.episode_steps * max(cfg.rewards.tracking_lin_vel * self.dt, 1e-12))
-        curriculum = task.curriculum + jnp.stack([score * done, done.astype(jnp.float32), jnp.ones(())])
+        # A check is due every episode length of policy steps; HIMLoco scores the episodes ending on its step.
+        since_check = task.curriculum[2] + 1.0
+        on_check = done & (jnp.mod(since_check, cfg.episode_steps) == 0)
+        ended = jnp.stack([score * done, done, jnp.ones_like(score), score * on_check, on_check])
+        curriculum = task.curriculum + ended.astype(jnp.float32)
         task = task.replace(
             key=key,
             command=command,
@@ -479,6 +485,16 @@ class Go1Env:
             metrics=metrics,
             info=info,
         )
+
+    def with_episode_step(self, state: EnvState, step: jax.Array) -> EnvState:
+        """A freshly reset robot's ``state`` as if its episode had run ``step`` policy steps already (it times
+        out ``episode_steps - step`` steps from now; HIMLoco's ``init_at_random_ep_len``). The next step's
+        finite differences (foot velocities, joint acceleration) are taken from the reset state (a step-0
+        robot has them zeroed instead)."""
+        data = state.pipeline_state
+        feet = mjx.kinematics(self.mjx_model, data).geom_xpos[self._feet]  # the reset sets qpos only
+        task = state.task.replace(step=jnp.asarray(step, jnp.int32), last_feet_pos=feet, last_qd=data.qvel[6:])
+        return state.replace(task=task)
 
     def update_curriculum(self, state: EnvState, rollout_metrics: dict) -> EnvState:
         """The trainer's hook between PPO iterations (batched ``state``): HIMLoco's command curriculum
@@ -589,29 +605,39 @@ class Go1Env:
 def command_curriculum(task: TaskState, config: EnvConfig) -> TaskState:
     """HIMLoco's command curriculum on a batched ``TaskState`` (fields [N, ...]).
 
-    Once per episode length of policy steps, each group's score is the mean, over the episodes
-    finished since the last check, of the episode's tracking_lin_vel sum over (max episode length x
-    the term's per-step maximum). When both groups score above 0.8, the high-velocity group's vx range
-    widens by 0.2 per side, up to ``commands.max_vx``. HIMLoco takes the episodes that end on the
-    check's step only (a few robots); the ones since the last check are the same statistic, less noisy.
+    Once per episode length of policy steps, each group's score is the mean, over the scored episodes,
+    of the episode's tracking_lin_vel sum over (max episode length x the term's per-step maximum). When
+    both groups score above 0.8, the high-velocity group's vx range widens by 0.2 per side, up to
+    ``commands.max_vx``. ``commands.curriculum_sample`` picks the scored episodes: HIMLoco's, those that
+    end on the check's step ('check_step'), or all since the last check ('window'). The logged
+    ``tracking_score`` is always the window's mean (the check-step sample is a few robots).
     """
     commands = config.commands
     if not commands.curriculum:
         return task
-    acc = task.curriculum  # [N, 3]
-    due = jnp.max(acc[:, 2]) >= config.episode_steps
-    scores, passed = [], []
+    acc = task.curriculum  # [N, CURRICULUM_STATS]
+    steps = jnp.max(acc[:, 2])
+    due = steps >= config.episode_steps
+    sums, counts = (acc[:, 3], acc[:, 4]) if commands.curriculum_sample == "check_step" else (acc[:, 0], acc[:, 1])
+
+    def group_mean(total, count, group):
+        n = jnp.sum(count * group)
+        return jnp.sum(total * group) / jnp.maximum(n, 1.0), n > 0
+
+    passed, logged = [], []
     for group in (~task.high_vel, task.high_vel):
-        n = jnp.sum(acc[:, 1] * group)
-        score = jnp.sum(acc[:, 0] * group) / jnp.maximum(n, 1.0)
-        scores.append(jnp.where(n > 0, score, 0.0))
-        passed.append((n > 0) & (score > 0.8))
+        score, any_scored = group_mean(sums, counts, group)
+        passed.append(any_scored & (score > 0.8))
+        window, any_finished = group_mean(acc[:, 0], acc[:, 1], group)
+        logged.append(jnp.where(any_finished, window, 0.0))
     grow = due & passed[0] & passed[1]
     lo = jnp.where(grow, jnp.maximum(task.vx_range[..., 0] - 0.2, -commands.max_vx), task.vx_range[..., 0])
     hi = jnp.where(grow, jnp.minimum(task.vx_range[..., 1] + 0.2, commands.max_vx), task.vx_range[..., 1])
-    score = jnp.where(due, jnp.stack(scores), task.tracking_score)  # [2] broadcast to [N, 2]
+    score = jnp.where(due, jnp.stack(logged), task.tracking_score)  # [2] broadcast to [N, 2]
+    # The statistics start over; the step count keeps its remainder, so checks stay one episode length apart.
+    fresh = jnp.zeros_like(acc).at[:, 2].set(jnp.mod(acc[:, 2], config.episode_steps))
     return task.replace(
         vx_range=jnp.stack([lo, hi], -1),
-        curriculum=jnp.where(due, 0.0, acc),
+        curriculum=jnp.where(due, fresh, acc),
         tracking_score=jnp.broadcast_to(score, task.tracking_score.shape),
     )

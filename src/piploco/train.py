@@ -1,6 +1,6 @@
 """``python -m piploco.train [--preset paper|cpu] [--field.sub value ...]``
 
-Presets: ``paper`` (4096 robots, mixed terrain curriculum, 2000 iterations of 24 steps; the
+Presets: ``paper`` (4096 robots, mixed terrain curriculum, 2000 iterations of 100 steps; the
 default on a GPU) and ``cpu`` (a small flat-ground run that finishes in minutes on 2 cores; the
 default without a GPU). Every config field can be overridden; ``--help`` lists them all.
 """
@@ -49,6 +49,8 @@ PRESETS = {
             noise_level="low",
             # A fall penalty: with 64 robots, negative per-step totals otherwise teach falling early.
             rewards=RewardScales(termination=-200.0),
+            # 60 iterations of 24 steps span 1.4 episodes: every robot's first one is whole.
+            random_initial_step=False,
         ),
         ppo=PPOConfig(
             num_envs=64,

@@ -89,7 +89,11 @@ class Trainer:
     def init(self, key: jax.Array) -> TrainState:
         k_pol, k_env, key = jax.random.split(key, 3)
         params, norm_state, norm_priv = self.policy.init(k_pol)
-        env_state = self._vreset(jax.random.split(k_env, self.config.ppo.num_envs))
+        n = self.config.ppo.num_envs
+        env_state = self._vreset(jax.random.split(k_env, n))
+        if self.config.env.random_initial_step and isinstance(self.env, Go1Env):
+            steps = jax.random.randint(jax.random.fold_in(k_env, 1), (n,), 0, self.config.env.episode_steps)
+            env_state = jax.vmap(self.env.with_episode_step)(env_state, steps)
         return TrainState(
             params=params,
             opt_ac=self.tx_ac.init(params["ac"]),

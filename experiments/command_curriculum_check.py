@@ -1,0 +1,143 @@
+"""How often HIMLoco's command-curriculum check would pass for a trained policy, against the window rule.
+
+    python experiments/command_curriculum_check.py RUN [--robots 128] [--seconds 40] [--max-level 9]
+        [--train-robots 4096] [--draws 20000] [--json FILE]
+
+Rolls the run's actor out with its training noise (sampled actions, as in a rollout) on its training
+terrain and randomization, the command curriculum frozen at the run's initial vx range, robots spread over
+levels 0..--max-level and moved by the terrain curriculum, and records every finished episode's
+curriculum score (the tracking_lin_vel sum over the maximum episode length x its per-step maximum) and
+group. Then, at --train-robots robots:
+
+* 'window' (every episode since the last check): the check passes when both groups' mean scores exceed
+  0.8, all but deterministic at thousands of episodes per check;
+* 'check_step' (HIMLoco: the episodes that end on the check's step): each group ends Poisson(robots x
+  share x episodes per robot-step) episodes on that step; --draws Monte Carlo draws of that many of the
+  measured scores estimate the chance that both groups' means exceed 0.8, and so the iterations to the
+  first widening (a check every episode length of steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+
+import jax
+import numpy as np
+
+from piploco.checkpoint import CheckpointError, load_policy
+from piploco.config import ConfigError
+from piploco.env import Go1Env
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("run")
+    ap.add_argument("--robots", type=int, default=128)
+    ap.add_argument("--seconds", type=float, default=40.0)
+    ap.add_argument("--max-level", type=int, default=9)
+    ap.add_argument("--train-robots", type=int, default=4096)
+    ap.add_argument("--draws", type=int, default=20000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default="")
+    args = ap.parse_args()
+    if min(args.robots, args.train_robots, args.draws) < 1 or args.seconds <= 0 or args.max_level < 0:
+        raise SystemExit(
+            "command_curriculum_check.py: need --robots, --train-robots, --draws >= 1, --seconds > 0, --max-level >= 0"
+        )
+    try:  # a bad run stops here in one line, before anything compiles
+        policy, weights = load_policy(args.run)
+        train = policy.config
+        cfg = train.env
+        env_cfg = dataclasses.replace(
+            cfg,
+            auto_reset=True,
+            terrain=dataclasses.replace(cfg.terrain, max_init_level=min(args.max_level, cfg.terrain.num_rows - 1)),
+            commands=dataclasses.replace(cfg.commands, curriculum=False),
+        )
+        env_cfg.validate()
+    except (CheckpointError, ConfigError) as e:
+        raise SystemExit(f"command_curriculum_check.py: {e}") from None
+    env = Go1Env(env_cfg)
+    act = policy.make_act(**weights, deterministic=False)
+    n, steps = args.robots, int(round(args.seconds / env.dt))
+
+    def rollout(key):
+        k_reset, key = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+
+        def step(carry, _):
+            state, key = carry
+            key, k_act = jax.random.split(key)
+            nxt = jax.vmap(env.step)(state, act(state.obs, k_act))
+            ended = nxt.task.curriculum[:, :2] - state.task.curriculum[:, :2]  # (score x done, done)
+            return (nxt, key), (ended, nxt.metrics["episode/fall"], nxt.metrics["terrain_level"])
+
+        _, recs = jax.lax.scan(step, (state, key), None, steps)
+        return state.task.high_vel, recs
+
+    high, (ended, fell, level) = jax.jit(rollout)(jax.random.PRNGKey(args.seed))
+    high, ended, fell, level = (np.asarray(x) for x in (high, ended, fell, level))
+    done = ended[..., 1] > 0
+    scores, falls = ended[..., 0][done], fell[done] > 0
+    group = np.broadcast_to(high, done.shape)[done]
+    rng = np.random.default_rng(args.seed)
+    share = float(cfg.commands.high_vel_share)
+    groups, p_pass = {}, []
+    for name, g, frac in (("low", ~group, 1 - share), ("high", group, share)):
+        s = scores[g]
+        robots = int(np.sum(high if name == "high" else ~high))
+        rate = len(s) / max(robots * steps, 1)  # episodes ended per robot-step
+        lam = args.train_robots * frac * rate  # episodes ending on one check's step
+        count = rng.poisson(lam, args.draws)
+        means = np.array([rng.choice(s, k).mean() if k and len(s) else 0.0 for k in count])
+        p = float(np.mean((count > 0) & (means > 0.8)))
+        p_pass.append(p)
+        groups[name] = {
+            "robots": robots,
+            "episodes": len(s),
+            "falls": int(np.sum(falls[g])),
+            "score_mean": float(np.mean(s)) if len(s) else None,
+            "score_sd": float(np.std(s)) if len(s) else None,
+            "share_above_0.8": float(np.mean(s > 0.8)) if len(s) else None,
+            "episodes_per_check_step": lam,
+            "check_step_pass": p,
+        }
+    both = p_pass[0] * p_pass[1]  # the groups' samples are independent
+    window = all(groups[k]["score_mean"] is not None and groups[k]["score_mean"] > 0.8 for k in groups)
+    per_check = train.env.episode_steps / train.ppo.num_steps  # iterations between checks
+    out = {
+        "command": " ".join(["python", *sys.argv]),
+        "robots": n,
+        "seconds": args.seconds,
+        "mean_terrain_level": float(level.mean()),
+        "vx_range": list(cfg.commands.vx_range),
+        "groups": groups,
+        "window_passes": window,
+        "check_step_pass_both": both,
+        "iterations_per_check": per_check,
+        "iterations_to_first_widening": per_check / both if both > 0 else None,
+    }
+    print(f"{n} robots, {args.seconds:g} s, mean level {out['mean_terrain_level']:.2f}:")
+    for name, g in groups.items():
+        print(
+            f"  {name}: {g['episodes']} episodes ({g['falls']} falls), score {g['score_mean']:.3f} +- "
+            f"{g['score_sd']:.3f}, {100 * g['share_above_0.8']:.0f} % above 0.8; at {args.train_robots} robots "
+            f"{g['episodes_per_check_step']:.2f} end on a check's step, which passes {100 * g['check_step_pass']:.1f} %"
+        )
+    first = out["iterations_to_first_widening"]
+    print(
+        f"window rule: {'passes' if window else 'fails'}; check-step rule: both pass {100 * both:.2f} % of checks "
+        f"(one per {per_check:g} iterations): first widening after ~{first:.0f} iterations"
+        if first
+        else f"window rule: {'passes' if window else 'fails'}; check-step rule: never passes"
+    )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
