@@ -32,6 +32,16 @@ from piploco.config import ConfigError
 from piploco.env import Go1Env
 
 
+def check_step_pass(scores: np.ndarray, episodes_per_step: float, draws: int, rng) -> float:
+    """The chance that one HIMLoco check passes for a group: Poisson(``episodes_per_step``) of the group's
+    episodes end on the check's step, drawn from ``scores``; it passes when any did and their mean > 0.8."""
+    count = rng.poisson(episodes_per_step, draws)
+    if len(scores) == 0:
+        return 0.0
+    means = np.array([rng.choice(scores, k).mean() if k else 0.0 for k in count])
+    return float(np.mean((count > 0) & (means > 0.8)))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run")
@@ -91,9 +101,7 @@ def main() -> None:
         robots = int(np.sum(high if name == "high" else ~high))
         rate = len(s) / max(robots * steps, 1)  # episodes ended per robot-step
         lam = args.train_robots * frac * rate  # episodes ending on one check's step
-        count = rng.poisson(lam, args.draws)
-        means = np.array([rng.choice(s, k).mean() if k and len(s) else 0.0 for k in count])
-        p = float(np.mean((count > 0) & (means > 0.8)))
+        p = check_step_pass(s, lam, args.draws, rng)
         p_pass.append(p)
         groups[name] = {
             "robots": robots,

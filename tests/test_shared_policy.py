@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import math
 import shlex
 import shutil
 import subprocess
@@ -413,3 +414,19 @@ def test_records_summary_matches_hand_values(tmp_path, capsys, monkeypatch):
     with pytest.raises(SystemExit) as exit_:
         rs.main()
     assert exit_.value.code == 2 and "no 'cloned_policy' records" in capsys.readouterr().err
+
+
+def test_command_curriculum_check_pass_chance_matches_hand_values():
+    """experiments/command_curriculum_check.py's Monte Carlo of HIMLoco's check against closed forms."""
+    check = import_script("command_curriculum_check").check_step_pass
+    rng = np.random.default_rng(0)
+    # Every episode scores 0.9: the check passes whenever one ends on its step, 1 - e^-lambda.
+    assert abs(check(np.full(50, 0.9), 0.8, 20000, rng) - (1 - np.exp(-0.8))) < 0.015
+    assert check(np.full(50, 0.5), 5.0, 2000, rng) == 0.0 and check(np.array([]), 5.0, 100, rng) == 0.0
+    # Half score 1.0, half 0.55: k episodes pass when j of them score 1.0 with 0.55 + 0.45 j / k > 0.8, 9 j > 5 k.
+    mixed, lam = np.array([1.0, 0.55] * 25), 1.0
+    exact = sum(
+        np.exp(-lam) * lam**k / math.factorial(k) * sum(math.comb(k, j) for j in range(k + 1) if 9 * j > 5 * k) / 2**k
+        for k in range(1, 15)
+    )
+    assert abs(check(mixed, lam, 40000, rng) - exact) < 0.01
