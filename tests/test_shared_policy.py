@@ -60,6 +60,8 @@ def test_the_bundled_policy_walks_on_the_cpu():
     cfg = policy.config  # what TRAINED.md says: the paper preset in the HIMLoco-fidelity env, 750 iterations
     assert (cfg.ppo.num_envs, cfg.ppo.num_steps, cfg.model.variant, cfg.model.horizon) == (4096, 100, "nlm", 5)
     assert cfg.env.barrier_bounds == "data" and cfg.env.commands.high_vel_share == 0.2
+    # Its config predates the fields: the curriculum rule and first-episode start it trained with.
+    assert cfg.env.commands.curriculum_sample == "window" and not cfg.env.random_initial_step
     assert json.loads((PRETRAINED_RUN / "summary.json").read_text())["iterations"] == 750
     out = evaluate(WALK)["mjx"]
     assert out["fall_rate"] == 0.0 and out["robots"] == 1

@@ -58,6 +58,11 @@ def read_config(run_dir: str | Path) -> TrainConfig:
         if isinstance(saved.get("env"), dict):
             # Runs written before env.barrier_bounds existed trained with the URDF bounds.
             saved["env"].setdefault("barrier_bounds", "urdf")
+            # Runs written before session 52 scored every episode since the last curriculum check and
+            # started every first episode at step 0.
+            saved["env"].setdefault("random_initial_step", False)
+            if isinstance(saved["env"].get("commands"), dict):
+                saved["env"]["commands"].setdefault("curriculum_sample", "window")
         return config_from_dict(TrainConfig, saved)
     except (json.JSONDecodeError, TypeError, AttributeError) as e:
         raise CheckpointError(f"unreadable {path}: {e}") from None
