@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from piploco.config import ConfigError, EnvConfig, RandomizationConfig, TerrainConfig
+from piploco.config import CommandConfig, ConfigError, EnvConfig, RandomizationConfig, TerrainConfig
 from piploco.env import PRIVILEGED_EXTRA, Go1Env, command_curriculum
 from piploco.go1 import constants as C
 
@@ -333,6 +333,7 @@ def test_terrain_curriculum_promote_demote_and_wrap(small_mixed_env):
         (EnvConfig(terrain=TerrainConfig(num_rows=-1)), "num_rows"),
         (EnvConfig(randomization=RandomizationConfig(friction=(1.0, 0.5))), "friction"),
         (EnvConfig(randomization=RandomizationConfig(max_delay_substeps=7)), "max_delay"),
+        (EnvConfig(commands=CommandConfig(curriculum_sample="all")), "curriculum_sample"),
     ],
 )
 def test_bad_config_fails_in_one_line(cfg, needle):

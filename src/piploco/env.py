@@ -95,7 +95,7 @@ class TaskState:
     curriculum: jax.Array  # [5] since the last curriculum check: finished episodes' tracking sums over
     #                        (max episode length x the term's maximum) and their count; policy steps;
     #                        the sum and count of the episodes that ended on a check's step (HIMLoco's sample)
-    tracking_score: jax.Array  # [2] the last check's mean score (low group, high-velocity group)
+    tracking_score: jax.Array  # [2] the last check's window mean score (low group, high-velocity group)
 
 
 @struct.dataclass
