@@ -20,16 +20,12 @@ group. Then, at --train-robots robots:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 
 import jax
 import numpy as np
-
-from piploco.checkpoint import CheckpointError, load_policy
-from piploco.config import ConfigError
-from piploco.env import Go1Env
+from run_env import policy_on_training_terrain
 
 
 def check_step_pass(scores: np.ndarray, episodes_per_step: float, draws: int, rng) -> float:
@@ -57,20 +53,12 @@ def main() -> None:
         raise SystemExit(
             "command_curriculum_check.py: need --robots, --train-robots, --draws >= 1, --seconds > 0, --max-level >= 0"
         )
-    try:  # a bad run stops here in one line, before anything compiles
-        policy, weights = load_policy(args.run)
-        train = policy.config
-        cfg = train.env
-        env_cfg = dataclasses.replace(
-            cfg,
-            auto_reset=True,
-            terrain=dataclasses.replace(cfg.terrain, max_init_level=min(args.max_level, cfg.terrain.num_rows - 1)),
-            commands=dataclasses.replace(cfg.commands, curriculum=False),
-        )
-        env_cfg.validate()
-    except (CheckpointError, ConfigError) as e:
-        raise SystemExit(f"command_curriculum_check.py: {e}") from None
-    env = Go1Env(env_cfg)
+    # a bad run stops here in one line, before anything compiles
+    policy, weights, env = policy_on_training_terrain(
+        "command_curriculum_check.py", args.run, args.max_level, auto_reset=True
+    )
+    train = policy.config
+    cfg = train.env
     act = policy.make_act(**weights, deterministic=False)
     n, steps = args.robots, int(round(args.seconds / env.dt))
 
@@ -130,6 +118,9 @@ def main() -> None:
     }
     print(f"{n} robots, {args.seconds:g} s, mean level {out['mean_terrain_level']:.2f}:")
     for name, g in groups.items():
+        if not g["episodes"]:
+            print(f"  {name}: no finished episode (a longer rollout or more robots)")
+            continue
         print(
             f"  {name}: {g['episodes']} episodes ({g['falls']} falls), score {g['score_mean']:.3f} +- "
             f"{g['score_sd']:.3f}, {100 * g['share_above_0.8']:.0f} % above 0.8; at {args.train_robots} robots "

@@ -15,18 +15,16 @@ one HIMLoco would have kept. The run's own termination is used for the first (pa
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from run_env import policy_on_training_terrain
 
 from piploco import terrain as terrain_lib
-from piploco.checkpoint import CheckpointError, load_policy
-from piploco.config import ConfigError
-from piploco.env import Go1Env, quat_to_mat
+from piploco.env import quat_to_mat
 from piploco.go1 import control
 
 
@@ -41,19 +39,10 @@ def main() -> None:
     args = ap.parse_args()
     if args.robots < 1 or args.seconds <= 0 or args.max_level < 0:
         raise SystemExit("termination_check.py: need --robots >= 1, --seconds > 0 and --max-level >= 0")
-    try:  # a bad run stops here in one line, before anything compiles
-        policy, weights = load_policy(args.run)
-        cfg = policy.config.env
-        env_cfg = dataclasses.replace(
-            cfg,
-            auto_reset=False,
-            terrain=dataclasses.replace(cfg.terrain, max_init_level=min(args.max_level, cfg.terrain.num_rows - 1)),
-            commands=dataclasses.replace(cfg.commands, curriculum=False),
-        )
-        env_cfg.validate()
-    except (CheckpointError, ConfigError) as e:
-        raise SystemExit(f"termination_check.py: {e}") from None
-    env = Go1Env(env_cfg)
+    # a bad run stops here in one line, before anything compiles
+    policy, weights, env = policy_on_training_terrain(
+        "termination_check.py", args.run, args.max_level, auto_reset=False
+    )
     act = policy.make_act(**weights)
     n, steps = args.robots, int(round(args.seconds / env.dt))
 

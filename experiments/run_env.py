@@ -1,0 +1,28 @@
+"""The experiments' shared loader: a run's policy and its training env with the command curriculum frozen."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from piploco.checkpoint import CheckpointError, load_policy
+from piploco.config import ConfigError
+from piploco.env import Go1Env
+
+
+def policy_on_training_terrain(script: str, run: str, max_level: int, auto_reset: bool):
+    """(policy, weights, env): the run's actor and its training terrain and randomization, robots spread over
+    levels 0..``max_level``, the run's initial command ranges (no command curriculum). A bad run or config
+    stops in one line naming ``script``, before anything compiles."""
+    try:
+        policy, weights = load_policy(run)
+        cfg = policy.config.env
+        env_cfg = dataclasses.replace(
+            cfg,
+            auto_reset=auto_reset,
+            terrain=dataclasses.replace(cfg.terrain, max_init_level=min(max_level, cfg.terrain.num_rows - 1)),
+            commands=dataclasses.replace(cfg.commands, curriculum=False),
+        )
+        env_cfg.validate()
+    except (CheckpointError, ConfigError) as e:
+        raise SystemExit(f"{script}: {e}") from None
+    return policy, weights, Go1Env(env_cfg)
