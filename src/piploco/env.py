@@ -616,9 +616,7 @@ def command_curriculum(task: TaskState, config: EnvConfig) -> TaskState:
     if not commands.curriculum:
         return task
     acc = task.curriculum  # [N, CURRICULUM_STATS]
-    steps = jnp.max(acc[:, 2])
-    due = steps >= config.episode_steps
-    sums, counts = (acc[:, 3], acc[:, 4]) if commands.curriculum_sample == "check_step" else (acc[:, 0], acc[:, 1])
+    due = jnp.max(acc[:, 2]) >= config.episode_steps
 
     def group_mean(total, count, group):
         n = jnp.sum(count * group)
@@ -626,10 +624,13 @@ def command_curriculum(task: TaskState, config: EnvConfig) -> TaskState:
 
     passed, logged = [], []
     for group in (~task.high_vel, task.high_vel):
-        score, any_scored = group_mean(sums, counts, group)
-        passed.append(any_scored & (score > 0.8))
         window, any_finished = group_mean(acc[:, 0], acc[:, 1], group)
         logged.append(jnp.where(any_finished, window, 0.0))
+        if commands.curriculum_sample == "check_step":
+            score, any_scored = group_mean(acc[:, 3], acc[:, 4], group)
+        else:
+            score, any_scored = window, any_finished
+        passed.append(any_scored & (score > 0.8))
     grow = due & passed[0] & passed[1]
     lo = jnp.where(grow, jnp.maximum(task.vx_range[..., 0] - 0.2, -commands.max_vx), task.vx_range[..., 0])
     hi = jnp.where(grow, jnp.minimum(task.vx_range[..., 1] + 0.2, commands.max_vx), task.vx_range[..., 1])
