@@ -46,7 +46,9 @@ def test_gpu_checkpoint_loads_and_evaluates_on_the_cpu(shared_run):
     chex.assert_tree_all_finite(weights)
     assert {x.devices().pop().platform for x in leaves} == {jax.devices()[0].platform}
     assert policy.config.model.variant == "nlm"
-    assert policy.config.env.barrier_bounds == "urdf"  # its config predates the field: what it trained with
+    # Its config predates the fields: the barrier bounds, curriculum rule and first-episode start it trained with.
+    env = policy.config.env
+    assert env.barrier_bounds == "urdf" and env.commands.curriculum_sample == "window" and not env.random_initial_step
     assert weights["params"]["im"]["dyn"]["params"]["Dense_0"]["kernel"].shape[-1] == 512
     out = evaluate(dataclasses.replace(WALK, run_dir=str(shared_run)))["mjx"]
     assert out["fall_rate"] == 0.0 and out["lin_rmse"] < 0.5, out
@@ -57,12 +59,12 @@ def test_the_bundled_policy_walks_on_the_cpu():
     assert (PRETRAINED_RUN / "TRAINED.md").is_file()
     policy, weights = load_policy(PRETRAINED)
     chex.assert_tree_all_finite(weights)
-    cfg = policy.config  # what TRAINED.md says: the paper preset in the HIMLoco-fidelity env, 750 iterations
+    cfg = policy.config  # what TRAINED.md says: the paper preset in the HIMLoco-fidelity env, 750 + 220 iterations
     assert (cfg.ppo.num_envs, cfg.ppo.num_steps, cfg.model.variant, cfg.model.horizon) == (4096, 100, "nlm", 5)
     assert cfg.env.barrier_bounds == "data" and cfg.env.commands.high_vel_share == 0.2
-    # Its config predates the fields: the curriculum rule and first-episode start it trained with.
-    assert cfg.env.commands.curriculum_sample == "window" and not cfg.env.random_initial_step
-    assert json.loads((PRETRAINED_RUN / "summary.json").read_text())["iterations"] == 750
+    assert cfg.env.commands.curriculum_sample == "check_step" and cfg.env.random_initial_step
+    summary = json.loads((PRETRAINED_RUN / "summary.json").read_text())
+    assert summary["iterations"] == 220 and summary["final"]["command_vx_max"] > 1.0  # the range widened
     out = evaluate(WALK)["mjx"]
     assert out["fall_rate"] == 0.0 and out["robots"] == 1
     assert out["lin_rmse"] < 0.5, out  # it tracks its commands: it walks, not merely stands
