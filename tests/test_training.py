@@ -22,7 +22,7 @@ from piploco.env import Go1Env
 from piploco.evaluate import EvalConfig, evaluate
 from piploco.train import Run, main, programs
 
-from .conftest import tiny_train_config
+from .conftest import fast_jit, tiny_train_config
 
 ITERS = 40
 SEEDS = 4  # the learning test averages vmapped seeds: one seed's gain spans the frozen policy's
@@ -303,7 +303,7 @@ def test_training_spreads_the_first_episodes_over_the_episode_length(tmp_path):
     cfg = tiny(tmp_path / "r", num_seeds=1)
     spread = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, random_initial_step=True))
     for config, random in ((cfg, False), (spread, True)):
-        steps = np.asarray(jax.jit(Trainer(config).init)(jax.random.PRNGKey(0)).env_state.task.step)
+        steps = np.asarray(fast_jit(Trainer(config).init)(jax.random.PRNGKey(0)).env_state.task.step)  # runs once
         if random:  # HIMLoco's init_at_random_ep_len: uniform over [0, episode steps)
             assert steps.min() >= 0 and steps.max() < config.env.episode_steps and len(set(steps)) > 20
         else:
