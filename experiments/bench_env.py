@@ -2,7 +2,7 @@
 
     python experiments/bench_env.py [--envs 1024 4096 8192 32768] [--terrain flat mixed]
                                     [--randomization on off] [--steps 20] [--repeats 5] [--out FILE]
-                                    [--solver-iterations 4] [--physics-only]
+                                    [--solver-iterations 4] [--ls-iterations 5] [--physics-only]
                                     [--no-frictionloss] [--no-joint-limits] [--collision feet full]
 
 Random actions in U(-1, 1); each timed call is one jitted ``lax.scan`` of ``--steps`` policy steps
@@ -34,6 +34,7 @@ def bench(
     steps: int,
     repeats: int,
     solver_iterations: int = 4,
+    ls_iterations: int = 5,
     physics_only: bool = False,
     frictionloss: bool = True,
     joint_limits: bool = True,
@@ -43,6 +44,7 @@ def bench(
         terrain=TerrainConfig(kind=terrain),
         randomization=RandomizationConfig(enabled=randomization),
         solver_iterations=solver_iterations,
+        ls_iterations=ls_iterations,
         joint_frictionloss=frictionloss,
         joint_limits=joint_limits,
         collision=collision,
@@ -87,6 +89,7 @@ def bench(
         "num_envs": num_envs,
         "terrain": terrain,
         "solver_iterations": solver_iterations,
+        "ls_iterations": ls_iterations,
         "physics_only": physics_only,
         "joint_frictionloss": frictionloss,
         "joint_limits": joint_limits,
@@ -95,6 +98,7 @@ def bench(
         "randomization": randomization,
         "steps_per_s": num_envs * steps / med,
         "median_call_s": med,
+        "ms_per_physics_step": 1e3 * med / (steps * cfg.substeps),
         "warmup_s": compile_s,
         "peak_mem_gib": stats.get("peak_bytes_in_use", 0) / 2**30,
         "nan_resets": float(jnp.sum(state.metrics["nan_resets"])),
@@ -109,6 +113,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--solver-iterations", type=int, default=4)
+    p.add_argument("--ls-iterations", type=int, default=5, help="line-search iterations per Newton iteration")
     p.add_argument("--physics-only", action="store_true", help="time PD + mjx.step alone (where the time goes)")
     p.add_argument("--no-frictionloss", action="store_true", help="drop the joints' dry friction rows")
     p.add_argument("--no-joint-limits", action="store_true", help="drop the joints' hard limit rows")
@@ -119,22 +124,27 @@ def main() -> None:
     rows = []
     for collision, terrain, rand, n in itertools.product(args.collision, args.terrain, args.randomization, args.envs):
         r = bench(
-            n, terrain, rand == "on", args.steps, args.repeats, args.solver_iterations, args.physics_only,
-            not args.no_frictionloss, not args.no_joint_limits, collision,
+            n, terrain, rand == "on", args.steps, args.repeats, args.solver_iterations, args.ls_iterations,
+            args.physics_only, not args.no_frictionloss, not args.no_joint_limits, collision,
         )  # fmt: skip
         rows.append(r)
         print(json.dumps(r), flush=True)
         save(args.out, rows)  # after every row: a run cut short keeps what it measured
     mode = "physics only" if args.physics_only else "full env step"
     print(
-        f"\n{mode}, solver iterations {args.solver_iterations}, frictionloss {not args.no_frictionloss}, "
+        f"\n{mode}, solver iterations {args.solver_iterations} (line search {args.ls_iterations}), "
+        f"frictionloss {not args.no_frictionloss}, "
         f"joint limits {not args.no_joint_limits}"
     )
-    print(f"{'collision':>9} {'envs':>7} {'terrain':>7} {'rand':>5} {'steps/s':>12} {'peak GiB':>9} {'warmup s':>9}")
+    print(
+        f"{'collision':>9} {'envs':>7} {'terrain':>7} {'rand':>5} {'steps/s':>12} {'ms/physics step':>16} "
+        f"{'peak GiB':>9} {'warmup s':>9}"
+    )
     for r in rows:
         print(
             f"{r['collision']:>9} {r['num_envs']:>7} {r['terrain']:>7} {str(r['randomization']):>5} "
-            f"{r['steps_per_s']:>12,.0f} {r['peak_mem_gib']:>9.2f} {r['warmup_s']:>9.1f}"
+            f"{r['steps_per_s']:>12,.0f} {r['ms_per_physics_step']:>16.3f} {r['peak_mem_gib']:>9.2f} "
+            f"{r['warmup_s']:>9.1f}"
         )
 
 

@@ -1,7 +1,8 @@
 """Training throughput: piploco's trainer against brax's ``ppo.train`` on the same Go1 env, one run.
 
     python experiments/bench_train.py [--envs 4096] [--steps 24] [--iterations 10]
-                                      [--variants none nlm] [--dynamics-stride 1 5] [--no-brax] [--out FILE]
+                                      [--variants none nlm] [--dynamics-stride 1 5] [--solver-iterations N]
+                                      [--no-brax] [--out FILE]
 
 Both train the same piploco `Go1Env` (paper preset: mixed terrain, randomization on) with the
 same robots, rollout length (24), minibatches (4), epochs (5), networks ([512, 256, 128] ELU,
@@ -85,17 +86,21 @@ class BraxObs:
         return self._keep(self.env.step(state, action))  # the env's step never reads state.obs
 
 
-def config(envs: int, steps: int, variant: str, dynamics_stride: int = 1):
+def config(envs: int, steps: int, variant: str, dynamics_stride: int = 1, solver_iterations: int | None = None):
     cfg = PRESETS["paper"]
     ppo = dataclasses.replace(cfg.ppo, num_envs=envs, num_steps=steps)
     model = dataclasses.replace(cfg.model, variant=variant, dynamics_stride=dynamics_stride)
-    cfg = dataclasses.replace(cfg, ppo=ppo, model=model)
+    env = cfg.env if solver_iterations is None else dataclasses.replace(cfg.env, solver_iterations=solver_iterations)
+    cfg = dataclasses.replace(cfg, ppo=ppo, model=model, env=env)
     cfg.validate()
     return cfg
 
 
-def bench_piploco(envs: int, steps: int, iterations: int, variant: str, repeats: int, dynamics_stride: int = 1):
-    trainer = Trainer(config(envs, steps, variant, dynamics_stride))
+def bench_piploco(
+    envs: int, steps: int, iterations: int, variant: str, repeats: int, dynamics_stride: int = 1, solver=None
+):
+    cfg = config(envs, steps, variant, dynamics_stride, solver)
+    trainer = Trainer(cfg)
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
     # Compiled once, ahead of the calls: its memory analysis is the chunk program's own footprint.
@@ -116,6 +121,7 @@ def bench_piploco(envs: int, steps: int, iterations: int, variant: str, repeats:
         "trainer": "piploco",
         "variant": variant,
         "dynamics_stride": dynamics_stride,
+        "solver_iterations": cfg.env.solver_iterations,
         "steps_per_s": envs * steps * iterations / med,
         "median_chunk_s": med,
         "warmup_s": warm,
@@ -132,12 +138,12 @@ def peak_memory() -> dict:
     return {"process_peak_gib": None if peak is None else peak / 2**30}
 
 
-def bench_brax(envs: int, steps: int, iterations: int) -> dict:
+def bench_brax(envs: int, steps: int, iterations: int, solver=None) -> dict:
     _shim_device_put()
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo
 
-    cfg = config(envs, steps, "none")
+    cfg = config(envs, steps, "none", 1, solver)
     p = cfg.ppo
     from piploco.env import Go1Env
 
@@ -186,6 +192,7 @@ def bench_brax(envs: int, steps: int, iterations: int) -> dict:
     return {
         "trainer": "brax ppo.train",
         "variant": "none",
+        "solver_iterations": cfg.env.solver_iterations,
         "steps_per_s": float(sps[-1]) if sps else float("nan"),
         "all_sps": sps,
         "total_s": total,
@@ -201,13 +208,19 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--variants", nargs="+", default=["none", "nlm"], choices=list(VARIANTS))
     ap.add_argument("--dynamics-stride", type=int, nargs="+", default=[1], help="model.dynamics_stride per row")
+    ap.add_argument(
+        "--solver-iterations",
+        type=int,
+        default=None,
+        help="env.solver_iterations for every row (default: the preset's)",
+    )
     ap.add_argument("--no-brax", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     try:  # bad settings stop here in one line, before brax's minutes
         for v in args.variants:
             for stride in args.dynamics_stride:
-                config(args.envs, args.steps, v, stride)
+                config(args.envs, args.steps, v, stride, args.solver_iterations)
     except ConfigError as e:
         sys.exit(f"bench_train.py: {e}")
     dev = jax.devices()[0]
@@ -231,7 +244,7 @@ def main() -> None:
 
     if not args.no_brax:  # brax first: a run cut short still has the baseline every ratio needs
         try:
-            rows.append(bench_brax(args.envs, args.steps, args.iterations))
+            rows.append(bench_brax(args.envs, args.steps, args.iterations, args.solver_iterations))
         except Exception as e:  # report, keep piploco's figures
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             rows.append({"trainer": "brax ppo.train", "variant": "none", "steps_per_s": float("nan"), "error": msg})
@@ -239,7 +252,9 @@ def main() -> None:
         save()
     for v in args.variants:
         for stride in args.dynamics_stride if v in DREAMERS else [1]:
-            rows.append(bench_piploco(args.envs, args.steps, args.iterations, v, args.repeats, stride))
+            rows.append(
+                bench_piploco(args.envs, args.steps, args.iterations, v, args.repeats, stride, args.solver_iterations)
+            )
             print(json.dumps(rows[-1]), flush=True)
             save()
     brax_sps = next((r["steps_per_s"] for r in rows if r["trainer"].startswith("brax")), float("nan"))

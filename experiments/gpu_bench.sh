@@ -32,7 +32,7 @@ env)
     i=$((i + 1)); [ "$i" -gt "${ENV_N:-9}" ] && break
     $B $args 2>&1 | grep -v -i warp >> "$OUT/bench_env.log"; pack
   done
-  grep -E "^ +[0-9]|only|step," "$OUT/bench_env.log" ;;
+  grep -E "^ +(feet|full) |only|step," "$OUT/bench_env.log" ;;
 train)
   timeout ${TRAIN_T:-250} python3 experiments/bench_train.py --envs 4096 --steps 24 ${TRAIN_ARGS:---iterations 10 --variants none nlm} \
     --out "$OUT/bench_train.json" 2>&1 | grep -v -i warp > "$OUT/bench_train.log"

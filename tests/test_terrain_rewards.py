@@ -169,3 +169,34 @@ def test_barrier_reward_near_and_far_from_nominal():
     s = _q(q=jnp.asarray(NOMINAL_Q + 0.9 * high))
     term = {b: compute_rewards(s.replace(barrier_bounds=b), RewardScales())[1]["barrier"] for b in ("urdf", "data")}
     assert float(term["data"]) < 0.6 * float(term["urdf"])
+
+
+def test_barrier_relaxed_past_its_bound_is_finite_and_unchanged_inside():
+    """Past B d = relax the barrier's exponentials continue linearly (value and slope continuous): a joint
+    3.6 rad past its bound (the thighs' URDF ranges end 2.6-3.5 rad past theirs) costs a finite penalty
+    instead of e^40, and inside the relaxed region the term is the paper's, bit for bit."""
+    from piploco.rewards import BARRIER_B, BARRIER_BOUNDS, relaxed_exp
+
+    x = jnp.asarray([-3.0, 0.0, 4.9, 5.0, 5.1, 40.0])
+    e, de = relaxed_exp(x, 5.0)
+    np.testing.assert_array_equal(np.asarray(e[:4]), np.asarray(jnp.exp(x[:4])))  # the paper's, exactly
+    assert float(e[4]) == pytest.approx(np.exp(5.0) * 1.1, rel=1e-6) and float(de[4]) == pytest.approx(np.exp(5.0))
+    assert float(e[5]) == pytest.approx(np.exp(5.0) * 36.0, rel=1e-6)  # linear, not e^40
+    eps = 1e-3  # continuous at the join, value and slope
+    lo, hi = relaxed_exp(jnp.asarray([5.0 - eps, 5.0 + eps]), 5.0)[0]
+    assert float(hi - lo) / (2 * eps) == pytest.approx(np.exp(5.0), rel=1e-2)
+    assert np.all(np.asarray(relaxed_exp(x)[0]) == np.asarray(jnp.exp(x)))  # relax=inf: the paper's
+    low, high = BARRIER_BOUNDS["data"]
+    far = jnp.asarray(high + 3.6)
+    assert np.all(np.isfinite(np.asarray(barrier_phi(far, "data", 5.0))))
+    assert float(jnp.min(barrier_phi(far, "data", 5.0))) > -BARRIER_A * np.exp(5.0) * (2 + BARRIER_B * 3.6)
+    assert float(jnp.min(barrier_phi(far, "data"))) < -1e15  # unrelaxed: the explosion
+    # The env's term: identical inside the relaxed region, finite past it, and a strong penalty still.
+    near = _q(q=jnp.asarray(NOMINAL_Q + high + 0.4))  # B d = 4.4 < 5 on every joint
+    terms = [
+        compute_rewards(near.replace(barrier_bounds="data", barrier_relax=r), RewardScales())[1] for r in (5.0, np.inf)
+    ]
+    assert float(terms[0]["barrier"]) == float(terms[1]["barrier"])
+    swung = _q(q=jnp.asarray(NOMINAL_Q + high + 3.6), qd=jnp.full(12, 20.0))
+    t = compute_rewards(swung.replace(barrier_bounds="data", barrier_relax=5.0), RewardScales())[1]["barrier"]
+    assert np.isfinite(float(t)) and -1e3 < float(t) < -1.0

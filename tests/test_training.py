@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from piploco.checkpoint import CheckpointError, load_policy
+from piploco.config import ConfigError, TrainConfig
 from piploco.env import Go1Env
 from piploco.evaluate import EvalConfig, evaluate
 from piploco.train import Run, main, programs
@@ -202,6 +203,35 @@ def test_evaluate_mjx_and_json(trained, tmp_path):
     assert json.loads(Path(tmp_path / "eval.json").read_text())["mjx"]["robots"] == 8
     with pytest.raises(Exception, match="must end in"):
         evaluate(EvalConfig(run_dir=str(run_dir), video=str(tmp_path / "x.avi")))
+    with pytest.raises(CheckpointError, match=f"seed_index 9 out of range: the run trained {SEEDS} seeds"):
+        evaluate(EvalConfig(run_dir=str(run_dir), seed_index=9))  # one line, before any compile
+
+
+def test_sim2sim_judges_a_cheaper_run_on_the_full_physics():
+    """A run trained on a cheaper model (1 Newton iteration, no joint friction or limits) is judged in
+    the C engine on the full one by default, and on its own with sim2sim_physics='run'; the MJX
+    rollout's solve can be overridden too."""
+    from piploco.config import EnvConfig
+    from piploco.evaluate import FULL_SOLVER, eval_train_config, sim2sim_env_config
+
+    cheap = EnvConfig(solver_iterations=1, ls_iterations=3, joint_frictionloss=False, joint_limits=False)
+    full = sim2sim_env_config(cheap, "full")
+    assert (full.solver_iterations, full.ls_iterations) == (
+        FULL_SOLVER["solver_iterations"],
+        FULL_SOLVER["ls_iterations"],
+    )
+    assert full.joint_frictionloss and full.joint_limits and full.terrain.kind == "flat"
+    own = sim2sim_env_config(cheap, "run")
+    assert (own.solver_iterations, own.ls_iterations, own.joint_frictionloss, own.joint_limits) == (1, 3, False, False)
+    m = Go1Env(full).mj_model  # the C model itself: MuJoCo's converged solve, friction and limit rows
+    assert (m.opt.iterations, m.opt.ls_iterations) == (100, 50) and m.opt.tolerance == pytest.approx(1e-8)
+    assert np.all(m.dof_frictionloss[6:] > 0) and np.all(m.jnt_limited[1:])
+    ev = EvalConfig(run_dir=".", solver_iterations=2)
+    assert eval_train_config(TrainConfig(env=cheap), ev).env.solver_iterations == 2
+    assert eval_train_config(TrainConfig(env=cheap), EvalConfig(run_dir=".")).env.solver_iterations == 1
+    for bad, match in (({"sim2sim_physics": "c"}, "sim2sim_physics"), ({"solver_iterations": -1}, "solver_iterations")):
+        with pytest.raises(ConfigError, match=match):
+            EvalConfig(run_dir=".", **bad).validate()
 
 
 def test_a_copied_out_policy_loads_and_reports_the_logged_level(trained, tmp_path):

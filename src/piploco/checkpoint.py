@@ -58,6 +58,8 @@ def read_config(run_dir: str | Path) -> TrainConfig:
         if isinstance(saved.get("env"), dict):
             # Runs written before env.barrier_bounds existed trained with the URDF bounds.
             saved["env"].setdefault("barrier_bounds", "urdf")
+            # Runs written before session 54 trained with the barrier's pure exponentials.
+            saved["env"].setdefault("barrier_relax", float("inf"))
             # Runs written before session 52 scored every episode since the last curriculum check and
             # started every first episode at step 0.
             saved["env"].setdefault("random_initial_step", False)
@@ -187,8 +189,9 @@ def load_policy(run_dir: str | Path, config_overrides=None, seed_index: int = 0)
     if config_overrides is not None:
         config = config_overrides(config)
     config.validate()
-    if config.num_seeds > 1 and not 0 <= seed_index < config.num_seeds:
-        raise CheckpointError(f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seeds")
+    if not 0 <= seed_index < config.num_seeds:
+        n = config.num_seeds
+        raise CheckpointError(f"seed_index {seed_index} out of range: the run trained {n} seed{'s' * (n > 1)}")
     policy = Policy.for_go1(config)
     weights = _restore_weights(run_dir, _weight_shapes(policy), config.num_seeds)
     if config.num_seeds > 1:

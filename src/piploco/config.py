@@ -330,6 +330,13 @@ class EnvConfig:
     """The barrier reward's joint bounds: 'data' (fitted from a trained policy's walking, as the barrier
     paper's code does; go1/barrier_bounds.json) or 'urdf' (the joint ranges around the nominal pose,
     piploco's bounds before session 10; a run directory whose config predates this field reads as 'urdf')."""
+    barrier_relax: float = 5.0
+    """The barrier's exponentials e^{B d} (d a joint's distance past a bound) continue linearly past
+    B d = this (``rewards.relaxed_exp``: C1, finite), i.e. 0.45 rad past a data bound, which neither
+    walking (the bounds' 0.5-99.5 percentiles) nor the first policy's exploration reaches. ``inf`` is the
+    paper's pure exponential, under which a thigh 3 rad past its data bound (inside its URDF range)
+    gives e^33 ~ 2e14 and wrecks training (docs/env.md, "Barrier reward"). A run directory whose config
+    predates this field reads as inf."""
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
     commands: CommandConfig = field(default_factory=CommandConfig)
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
@@ -364,6 +371,7 @@ class EnvConfig:
         require(self.action_scale > 0 and self.clip_actions > 0, "env.action_scale and clip_actions must be > 0")
         require(1 <= self.history_len <= 64, f"env.history_len must be in 1..64, got {self.history_len}")
         require(self.solver_iterations >= 1 and self.ls_iterations >= 1, "env solver iterations must be >= 1")
+        require(self.barrier_relax > 0, f"env.barrier_relax must be > 0 (inf: unrelaxed), got {self.barrier_relax}")
         require(0 < self.max_tilt_cos <= 1, "env.max_tilt_cos must be in (0, 1]")
         require(
             self.termination in ("height_tilt", "trunk"),
@@ -837,10 +845,21 @@ class EvalConfig:
     """Robots side by side in the video."""
     video_seconds: float = 6.0
     """Length of the video (s)."""
+    seed_index: int = 0
+    """Which seed of a run that trained several side by side (``num_seeds``) to evaluate."""
+    solver_iterations: int = 0
+    """Newton iterations of the MJX rollout's physics (0: the run's own ``env.solver_iterations``), to
+    judge a policy under a cheaper or a more converged solve than it trained with."""
     sim2sim: bool = False
     """Also run the policy in MuJoCo's C engine (one robot, flat, nominal dynamics)."""
     sim2sim_episodes: int = 4
     """Episodes for sim2sim (each of ``seconds``, a fresh command every resample_time)."""
+    sim2sim_physics: Literal["full", "run"] = "full"
+    """The C model's physics. 'full': the joints' dry friction and hard limits on and MuJoCo's own
+    converged solve (``piploco.evaluate.FULL_SOLVER``: 100 Newton and 50 line-search iterations, tolerance 1e-8),
+    whatever the run trained with, so that a policy trained on a cheaper model (``env.solver_iterations``,
+    ``joint_frictionloss``, ``joint_limits``) is judged on the full one; 'run': the MJX rollout's (the run's, or
+    ``solver_iterations``)."""
     json: str = ""
     """Write the figures to this JSON file too."""
 
@@ -849,6 +868,14 @@ class EvalConfig:
         require(self.seconds > 0 and self.video_seconds > 0, "seconds and video_seconds must be > 0")
         require(self.settle_s >= 0, f"settle_s must be >= 0, got {self.settle_s}")
         require(self.sim2sim_episodes >= 1, "sim2sim_episodes must be >= 1")
+        require(self.seed_index >= 0, f"seed_index must be >= 0, got {self.seed_index}")
+        require(
+            self.solver_iterations >= 0, f"solver_iterations must be >= 0 (0: the run's), got {self.solver_iterations}"
+        )
+        require(
+            self.sim2sim_physics in ("full", "run"),
+            f"sim2sim_physics must be 'full' or 'run', got {self.sim2sim_physics!r}",
+        )
         if self.video:
             require(1 <= self.video_robots <= self.num_envs, "video_robots must be in 1..num_envs")
             require(

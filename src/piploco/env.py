@@ -410,6 +410,7 @@ class Go1Env:
             fell=(fallen & ~bad).astype(jnp.float32),
             dt=self.dt,
             barrier_bounds=cfg.barrier_bounds,
+            barrier_relax=cfg.barrier_relax,
         )
         reward, terms = compute_rewards(quantities, cfg.rewards)
         if cfg.only_positive_rewards:

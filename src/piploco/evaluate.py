@@ -6,13 +6,18 @@ tracking errors, and so are steps that end an episode):
 
 * ``lin_rmse``: sqrt(mean |v_xy - cmd_xy|^2) of the base-frame velocity (m/s);
 * ``yaw_rmse``: sqrt(mean (w_z - cmd_wz)^2) (rad/s);
+* ``trunk_rate_rms``: sqrt(mean (w_x^2 + w_y^2)), the trunk's roll and pitch rates in the base frame
+  (rad/s), over the same steps: how much the trunk rocks;
 * ``fall_rate``: fraction of robots that fell (trunk/hip contact, tilt or height) at least once in
   the rollout (default 20 s, one episode);
 * ``terrain_level``: mean terrain row of the robots during the rollout; and, for a run with a
   terrain curriculum, ``training_terrain_level``, the curriculum's mean level in the checkpoint.
 
 ``--sim2sim`` runs the same policy on the same MJCF in MuJoCo's C engine (``mujoco.mj_step``, one
-robot on flat ground, CPU, nominal dynamics) and reports the same tracking and fall figures.
+robot on flat ground, CPU, nominal dynamics) and reports the same tracking and fall figures. By default
+(``--sim2sim-physics full``) the C model has the full physics whatever the run trained with: the joints'
+dry friction and hard limits and MuJoCo's own converged solve (``FULL_SOLVER``), so that a policy trained
+on a cheaper MJX model is judged on the full one; ``--sim2sim-physics run`` keeps the run's settings.
 """
 
 from __future__ import annotations
@@ -35,6 +40,19 @@ from piploco.go1 import control
 from piploco.policy import Policy
 from piploco.trainer import Trainer
 
+# MuJoCo's own solver defaults (mjOption: 100 Newton iterations, 50 line-search iterations; its
+# tolerance, 1e-8, ends the solve once converged), the "full" C model of --sim2sim.
+FULL_SOLVER = {"solver_iterations": 100, "ls_iterations": 50}
+
+
+def sim2sim_env_config(cfg, physics: str):
+    """The env config of the sim2sim's C model: flat ground, and under ``physics='full'`` the full
+    physics (joint dry friction, joint limits, ``FULL_SOLVER``) whatever ``cfg`` trained with."""
+    cfg = dataclasses.replace(cfg, terrain=TerrainConfig(kind="flat"))
+    if physics == "full":
+        cfg = dataclasses.replace(cfg, joint_frictionloss=True, joint_limits=True, **FULL_SOLVER)
+    return cfg
+
 
 def eval_train_config(config: TrainConfig, ev: EvalConfig) -> TrainConfig:
     """The run's config with the evaluation's robots, terrain and randomization."""
@@ -45,6 +63,8 @@ def eval_train_config(config: TrainConfig, ev: EvalConfig) -> TrainConfig:
         env = dataclasses.replace(env, randomization=RandomizationConfig(enabled=False))
     commands = dataclasses.replace(env.commands, curriculum=False)
     env = dataclasses.replace(env, commands=commands, auto_reset=True)
+    if ev.solver_iterations:
+        env = dataclasses.replace(env, solver_iterations=ev.solver_iterations)
     # One minibatch: evaluation never updates, and any robot count must pass the PPO config's checks.
     ppo = dataclasses.replace(config.ppo, num_envs=ev.num_envs, num_minibatches=1)
     return dataclasses.replace(config, env=env, ppo=ppo)
@@ -69,9 +89,11 @@ def make_rollout(env: Go1Env, policy: Policy, weights: dict, steps: int, settle_
             ang = nxt.pipeline_state.qvel[:, 5]
             lin_err = jnp.sum(jnp.square(vel[:, :2] - cmd[:, :2]), -1)
             yaw_err = jnp.square(ang - cmd[:, 2])
+            rate = jnp.sum(jnp.square(nxt.pipeline_state.qvel[:, 3:5]), -1)  # roll and pitch rates (base frame)
             out = {
                 "lin_sq": jnp.sum(lin_err * valid),
                 "yaw_sq": jnp.sum(yaw_err * valid),
+                "rate_sq": jnp.sum(rate * valid),
                 "count": jnp.sum(valid),
                 "level": jnp.mean(nxt.metrics["terrain_level"]),
                 "nan": jnp.sum(nxt.metrics["nan_resets"]),
@@ -95,6 +117,7 @@ def figures(sums: dict, num_envs: int) -> dict:
     return {
         "lin_rmse": float(np.sqrt(float(sums["lin_sq"]) / count)),
         "yaw_rmse": float(np.sqrt(float(sums["yaw_sq"]) / count)),
+        "trunk_rate_rms": float(np.sqrt(float(sums["rate_sq"]) / count)),
         "fall_rate": float(sums["falls"]) / num_envs,
         "terrain_level": float(sums["level"]),
         "nan_resets": int(sums["nan"]),
@@ -105,10 +128,10 @@ def figures(sums: dict, num_envs: int) -> dict:
 class Sim2Sim:
     """The policy on the same MJCF in MuJoCo's C engine: one robot, flat ground, nominal dynamics."""
 
-    def __init__(self, policy: Policy, weights: dict):
+    def __init__(self, policy: Policy, weights: dict, physics: str = "full"):
         cfg = policy.config.env
         self.cfg = cfg
-        self.env = Go1Env(dataclasses.replace(cfg, terrain=TerrainConfig(kind="flat")))
+        self.env = Go1Env(sim2sim_env_config(cfg, physics))
         self.model = self.env.mj_model
         self.data = mujoco.MjData(self.model)
         self.act = jax.jit(policy.make_act(**weights))
@@ -132,7 +155,7 @@ class Sim2Sim:
         resample = max(int(round(cfg.commands.resample_time / cfg.dt)), 1)
         last_action = np.zeros(C.NUM_JOINTS, np.float32)
         history = np.zeros((cfg.history_len, cfg.obs_size), np.float32)
-        lin_sq = yaw_sq = 0.0
+        lin_sq = yaw_sq = rate_sq = 0.0
         count, since, fell = 0, 0, False
         for t in range(steps):
             if t % resample == 0:
@@ -168,9 +191,18 @@ class Sim2Sim:
             if since >= settle_steps:
                 lin_sq += float(np.sum((vel[:2] - command[:2]) ** 2))
                 yaw_sq += float((d.qvel[5] - command[2]) ** 2)
+                rate_sq += float(np.sum(d.qvel[3:5] ** 2))
                 count += 1
             since += 1
-        return {"lin_sq": lin_sq, "yaw_sq": yaw_sq, "count": count, "falls": int(fell), "level": 0.0, "nan": 0}
+        return {
+            "lin_sq": lin_sq,
+            "yaw_sq": yaw_sq,
+            "rate_sq": rate_sq,
+            "count": count,
+            "falls": int(fell),
+            "level": 0.0,
+            "nan": 0,
+        }
 
 
 def training_terrain_level(run_dir: str, config: TrainConfig) -> float | None:
@@ -195,7 +227,7 @@ def training_terrain_level(run_dir: str, config: TrainConfig) -> float | None:
 def evaluate(ev: EvalConfig) -> dict:
     ev.validate()
     saved = read_config(ev.run_dir)
-    policy, weights = load_policy(ev.run_dir, lambda c: eval_train_config(c, ev))
+    policy, weights = load_policy(ev.run_dir, lambda c: eval_train_config(c, ev), ev.seed_index)
     env = Go1Env(policy.config.env)
     dt = env.dt
     steps = max(int(round(ev.seconds / dt)), 1)
@@ -204,6 +236,7 @@ def evaluate(ev: EvalConfig) -> dict:
     sums, qpos = make_rollout(env, policy, weights, steps, settle, record)(jax.random.PRNGKey(ev.seed))
     out = {"mjx": figures(jax.device_get(sums), ev.num_envs)}
     out["mjx"]["robots"], out["mjx"]["seconds"] = ev.num_envs, ev.seconds
+    out["mjx"]["solver_iterations"] = policy.config.env.solver_iterations
     level = training_terrain_level(ev.run_dir, saved)
     if level is not None:
         out["training_terrain_level"] = level
@@ -214,15 +247,22 @@ def evaluate(ev: EvalConfig) -> dict:
         render_rollout(env.mj_model, np.asarray(qpos)[:keep], ev.video, dt, every=2)
         out["video"] = ev.video
     if ev.sim2sim:
-        sim = Sim2Sim(policy, weights)
+        sim = Sim2Sim(policy, weights, ev.sim2sim_physics)
         keys = jax.random.split(jax.random.PRNGKey(ev.seed + 1), ev.sim2sim_episodes)
         eps = [sim.episode(k, steps, settle) for k in keys]
         total = {k: sum(e[k] for e in eps) for k in eps[0]}
         total["level"] = 0.0
         out["sim2sim"] = figures(total, ev.sim2sim_episodes)
         out["sim2sim"]["episodes"] = ev.sim2sim_episodes
+        out["sim2sim"]["physics"] = ev.sim2sim_physics
+        opt = sim.model.opt
+        out["sim2sim"]["solver_iterations"], out["sim2sim"]["ls_iterations"] = (
+            int(opt.iterations),
+            int(opt.ls_iterations),
+        )
         del out["sim2sim"]["terrain_level"]
     out["config"] = dataclasses.asdict(ev)
+    out["config"]["run_num_seeds"] = saved.num_seeds
     if ev.json:
         Path(ev.json).write_text(json.dumps(out, indent=2))
     return out
@@ -233,9 +273,10 @@ def print_figures(out: dict) -> None:
     for name in ("mjx", "sim2sim"):
         if name in out:
             f = out[name]
+            label = name if name == "mjx" else f"sim2sim ({f.get('physics', 'run')} physics)"
             rows.append(
-                f"{name:8s} lin RMSE {f['lin_rmse']:.3f} m/s  yaw RMSE {f['yaw_rmse']:.3f} rad/s  "
-                f"fall rate {100 * f['fall_rate']:.1f} %"
+                f"{label:8s} lin RMSE {f['lin_rmse']:.3f} m/s  yaw RMSE {f['yaw_rmse']:.3f} rad/s  "
+                f"trunk rate {f['trunk_rate_rms']:.3f} rad/s  fall rate {100 * f['fall_rate']:.1f} %"
                 + (f"  level {f['terrain_level']:.2f}" if name == "mjx" else "")
             )
     if "training_terrain_level" in out:

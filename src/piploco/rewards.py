@@ -44,6 +44,7 @@ class StepQuantities:
     fell: jax.Array  # [] 1.0 when this step ends the episode by a fall (not a time-out)
     dt: float = struct.field(pytree_node=False, default=0.02)
     barrier_bounds: str = struct.field(pytree_node=False, default="urdf")  # a key of BARRIER_BOUNDS
+    barrier_relax: float = struct.field(pytree_node=False, default=float("inf"))  # see relaxed_exp
 
 
 TRACKING_SIGMA = 0.25
@@ -103,17 +104,36 @@ def _reward_smoothness(s: StepQuantities) -> jax.Array:
     return jnp.sum(jnp.square(s.action - 2 * s.last_action + s.last_last_action))
 
 
-def barrier_phi(dq: jax.Array, bounds: str = "urdf") -> jax.Array:
-    """phi(q) = A (1 - e^{B (q - h)} - e^{B (l - q)}) per joint, q the deviation from nominal."""
+def relaxed_exp(x: jax.Array, relax: float = float("inf")) -> tuple[jax.Array, jax.Array]:
+    """(e^x, its derivative), continued linearly past x = ``relax``: e^r (1 + x - r) and e^r there.
+
+    The barrier's exponentials are e^{B d}, d a joint's distance past a bound; unrelaxed, a joint 3 rad
+    past (the thighs' URDF ranges end 2.6-3.5 rad past their data bounds) gives e^33 ~ 2e14, one robot's
+    step outweighs all others' and the value function and reward model diverge (docs/env.md, "Barrier
+    reward"). ``relax = inf`` is the paper's."""
+    if relax == float("inf"):
+        e = jnp.exp(x)
+        return e, e
+    er = jnp.exp(relax)
+    e = jnp.exp(jnp.minimum(x, relax))
+    return jnp.where(x <= relax, e, er * (1.0 + x - relax)), e
+
+
+def barrier_phi(dq: jax.Array, bounds: str = "urdf", relax: float = float("inf")) -> jax.Array:
+    """phi(q) = A (1 - e^{B (q - h)} - e^{B (l - q)}) per joint, q the deviation from nominal (the
+    exponentials relaxed past ``relax``: `relaxed_exp`)."""
     low, high = BARRIER_BOUNDS[bounds]
-    return BARRIER_A * (1 - jnp.exp(BARRIER_B * (dq - high)) - jnp.exp(BARRIER_B * (low - dq)))
+    up, down = relaxed_exp(BARRIER_B * (dq - high), relax)[0], relaxed_exp(BARRIER_B * (low - dq), relax)[0]
+    return BARRIER_A * (1 - up - down)
 
 
 def _reward_barrier(s: StepQuantities) -> jax.Array:
     low, high = BARRIER_BOUNDS[s.barrier_bounds]
     dq = s.q - NOMINAL_Q
-    dphi = BARRIER_A * BARRIER_B * (-jnp.exp(BARRIER_B * (dq - high)) + jnp.exp(BARRIER_B * (low - dq)))
-    return jnp.sum(barrier_phi(dq, s.barrier_bounds) + dphi * s.qd * 0.05)
+    d_up = relaxed_exp(BARRIER_B * (dq - high), s.barrier_relax)[1]
+    d_down = relaxed_exp(BARRIER_B * (low - dq), s.barrier_relax)[1]
+    dphi = BARRIER_A * BARRIER_B * (-d_up + d_down)
+    return jnp.sum(barrier_phi(dq, s.barrier_bounds, s.barrier_relax) + dphi * s.qd * 0.05)
 
 
 def _reward_collision(s: StepQuantities) -> jax.Array:

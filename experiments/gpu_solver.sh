@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Issue 14's cheaper solve, one GPU call: the env's throughput at 8192 robots with the default 4
+# Newton iterations (flat, mixed: the same run's baseline), 2 (flat) and 1 (flat, mixed; MuJoCo
+# Playground's Go1 uses 1), and at 32768 robots (flat) with 1; then bench_train.py (brax ppo.train,
+# piploco none and NLM on the same env) with 1. A policy trained with 1 is judged on the full model
+# by `piploco.evaluate --sim2sim` (its default C model has the full physics); the equal-budget A/B,
+# three runs side by side on one card, the next call on the warm machine:
+#   RUNS="full=nlm;it2=nlm --env.solver-iterations 2;it1=nlm --env.solver-iterations 1" XC=0 \
+#     bash experiments/gpu_train.sh - --num-iterations 100 --time-limit-s 480
+# then, on any machine, for each returned NAME_policy.tgz:
+#   python -m piploco.evaluate RUN --num-envs 128 --seconds 10 --randomization off --sim2sim --sim2sim-episodes 8
+# TRAIN_SOLVER: the training benchmark's Newton iterations (default 1); SOLVER_TRAIN_T its limit (s).
+# STRIDE=1 then also times NLM's dynamics stride 1 and 5 at the paper rollout (100 steps).
+# Usage (device machine): bash experiments/gpu_solver.sh
+TAG=solver; source experiments/gpu_common.sh
+B="timeout 100 python3 experiments/bench_env.py --steps 20 --repeats 3 --randomization on"
+for args in "--envs 8192 --terrain flat mixed --solver-iterations 4 --out $OUT/bench_env_s4.json" \
+            "--envs 8192 --terrain flat --solver-iterations 2 --out $OUT/bench_env_s2.json" \
+            "--envs 8192 --terrain flat mixed --solver-iterations 1 --out $OUT/bench_env_s1.json" \
+            "--envs 32768 --terrain flat --solver-iterations 1 --out $OUT/bench_env_32k_s1.json"; do
+  echo "== bench_env.py $args" >> "$OUT/bench_env.log"
+  $B $args 2>&1 | grep -v -i warp >> "$OUT/bench_env.log"; pack
+done
+grep -E "^==|^ +(feet|full) " "$OUT/bench_env.log"
+timeout ${SOLVER_TRAIN_T:-230} python3 experiments/bench_train.py --envs 4096 --steps 24 --iterations 10 \
+  --variants none nlm --solver-iterations ${TRAIN_SOLVER:-1} --out "$OUT/bench_train_s${TRAIN_SOLVER:-1}.json" 2>&1 \
+  | grep -v -i warp > "$OUT/bench_train_s${TRAIN_SOLVER:-1}.log"
+tail -6 "$OUT/bench_train_s${TRAIN_SOLVER:-1}.log"; pack
+if [ "${STRIDE:-0}" = 1 ]; then
+  timeout ${STRIDE_T:-170} python3 experiments/bench_train.py --envs 4096 --steps 100 --iterations 4 --variants nlm \
+    --dynamics-stride 1 5 --no-brax --out "$OUT/bench_train_stride.json" 2>&1 | grep -v -i warp > "$OUT/bench_train_stride.log"
+  tail -4 "$OUT/bench_train_stride.log"; pack
+fi
