@@ -37,7 +37,15 @@ def test_shapes_dtypes_and_no_recompile(randomized):
     assert set(s.metrics) == set(s3.metrics)
     assert all(
         k.startswith(("reward/", "episode/"))
-        or k in ("nan_resets", "terrain_level", "command_vx_max", "command_score_low", "command_score_high")
+        or k
+        in (
+            "nan_resets",
+            "barrier_relaxed",
+            "terrain_level",
+            "command_vx_max",
+            "command_score_low",
+            "command_score_high",
+        )
         for k in s3.metrics
     )
     np.testing.assert_allclose(s3.obs["history"][:, 0], s3.obs["state"])

@@ -332,8 +332,8 @@ class EnvConfig:
     piploco's bounds before session 10; a run directory whose config predates this field reads as 'urdf')."""
     barrier_relax: float = 5.0
     """The barrier's exponentials e^{B d} (d a joint's distance past a bound) continue linearly past
-    B d = this (``rewards.relaxed_exp``: C1, finite), i.e. 0.45 rad past a data bound, which neither
-    walking (the bounds' 0.5-99.5 percentiles) nor the first policy's exploration reaches. ``inf`` is the
+    B d = this (``rewards.relaxed_exp``: C1, finite), i.e. 0.45 rad past a data bound, which walking
+    (the bounds' 0.5-99.5 percentiles) does not reach and exploration only rarely. ``inf`` is the
     paper's pure exponential, under which a thigh 3 rad past its data bound (inside its URDF range)
     gives e^33 ~ 2e14 and wrecks training (docs/env.md, "Barrier reward"). A run directory whose config
     predates this field reads as inf."""

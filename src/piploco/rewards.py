@@ -127,6 +127,14 @@ def barrier_phi(dq: jax.Array, bounds: str = "urdf", relax: float = float("inf")
     return BARRIER_A * (1 - up - down)
 
 
+def barrier_exponent(s: StepQuantities) -> jax.Array:
+    """The largest exponent B d of the barrier's exponentials over the joints (d the distance past a
+    bound; negative inside): past ``s.barrier_relax`` the relaxation acts."""
+    low, high = BARRIER_BOUNDS[s.barrier_bounds]
+    dq = s.q - NOMINAL_Q
+    return BARRIER_B * jnp.max(jnp.maximum(dq - high, low - dq))
+
+
 def _reward_barrier(s: StepQuantities) -> jax.Array:
     low, high = BARRIER_BOUNDS[s.barrier_bounds]
     dq = s.q - NOMINAL_Q
