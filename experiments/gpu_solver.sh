@@ -6,7 +6,8 @@
 # by `piploco.evaluate --sim2sim` (its default C model has the full physics); the equal-budget A/B,
 # three runs side by side on one card, the next call on the warm machine:
 #   RUNS="full=nlm;it2=nlm --env.solver-iterations 2;it1=nlm --env.solver-iterations 1" XC=0 \
-#     bash experiments/gpu_train.sh - --num-iterations 100 --time-limit-s 480
+#     bash experiments/gpu_train.sh - --num-iterations 100 --time-limit-s 480 --env.barrier-relax 5
+# (the barrier relaxed in all three: with 1 iteration its pure exponential wrecked a CPU run, docs/env.md)
 # then, on any machine, for each returned NAME_policy.tgz:
 #   python -m piploco.evaluate RUN --num-envs 128 --seconds 10 --randomization off --sim2sim --sim2sim-episodes 8
 # TRAIN_SOLVER: the training benchmark's Newton iterations (default 1); SOLVER_TRAIN_T its limit (s).

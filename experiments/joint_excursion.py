@@ -1,6 +1,6 @@
 """How far do the joints go under random actions, per Newton iterations? Past their URDF ranges (MJX's
 joint limits are soft constraints) and past the barrier reward's data bounds (the exponent B d its
-exponentials reach, which `env.barrier_relax` caps).
+exponentials reach, which `env.barrier_relax` can cap).
 
     python experiments/joint_excursion.py [--std 1 3] [--settings 4 2 1] [--robots 64] [--steps 200] [--out FILE]
 

@@ -27,10 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from test_training import tiny  # noqa: E402  the test's own config, so the two cannot drift
-
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root: tests/ is a package
 from piploco.trainer import Trainer  # noqa: E402
+from tests.test_training import tiny  # noqa: E402  the test's own config, so the two cannot drift
 
 
 def cpu_name() -> str:

@@ -40,7 +40,7 @@ def test_shapes_dtypes_and_no_recompile(randomized):
         or k
         in (
             "nan_resets",
-            "barrier_relaxed",
+            "barrier_far",
             "terrain_level",
             "command_vx_max",
             "command_score_low",

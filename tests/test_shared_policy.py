@@ -64,7 +64,7 @@ def test_the_bundled_policy_walks_on_the_cpu():
     assert (cfg.ppo.num_envs, cfg.ppo.num_steps, cfg.model.variant, cfg.model.horizon) == (4096, 100, "nlm", 5)
     assert cfg.env.barrier_bounds == "data" and cfg.env.commands.high_vel_share == 0.2
     assert cfg.env.commands.curriculum_sample == "check_step" and cfg.env.random_initial_step
-    assert cfg.env.barrier_relax == math.inf and TrainConfig().env.barrier_relax == 5.0  # it predates the relaxation
+    assert cfg.env.barrier_relax == math.inf  # the paper's unrelaxed barrier
     summary = json.loads((PRETRAINED_RUN / "summary.json").read_text())
     assert summary["iterations"] == 220 and summary["final"]["command_vx_max"] > 1.0  # the range widened
     out = evaluate(WALK)["mjx"]

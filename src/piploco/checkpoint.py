@@ -58,7 +58,7 @@ def read_config(run_dir: str | Path) -> TrainConfig:
         if isinstance(saved.get("env"), dict):
             # Runs written before env.barrier_bounds existed trained with the URDF bounds.
             saved["env"].setdefault("barrier_bounds", "urdf")
-            # Runs written before session 54 trained with the barrier's pure exponentials.
+            # Runs written before session 54 trained with the barrier's pure exponentials (the default).
             saved["env"].setdefault("barrier_relax", float("inf"))
             # Runs written before session 52 scored every episode since the last curriculum check and
             # started every first episode at step 0.

@@ -330,13 +330,14 @@ class EnvConfig:
     """The barrier reward's joint bounds: 'data' (fitted from a trained policy's walking, as the barrier
     paper's code does; go1/barrier_bounds.json) or 'urdf' (the joint ranges around the nominal pose,
     piploco's bounds before session 10; a run directory whose config predates this field reads as 'urdf')."""
-    barrier_relax: float = 5.0
-    """The barrier's exponentials e^{B d} (d a joint's distance past a bound) continue linearly past
-    B d = this (``rewards.relaxed_exp``: C1, finite), i.e. 0.45 rad past a data bound, which walking
-    (the bounds' 0.5-99.5 percentiles) does not reach and exploration only rarely. ``inf`` is the
-    paper's pure exponential, under which a thigh 3 rad past its data bound (inside its URDF range)
-    gives e^33 ~ 2e14 and wrecks training (docs/env.md, "Barrier reward"). A run directory whose config
-    predates this field reads as inf."""
+    barrier_relax: float = float("inf")
+    """If finite, the barrier's exponentials e^{B d} (d a joint's distance past a bound) continue
+    linearly past B d = this (``rewards.relaxed_exp``: C1, finite); 5 is 0.45 rad past a data bound,
+    which walking (the bounds' 0.5-99.5 percentiles) does not reach and exploration only rarely. ``inf``
+    (default) is the paper's pure exponential, under which a thigh 3 rad past its data bound (inside its
+    URDF range) gives e^33 ~ 2e14: that wrecked a CPU run with ``solver_iterations=1`` (docs/env.md,
+    "Barrier reward"); 5 is advised with cheaper solves. The metric ``barrier_far`` counts the robot-steps
+    past B d = 5 either way."""
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
     commands: CommandConfig = field(default_factory=CommandConfig)
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)

@@ -35,7 +35,7 @@ from piploco.go1 import constants as C
 from piploco.go1 import control
 from piploco.go1 import obs as obs_lib
 from piploco.go1.model import go1_model
-from piploco.rewards import StepQuantities, barrier_exponent, compute_rewards
+from piploco.rewards import BARRIER_FAR, StepQuantities, barrier_exponent, compute_rewards
 
 # MJX prints "Failed to import warp: ..." and "Failed to import mujoco_warp: ..." on stdout when the
 # optional Warp backend is not installed. Piploco uses MJX's JAX backend only, so exactly those two
@@ -462,8 +462,9 @@ class Go1Env:
                 "episode/done": done.astype(jnp.float32),
                 "episode/fall": (terminated & ~bad).astype(jnp.float32),
                 "nan_resets": bad.astype(jnp.float32),
-                # Robots with a joint past the barrier's relaxation (env.barrier_relax) this step.
-                "barrier_relaxed": (barrier_exponent(quantities) > cfg.barrier_relax).astype(jnp.float32),
+                # Robots with a joint 0.45 rad past a barrier bound (B d > 5, where the exponential's
+                # e^5 = 148 grows fast and env.barrier_relax = 5 would relax it) this step.
+                "barrier_far": (barrier_exponent(quantities) > BARRIER_FAR).astype(jnp.float32),
                 "terrain_level": task.level.astype(jnp.float32),
                 "command_vx_max": task.vx_range[1],
                 "command_score_low": task.tracking_score[0],
@@ -597,7 +598,7 @@ class Go1Env:
             "episode/done",
             "episode/fall",
             "nan_resets",
-            "barrier_relaxed",
+            "barrier_far",
             "terrain_level",
             "command_vx_max",
             "command_score_low",

@@ -127,6 +127,9 @@ def barrier_phi(dq: jax.Array, bounds: str = "urdf", relax: float = float("inf")
     return BARRIER_A * (1 - up - down)
 
 
+BARRIER_FAR = 5.0  # B d past which `env.barrier_relax = 5` would relax: 0.45 rad beyond a bound
+
+
 def barrier_exponent(s: StepQuantities) -> jax.Array:
     """The largest exponent B d of the barrier's exponentials over the joints (d the distance past a
     bound; negative inside): past ``s.barrier_relax`` the relaxation acts."""
