@@ -161,7 +161,8 @@ def stubbed_gpu_script(tmp_path, script: str, env: dict, *args: str):
     bin_.mkdir(exist_ok=True)
     log = tmp_path / "calls.txt"
     log.write_text("")
-    (bin_ / "python3").write_text(f'#!/usr/bin/env bash\nprintf "%q " "$@" >> {log}; echo >> {log}\n')
+    # One write per call (O_APPEND): runs side by side (gpu_train.sh's RUNS) must not interleave their lines.
+    (bin_ / "python3").write_text(f'#!/usr/bin/env bash\nline=$(printf "%q " "$@")\necho "$line" >> {log}\n')
     (bin_ / "nvidia-smi").write_text("#!/usr/bin/env bash\necho stub\n")
     for f in bin_.iterdir():
         f.chmod(0o755)
