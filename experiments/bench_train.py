@@ -97,9 +97,15 @@ def config(envs: int, steps: int, variant: str, dynamics_stride: int = 1, solver
 
 
 def bench_piploco(
-    envs: int, steps: int, iterations: int, variant: str, repeats: int, dynamics_stride: int = 1, solver=None
+    envs: int,
+    steps: int,
+    iterations: int,
+    variant: str,
+    repeats: int,
+    dynamics_stride: int = 1,
+    solver_iterations: int | None = None,
 ):
-    cfg = config(envs, steps, variant, dynamics_stride, solver)
+    cfg = config(envs, steps, variant, dynamics_stride, solver_iterations)
     trainer = Trainer(cfg)
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
@@ -138,12 +144,12 @@ def peak_memory() -> dict:
     return {"process_peak_gib": None if peak is None else peak / 2**30}
 
 
-def bench_brax(envs: int, steps: int, iterations: int, solver=None) -> dict:
+def bench_brax(envs: int, steps: int, iterations: int, solver_iterations: int | None = None) -> dict:
     _shim_device_put()
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo
 
-    cfg = config(envs, steps, "none", 1, solver)
+    cfg = config(envs, steps, "none", 1, solver_iterations)
     p = cfg.ppo
     from piploco.env import Go1Env
 

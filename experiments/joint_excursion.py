@@ -19,14 +19,12 @@ import numpy as np
 
 from piploco.config import EnvConfig, TerrainConfig
 from piploco.env import Go1Env
-from piploco.go1 import constants as C
-from piploco.rewards import BARRIER_B, BARRIER_BOUNDS
+from piploco.rewards import barrier_exponent
 
 
 def excursion(iterations: int, std: float, robots: int, steps: int) -> dict:
     env = Go1Env(EnvConfig(terrain=TerrainConfig(kind="flat"), solver_iterations=iterations))
     lo, hi = env.mj_model.jnt_range[1:, 0], env.mj_model.jnt_range[1:, 1]
-    blo, bhi = (np.asarray(b) for b in BARRIER_BOUNDS["data"])
     reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
     state = reset(jax.random.split(jax.random.PRNGKey(0), robots))
     key = jax.random.PRNGKey(1)
@@ -36,8 +34,7 @@ def excursion(iterations: int, std: float, robots: int, steps: int) -> dict:
         state = step(state, std * jax.random.normal(k, (robots, env.action_size)))
         q = np.asarray(state.pipeline_state.qpos[:, 7:])
         past_range = max(past_range, float(np.max(np.maximum(q - hi, lo - q))))
-        dq = q - np.asarray(C.NOMINAL_Q)
-        exponent = max(exponent, float(np.max(BARRIER_B * np.maximum(dq - bhi, blo - dq))))
+        exponent = max(exponent, float(np.max(barrier_exponent(q, "data"))))
     return {
         "solver_iterations": iterations,
         "action_std": std,

@@ -464,7 +464,7 @@ class Go1Env:
                 "nan_resets": bad.astype(jnp.float32),
                 # Robots with a joint 0.45 rad past a barrier bound (B d > 5, where the exponential's
                 # e^5 = 148 grows fast and env.barrier_relax = 5 would relax it) this step.
-                "barrier_far": (barrier_exponent(quantities) > BARRIER_FAR).astype(jnp.float32),
+                "barrier_far": (barrier_exponent(kin["q"], cfg.barrier_bounds) > BARRIER_FAR).astype(jnp.float32),
                 "terrain_level": task.level.astype(jnp.float32),
                 "command_vx_max": task.vx_range[1],
                 "command_score_low": task.tracking_score[0],

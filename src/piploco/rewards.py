@@ -119,32 +119,36 @@ def relaxed_exp(x: jax.Array, relax: float = float("inf")) -> tuple[jax.Array, j
     return jnp.where(x <= relax, e, er * (1.0 + x - relax)), e
 
 
+def _barrier_exponents(dq: jax.Array, bounds: str) -> tuple[jax.Array, jax.Array]:
+    """The exponents B (q - h) and B (l - q) of the barrier's two exponentials per joint, q the deviation
+    from nominal (B d, d the distance past a bound; negative inside)."""
+    low, high = BARRIER_BOUNDS[bounds]
+    return BARRIER_B * (dq - high), BARRIER_B * (low - dq)
+
+
 def barrier_phi(dq: jax.Array, bounds: str = "urdf", relax: float = float("inf")) -> jax.Array:
     """phi(q) = A (1 - e^{B (q - h)} - e^{B (l - q)}) per joint, q the deviation from nominal (the
     exponentials relaxed past ``relax``: `relaxed_exp`)."""
-    low, high = BARRIER_BOUNDS[bounds]
-    up, down = relaxed_exp(BARRIER_B * (dq - high), relax)[0], relaxed_exp(BARRIER_B * (low - dq), relax)[0]
-    return BARRIER_A * (1 - up - down)
+    x_up, x_down = _barrier_exponents(dq, bounds)
+    return BARRIER_A * (1 - relaxed_exp(x_up, relax)[0] - relaxed_exp(x_down, relax)[0])
 
 
 BARRIER_FAR = 5.0  # B d past which `env.barrier_relax = 5` would relax: 0.45 rad beyond a bound
 
 
-def barrier_exponent(s: StepQuantities) -> jax.Array:
-    """The largest exponent B d of the barrier's exponentials over the joints (d the distance past a
-    bound; negative inside): past ``s.barrier_relax`` the relaxation acts."""
-    low, high = BARRIER_BOUNDS[s.barrier_bounds]
-    dq = s.q - NOMINAL_Q
-    return BARRIER_B * jnp.max(jnp.maximum(dq - high, low - dq))
+def barrier_exponent(q: jax.Array, bounds: str) -> jax.Array:
+    """The largest exponent B d of the barrier's exponentials over the joints (last axis) of joint
+    positions ``q``: past ``env.barrier_relax`` the relaxation acts."""
+    x_up, x_down = _barrier_exponents(q - NOMINAL_Q, bounds)
+    return jnp.max(jnp.maximum(x_up, x_down), -1)
 
 
 def _reward_barrier(s: StepQuantities) -> jax.Array:
-    low, high = BARRIER_BOUNDS[s.barrier_bounds]
-    dq = s.q - NOMINAL_Q
-    d_up = relaxed_exp(BARRIER_B * (dq - high), s.barrier_relax)[1]
-    d_down = relaxed_exp(BARRIER_B * (low - dq), s.barrier_relax)[1]
+    x_up, x_down = _barrier_exponents(s.q - NOMINAL_Q, s.barrier_bounds)
+    (e_up, d_up), (e_down, d_down) = relaxed_exp(x_up, s.barrier_relax), relaxed_exp(x_down, s.barrier_relax)
+    phi = BARRIER_A * (1 - e_up - e_down)
     dphi = BARRIER_A * BARRIER_B * (-d_up + d_down)
-    return jnp.sum(barrier_phi(dq, s.barrier_bounds, s.barrier_relax) + dphi * s.qd * 0.05)
+    return jnp.sum(phi + dphi * s.qd * 0.05)
 
 
 def _reward_collision(s: StepQuantities) -> jax.Array:
