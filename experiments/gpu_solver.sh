@@ -10,6 +10,12 @@
 # (the barrier relaxed in all three: with 1 iteration its pure exponential wrecked a CPU run, docs/env.md)
 # then, on any machine, for each returned NAME_policy.tgz:
 #   python -m piploco.evaluate RUN --num-envs 128 --seconds 10 --randomization off --sim2sim --sim2sim-episodes 8
+# Session 55 ran all of the above (experiments/results/s55_solver; docs/benchmarks.md "Session 55"): from
+# scratch, 100-140 iterations are too early to decide. The next A/B starts both arms from the bundled,
+# converged policy (two side by side, ~350 s on an H200; then evaluate each as above, and
+# `python experiments/solver_ab.py FOLDER` tabulates them):
+#   RUNS="ft4=nlm --init-from pretrained;ft1=nlm --init-from pretrained --env.solver-iterations 1" XC=0 \
+#     bash experiments/gpu_train.sh - --num-iterations 100 --time-limit-s 480 --env.barrier-relax 5
 # TRAIN_SOLVER: the training benchmark's Newton iterations (default 1); SOLVER_TRAIN_T its limit (s).
 # STRIDE=1 then also times NLM's dynamics stride 1 and 5 at the paper rollout (100 steps).
 # Usage (device machine): bash experiments/gpu_solver.sh

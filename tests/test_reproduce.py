@@ -9,6 +9,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import reproduce  # noqa: E402
+import solver_ab  # noqa: E402
 
 from .conftest import fast_compile_env  # noqa: E402
 
@@ -117,3 +118,28 @@ def test_table2_names_cut_cells_and_compares_them_at_equal_iterations():
     full = {k: r | {"iterations_done": 40} for k, r in results.items()}
     assert "Table II at iteration" not in reproduce.tables(full, protocol, [5], ["medium"])
     assert " it)" not in reproduce.tables(full, protocol, [5], ["medium"])
+
+
+def test_solver_ab_tabulates_each_run_with_its_evaluations(tmp_path):
+    def chunk(it, ret, level, fell):
+        return {"iteration": it, "episode/mean_return": ret, "terrain_level": level, "episode/mean_fall": fell}
+
+    def block(lin, its):
+        return {"lin_rmse": lin, "yaw_rmse": 0.1, "trunk_rate_rms": 0.5, "fall_rate": 0.25, "solver_iterations": its}
+
+    (tmp_path / "full_history.json").write_text(json.dumps([chunk(10, -1.0, 0.5, 0.9), chunk(20, 2.0, 0.25, 0.5)]))
+    (tmp_path / "full_summary.json").write_text(json.dumps({"steps_per_second_median": 1234.0}))
+    (tmp_path / "eval_full.json").write_text(json.dumps({"mjx": block(0.15, 4), "sim2sim": block(0.125, 100)}))
+    (tmp_path / "it1_history.json").write_text(json.dumps([chunk(10, -2.0, 0.0, 1.0)]))
+    (tmp_path / "eval_it1.json").write_text(json.dumps({"mjx": block(0.3, 1)}))
+    (tmp_path / "eval_it1_mjx4.json").write_text(json.dumps({"mjx": block(0.25, 4)}))
+    rows = solver_ab.table(solver_ab.load(tmp_path)).splitlines()
+    # The last chunk's figures; a run trained with 4 iterations shows its own solve in the 4-iteration column.
+    assert rows[2] == (
+        "| full | 4 | 20 | 1,234 | 2.00 | 0.25 | 0.50 | 0.150 / 0.100 / 0.500 / 25.0 % |"
+        " 0.150 / 0.100 / 0.500 / 25.0 % | 0.125 / 0.100 / 0.500 / 25.0 % |"
+    )
+    assert rows[3].startswith("| it1 | 1 | 10 | 0 | -2.00 | 0.00 | 1.00 | 0.300 / ")
+    assert "| 0.250 / 0.100 / 0.500 / 25.0 % |  |" in rows[3]
+    solver_ab.plot(solver_ab.load(tmp_path), tmp_path / "curves.png")
+    assert (tmp_path / "curves.png").stat().st_size > 0
