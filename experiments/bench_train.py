@@ -2,6 +2,7 @@
 
     python experiments/bench_train.py [--envs 4096] [--steps 24] [--iterations 10]
                                       [--variants none nlm] [--dynamics-stride 1 5] [--solver-iterations N]
+                                      [--model-dtype float32 bfloat16]
                                       [--no-brax] [--out FILE]
 
 Both train the same piploco `Go1Env` (paper preset: mixed terrain, randomization on) with the
@@ -13,7 +14,8 @@ analysis) and the process's device high-water mark after the row (brax runs firs
 peak is its own; a later row's includes the earlier ones'). brax's is its own ``training/sps`` of
 the last of three training epochs (the first includes compilation, the second may retrace), with
 evaluation off. Env steps per second = robots x steps x iterations / s. ``--dynamics-stride``: one
-row per ``model.dynamics_stride`` for each Dreamer variant (NLM / PLM / FLM), the same run.
+row per ``model.dynamics_stride`` for each Dreamer variant (NLM / PLM / FLM), the same run;
+``--model-dtype``: likewise one row per ``model.compute_dtype`` (the internal model's loss in bfloat16).
 brax runs the env under its own wrappers (EpisodeWrapper + AutoResetWrapper, which restores a
 cached first state), as a brax user would; piploco's trainer uses the env's own fresh-draw reset.
 
@@ -86,10 +88,17 @@ class BraxObs:
         return self._keep(self.env.step(state, action))  # the env's step never reads state.obs
 
 
-def config(envs: int, steps: int, variant: str, dynamics_stride: int = 1, solver_iterations: int | None = None):
+def config(
+    envs: int,
+    steps: int,
+    variant: str,
+    dynamics_stride: int = 1,
+    solver_iterations: int | None = None,
+    model_dtype: str = "float32",
+):
     cfg = PRESETS["paper"]
     ppo = dataclasses.replace(cfg.ppo, num_envs=envs, num_steps=steps)
-    model = dataclasses.replace(cfg.model, variant=variant, dynamics_stride=dynamics_stride)
+    model = dataclasses.replace(cfg.model, variant=variant, dynamics_stride=dynamics_stride, compute_dtype=model_dtype)
     env = cfg.env if solver_iterations is None else dataclasses.replace(cfg.env, solver_iterations=solver_iterations)
     cfg = dataclasses.replace(cfg, ppo=ppo, model=model, env=env)
     cfg.validate()
@@ -104,8 +113,9 @@ def bench_piploco(
     repeats: int,
     dynamics_stride: int = 1,
     solver_iterations: int | None = None,
+    model_dtype: str = "float32",
 ):
-    cfg = config(envs, steps, variant, dynamics_stride, solver_iterations)
+    cfg = config(envs, steps, variant, dynamics_stride, solver_iterations, model_dtype)
     trainer = Trainer(cfg)
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
@@ -127,6 +137,7 @@ def bench_piploco(
         "trainer": "piploco",
         "variant": variant,
         "dynamics_stride": dynamics_stride,
+        "model_dtype": model_dtype,
         "solver_iterations": cfg.env.solver_iterations,
         "steps_per_s": envs * steps * iterations / med,
         "median_chunk_s": med,
@@ -214,6 +225,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--variants", nargs="+", default=["none", "nlm"], choices=list(VARIANTS))
     ap.add_argument("--dynamics-stride", type=int, nargs="+", default=[1], help="model.dynamics_stride per row")
+    ap.add_argument("--model-dtype", nargs="+", default=["float32"], help="model.compute_dtype per row")
     ap.add_argument(
         "--solver-iterations",
         type=int,
@@ -226,7 +238,8 @@ def main() -> None:
     try:  # bad settings stop here in one line, before brax's minutes
         for v in args.variants:
             for stride in args.dynamics_stride:
-                config(args.envs, args.steps, v, stride, args.solver_iterations)
+                for dtype in args.model_dtype:
+                    config(args.envs, args.steps, v, stride, args.solver_iterations, dtype)
     except ConfigError as e:
         sys.exit(f"bench_train.py: {e}")
     dev = jax.devices()[0]
@@ -258,11 +271,14 @@ def main() -> None:
         save()
     for v in args.variants:
         for stride in args.dynamics_stride if v in DREAMERS else [1]:
-            rows.append(
-                bench_piploco(args.envs, args.steps, args.iterations, v, args.repeats, stride, args.solver_iterations)
-            )
-            print(json.dumps(rows[-1]), flush=True)
-            save()
+            for dtype in args.model_dtype if v != "none" else ["float32"]:
+                rows.append(
+                    bench_piploco(
+                        args.envs, args.steps, args.iterations, v, args.repeats, stride, args.solver_iterations, dtype
+                    )
+                )
+                print(json.dumps(rows[-1]), flush=True)
+                save()
     brax_sps = next((r["steps_per_s"] for r in rows if r["trainer"].startswith("brax")), float("nan"))
     gib = lambda x: "" if x is None else f"{x:.2f}"  # noqa: E731
     print(
@@ -271,6 +287,7 @@ def main() -> None:
     for r in rows:
         ratio = f"{r['steps_per_s'] / brax_sps:>7.2f}x" if math.isfinite(brax_sps) else f"{'-':>8}"  # --no-brax
         name = r["variant"] + (f"/s{r['dynamics_stride']}" if r.get("dynamics_stride", 1) != 1 else "")
+        name += "/bf16" if r.get("model_dtype") == "bfloat16" else ""
         print(
             f"{r['trainer']:>15} {name:>8} {r['steps_per_s']:>12,.0f} {ratio} "
             f"{gib(r.get('footprint_gib')):>12} {gib(r.get('process_peak_gib')):>17}"

@@ -107,6 +107,28 @@ def test_dynamics_stride_dreams_from_every_strided_start_only():
     assert abs(float(got["model/dynamics_loss"]) - float(im.loss(p, b)[1]["model/dynamics_loss"])) > 1e-6
 
 
+@pytest.mark.parametrize("variant", ["nlm", "plm"])
+def test_bfloat16_loss_is_mixed_precision_close_to_float32(variant):
+    """model.compute_dtype = 'bfloat16': the same losses within bfloat16's rounding (8 bits of mantissa),
+    gradients that point the same way, in float32 for the float32 weights, on the same batch."""
+    b = _batch(jax.random.PRNGKey(1))
+    im = _model(variant)
+    low = InternalModel(dataclasses.replace(im.cfg, compute_dtype="bfloat16"), OBS, A)
+    p = im.init(jax.random.PRNGKey(0))
+    (l32, m32), g32 = jax.value_and_grad(im.loss, has_aux=True)(p, b)
+    (l16, m16), g16 = jax.value_and_grad(low.loss, has_aux=True)(p, b)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(g16))
+    np.testing.assert_allclose(float(l16), float(l32), rtol=1e-2)
+    for name in ("model/dynamics_loss", "model/bc_error", "model/velocity_rmse"):
+        np.testing.assert_allclose(float(m16[name]), float(m32[name]), rtol=1e-2)
+    flat32, flat16 = (jnp.concatenate([x.ravel() for x in jax.tree.leaves(g)]) for g in (g32, g16))
+    cosine = float(flat32 @ flat16 / (jnp.linalg.norm(flat32) * jnp.linalg.norm(flat16)))
+    assert cosine > 0.999, cosine
+    assert float(jnp.max(jnp.abs(flat32 - flat16))) > 0  # it did compute in bfloat16
+    with pytest.raises(ValueError, match="compute_dtype"):
+        ModelConfig(compute_dtype="float16").validate()
+
+
 def test_sinkhorn_marginals():
     scores = jax.random.normal(jax.random.PRNGKey(0), (64, 8))
     q = sinkhorn(scores, 0.05, 50)

@@ -487,6 +487,11 @@ class ModelConfig:
     the rollout (1: from every step with a full horizon, T - H + 1 starts). The dreams from neighbouring
     starts overlap in all but one step; a stride of H still uses each transition about once, at one
     depth, for about 1/H of the cost (the TD-MPC family cited by the paper samples subsequences, not every start)."""
+    compute_dtype: str = "float32"
+    """The internal model's networks in its training loss: 'float32' or 'bfloat16' (mixed precision:
+    the weights cast down once per minibatch, each network's input cast down and its output back to
+    float32, so the dreamed states, residual updates, losses, gradients, Adam and the weights stay
+    float32). The rollout's dreams (what the actor sees) and the planner are unaffected."""
 
     @property
     def history_len(self) -> int:
@@ -503,6 +508,10 @@ class ModelConfig:
         require(self.sinkhorn_eps > 0 and self.sinkhorn_iters >= 1, "model sinkhorn eps > 0 and iters >= 1")
         require(self.max_grad_norm > 0 and self.swav_temperature > 0, "model grad norm and temperature must be > 0")
         require(self.dynamics_stride >= 1, f"model.dynamics_stride must be >= 1, got {self.dynamics_stride}")
+        require(
+            self.compute_dtype in ("float32", "bfloat16"),
+            f"model.compute_dtype: 'float32' or 'bfloat16', not {self.compute_dtype!r}",
+        )
 
 
 @dataclass(frozen=True)

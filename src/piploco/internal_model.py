@@ -227,10 +227,18 @@ class InternalModel:
         return jnp.concatenate([v_hat, self.encode(params, dreamed[::-1]), z])  # flm: future and past latents
 
     # ---- training losses ------------------------------------------------------------------------
+    def cast_networks(self, params, dtype) -> dict:
+        """``params`` with every network's weights in ``dtype`` (the SwAV prototypes stay as they are);
+        `_apply` then computes each network in that dtype and returns its input's."""
+        cast = lambda p: jax.tree.map(lambda x: x.astype(dtype), p)  # noqa: E731
+        return {k: cast(p) if k in self.nets else p for k, p in params.items()}
+
     def loss(self, params, batch: ModelBatch) -> tuple[jax.Array, dict[str, jax.Array]]:
         v = self.cfg.variant
         if v == "none":
             return jnp.zeros(()), {}
+        if self.cfg.compute_dtype != "float32":  # mixed precision: the gradient flows back through the cast
+            params = self.cast_networks(params, jnp.dtype(self.cfg.compute_dtype))
         T = batch.actions.shape[0]
         valid_next = 1.0 - batch.dones  # [T, B]: o_{t+1} continues o_t's episode
         metrics = {}
