@@ -105,17 +105,8 @@ def config(
     return cfg
 
 
-def bench_piploco(
-    envs: int,
-    steps: int,
-    iterations: int,
-    variant: str,
-    repeats: int,
-    dynamics_stride: int = 1,
-    solver_iterations: int | None = None,
-    model_dtype: str = "float32",
-):
-    cfg = config(envs, steps, variant, dynamics_stride, solver_iterations, model_dtype)
+def bench_piploco(cfg, iterations: int, repeats: int):
+    """piploco's trainer on ``cfg`` (a `config`): the median of ``repeats`` timed chunks."""
     trainer = Trainer(cfg)
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
@@ -135,11 +126,11 @@ def bench_piploco(
     footprint = compiled_footprint_bytes(chunk)
     return {
         "trainer": "piploco",
-        "variant": variant,
-        "dynamics_stride": dynamics_stride,
-        "model_dtype": model_dtype,
+        "variant": cfg.model.variant,
+        "dynamics_stride": cfg.model.dynamics_stride,
+        "model_dtype": cfg.model.compute_dtype,
         "solver_iterations": cfg.env.solver_iterations,
-        "steps_per_s": envs * steps * iterations / med,
+        "steps_per_s": cfg.ppo.num_envs * cfg.ppo.num_steps * iterations / med,
         "median_chunk_s": med,
         "warmup_s": warm,
         "footprint_gib": None if footprint is None else footprint / 2**30,
@@ -272,11 +263,8 @@ def main() -> None:
     for v in args.variants:
         for stride in args.dynamics_stride if v in DREAMERS else [1]:
             for dtype in args.model_dtype if v != "none" else ["float32"]:
-                rows.append(
-                    bench_piploco(
-                        args.envs, args.steps, args.iterations, v, args.repeats, stride, args.solver_iterations, dtype
-                    )
-                )
+                cfg = config(args.envs, args.steps, v, stride, args.solver_iterations, dtype)
+                rows.append(bench_piploco(cfg, args.iterations, args.repeats))
                 print(json.dumps(rows[-1]), flush=True)
                 save()
     brax_sps = next((r["steps_per_s"] for r in rows if r["trainer"].startswith("brax")), float("nan"))
