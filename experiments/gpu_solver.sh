@@ -12,7 +12,8 @@
 #   python -m piploco.evaluate RUN --num-envs 128 --seconds 10 --randomization off --sim2sim --sim2sim-episodes 8
 # Session 55 ran all of the above (experiments/results/s55_solver; docs/benchmarks.md "Session 55"): from
 # scratch, 100-140 iterations are too early to decide. The next A/B starts both arms from the bundled,
-# converged policy (two side by side, ~350 s on an H200; then evaluate each as above, and
+# converged policy (two side by side, ~350 s on an H200; then evaluate each as above but with
+# --sim2sim-episodes 32: 8 C episodes moved lin RMSE by 0.03-0.07 between evaluation seeds; and
 # `python experiments/solver_ab.py FOLDER` tabulates them):
 #   RUNS="ft4=nlm --init-from pretrained;ft1=nlm --init-from pretrained --env.solver-iterations 1" XC=0 \
 #     bash experiments/gpu_train.sh - --num-iterations 100 --time-limit-s 480 --env.barrier-relax 5
