@@ -30,10 +30,11 @@ for args in "--envs 8192 --terrain flat mixed --solver-iterations 4 --out $OUT/b
   $B $args 2>&1 | grep -v -i warp >> "$OUT/bench_env.log"; pack
 done
 grep -E "^==|^ +(feet|full) " "$OUT/bench_env.log"
+TS=${TRAIN_SOLVER:-1}
 timeout ${SOLVER_TRAIN_T:-230} python3 experiments/bench_train.py --envs 4096 --steps 24 --iterations 10 \
-  --variants none nlm --solver-iterations ${TRAIN_SOLVER:-1} --out "$OUT/bench_train_s${TRAIN_SOLVER:-1}.json" 2>&1 \
-  | grep -v -i warp > "$OUT/bench_train_s${TRAIN_SOLVER:-1}.log"
-tail -6 "$OUT/bench_train_s${TRAIN_SOLVER:-1}.log"; pack
+  --variants none nlm --solver-iterations "$TS" --out "$OUT/bench_train_s$TS.json" 2>&1 \
+  | grep -v -i warp > "$OUT/bench_train_s$TS.log"
+tail -6 "$OUT/bench_train_s$TS.log"; pack
 if [ "${STRIDE:-0}" = 1 ]; then
   timeout ${STRIDE_T:-170} python3 experiments/bench_train.py --envs 4096 --steps 100 --iterations 4 --variants nlm \
     --dynamics-stride 1 5 --no-brax --out "$OUT/bench_train_stride.json" 2>&1 | grep -v -i warp > "$OUT/bench_train_stride.log"
