@@ -2,7 +2,8 @@
 
     python experiments/bench_planner.py [--batches 1 64 256 1024 4096] [--precision default highest bfloat16]
                                         [--other-batches 1 4096] [--sweep] [--unroll] [--repeats 30]
-                                        [--max-fleet [--fleet-memory-gib G] [--fleet-step 256]] [--out FILE]
+                                        [--max-fleet [--fleet-memory-gib G] [--fleet-step 256]]
+                                        [--fused-batches 1 4096 [--fused-rows 16 64]] [--out FILE]
 
 One call plans for ``batch`` robots (``jax.vmap`` of `Planner.plan`) over the NLM Dreamer with the
 paper's [512, 256, 128] networks and Table I settings, under joint-limit, roll/pitch and command
@@ -16,7 +17,9 @@ library calls, loops) in the compiled program: the profile behind the batch-1 la
 ``--max-fleet`` finds the largest batch that fits in the device memory free at that point (XLA's
 compiled footprint, arguments + outputs + temporaries, is linear in the batch: two probes give the
 line, a third compile checks the batch it predicts) and times it; on a CPU, ``--fleet-memory-gib``
-gives the memory to fit.
+gives the memory to fit. ``--fused-batches`` times ``PlannerConfig(kernel='pallas')`` (the policy and
+the dynamics + reward networks as one fused Pallas kernel each per dreamed step, `piploco.fused_mlp`)
+at each ``--fused-rows`` tile, and first checks its first actions against XLA's at each precision.
 """
 
 from __future__ import annotations
@@ -34,10 +37,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from piploco.config import ModelConfig
+from piploco.deploy import model_fns
 from piploco.go1.obs import ObsLayout
 from piploco.internal_model import InternalModel
 from piploco.planner import (
-    ModelFns,
     Planner,
     PlannerConfig,
     command_bounds,
@@ -108,14 +111,13 @@ def matmul_rate(precision: str, n: int = 8192) -> float:
 def make(cfg: PlannerConfig, hidden=(512, 256, 128), heads: str = "stacked"):
     """The planner over a random NLM Dreamer; ``heads`` 'stacked': the dynamics and reward networks
     in one batched matmul per layer (`InternalModel.dynamics_reward`, what `deploy.dreamer_fns`
-    ships), 'separate': one network after the other."""
+    ships), 'separate': one network after the other (with ``cfg.kernel='pallas'`` the fused kernels
+    run either way)."""
     im = InternalModel(ModelConfig(variant="nlm", hidden=hidden), OBS, ACT)
     params = im.init(jax.random.PRNGKey(0))
     layout = ObsLayout()
     cons = [joint_position_limits(layout), roll_pitch_bounds(layout), command_bounds([-2, -2, -1], [2, 2, 1])]
-    fns = ModelFns(im.dynamics, im.reward, im.value, im.policy)
-    if heads == "stacked":
-        fns = fns._replace(prepare=im.stack_heads, dynamics_reward=im.dynamics_reward)
+    fns = model_fns(im, heads == "stacked", cfg.kernel_rows if cfg.kernel == "pallas" else None)
     planner = Planner(fns, ACT, cfg, cons, layout.set_command)
     sizes = {
         "dynamics": (OBS + ACT, *hidden, OBS),
@@ -166,6 +168,8 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
         "unroll": cfg.unroll,
         "precision": precision,
         "heads": heads,
+        "kernel": cfg.kernel,
+        "kernel_rows": cfg.kernel_rows,
         "median_ms": 1e3 * med,
         "p99_ms": 1e3 * float(np.percentile(t, 99)),
         "plans_per_s": batch / med,
@@ -222,6 +226,18 @@ def precision_error(cfg: PlannerConfig, precision: str, batch: int = 64) -> floa
     return float(jnp.max(jnp.abs(ref - got)))
 
 
+def kernel_error(cfg: PlannerConfig, precision: str, rows: int, batch: int = 64) -> float:
+    """Max |first action| difference between the fused-kernel (``kernel='pallas'``) and XLA plans at
+    ``precision``, same keys."""
+    cfg, matmul = _setting(cfg, precision)
+    first = []
+    for c in (cfg, dataclasses.replace(cfg, kernel="pallas", kernel_rows=rows)):
+        planner, params, _ = make(c)
+        with jax.default_matmul_precision(matmul):
+            first.append(batched_plan(planner)(params, *inputs(planner, batch))[0])
+    return float(jnp.max(jnp.abs(first[0] - first[1])))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 256, 1024, 4096])
@@ -240,6 +256,15 @@ def main() -> None:
         "A/B of the stacked heads; first precision)",
     )
     p.add_argument(
+        "--fused-batches",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also time these batches with kernel='pallas' (the fused MLP kernels; every --precision, every "
+        "--fused-rows)",
+    )
+    p.add_argument("--fused-rows", type=int, nargs="+", default=[16], help="kernel_rows of the --fused-batches rows")
+    p.add_argument(
         "--max-fleet", action="store_true", help="find and time the largest batch that fits (first precision)"
     )
     p.add_argument(
@@ -253,6 +278,8 @@ def main() -> None:
         p.error("--max-fleet on a device without memory_stats (the CPU) needs --fleet-memory-gib")
     if args.fleet_step < 1 or (args.fleet_memory_gib is not None and args.fleet_memory_gib <= 0):
         p.error("--fleet-step and --fleet-memory-gib must be positive")
+    if any(r < 16 or r & (r - 1) for r in args.fused_rows):
+        p.error(f"--fused-rows must be powers of two >= 16, got {args.fused_rows}")
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     base = PlannerConfig()
@@ -261,8 +288,11 @@ def main() -> None:
     errors = {}
     if not args.no_precision_error:
         errors = {prec: precision_error(base, prec) for prec in args.precision if prec != "highest"}
+    if args.fused_batches:  # the fused kernels against XLA's, same precision and keys
+        for prec in args.precision:
+            errors[f"pallas_vs_xla_{prec}"] = kernel_error(base, prec, args.fused_rows[0])
     if errors:
-        print("max |first action - float32 plan|: " + ", ".join(f"{k} {v:.2e}" for k, v in errors.items()))
+        print("max |first action - reference plan|: " + ", ".join(f"{k} {v:.2e}" for k, v in errors.items()))
     rows, fleet = [], None
 
     def save():  # after every row: a run cut short keeps what it measured
@@ -295,6 +325,11 @@ def main() -> None:
             )
     for b in args.separate_heads_batches:
         add(bench(base, b, args.precision[0], args.repeats, peaks[args.precision[0]], heads="separate"))
+    for prec in args.precision:
+        for tile in args.fused_rows:
+            fused = dataclasses.replace(base, kernel="pallas", kernel_rows=tile)
+            for b in args.fused_batches:
+                add(bench(fused, b, prec, args.repeats, peaks[prec]))
     if args.max_fleet:
         prec = args.precision[0]
         if args.fleet_memory_gib is not None:
@@ -319,7 +354,8 @@ def main() -> None:
     for r in rows:
         flags = (
             ("unrolled", r["unroll"]),
-            ("separate-heads", r["heads"] != "stacked"),
+            ("separate-heads", r["heads"] != "stacked" and r["kernel"] == "xla"),
+            (f"pallas rows {r['kernel_rows']}", r["kernel"] == "pallas"),
             ("largest fleet", "max_fleet" in r),
         )
         variant = " ".join(v for v, on in flags if on)

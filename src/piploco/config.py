@@ -721,9 +721,22 @@ class PlannerConfig:
     """The networks' weights and activations while planning: 'float32' or 'bfloat16' (the weights
     cast once per call; every network's input cast to it and its output back to float32, so the
     dreamed state, the residual dynamics update, returns and sampling stay float32)."""
+    kernel: str = "xla"
+    """How the dreams' networks run: 'xla' (default: XLA's matmul and elementwise kernels per layer) or
+    'pallas': the cloned policy and the dynamics + reward networks as one fused Pallas kernel each per
+    dreamed step (`piploco.fused_mlp`; Triton on a GPU, its slow interpreter elsewhere). Same plans up
+    to the matmuls' summation order."""
+    kernel_rows: int = 16
+    """With ``kernel='pallas'``: rows per kernel program (a power of two >= 16). 16 spreads one robot's
+    ~530 rows over ~34 SMs (latency); fleets read the weights fewer times with 64 or 128."""
 
     def validate(self) -> None:
         require(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
+        require(self.kernel in ("xla", "pallas"), f"planner.kernel: 'xla' or 'pallas', not {self.kernel!r}")
+        require(
+            self.kernel_rows >= 16 and self.kernel_rows & (self.kernel_rows - 1) == 0,
+            f"planner.kernel_rows must be a power of two >= 16, got {self.kernel_rows}",
+        )
         require(self.act in ("plan", "policy"), f"planner.act: 'plan' or 'policy', not {self.act!r}")
         require(
             self.governor_iterations >= 0, f"planner.governor_iterations must be >= 0, got {self.governor_iterations}"

@@ -15,6 +15,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from piploco import fused_mlp
 from piploco.config import ModelConfig
 from piploco.go1.obs import LIN_VEL_SCALE, ObsLayout
 from piploco.networks import MLP
@@ -178,6 +179,23 @@ class InternalModel:
                 h = jax.nn.elu(h)
         h = h.astype(feat.dtype)
         return feat[: self.obs_size] + h[0], h[1, 0]
+
+    def pack_fused(self, params) -> dict:
+        """``params`` plus ``"fused"``: the dynamics, reward and policy networks padded for
+        `fused_mlp` (dynamics and reward share one kernel), in their weights' dtype. The planner packs
+        once per call (``ModelFns.prepare``), outside its loops."""
+        dr = (fused_mlp.pack(params["dyn"]), fused_mlp.pack(params["rew"]))
+        return {**params, "fused": {"dyn_rew": dr, "pi": (fused_mlp.pack(params["pi"]),)}}
+
+    def dynamics_reward_rows(self, params, feat, action, rows: int = 16) -> tuple[jax.Array, jax.Array]:
+        """`dynamics` and `reward` of every row of feat [n, f] and action [n, A], through one fused
+        kernel (`pack_fused`'s params; ``rows`` per program)."""
+        d, r = fused_mlp.fused_mlp(jnp.concatenate([feat, action], -1), params["fused"]["dyn_rew"], rows)
+        return feat[:, : self.obs_size] + d, r[:, 0]
+
+    def policy_rows(self, params, feat, rows: int = 16) -> jax.Array:
+        """`policy` of every row of feat [n, f] through one fused kernel (`pack_fused`'s params)."""
+        return fused_mlp.fused_mlp(feat, params["fused"]["pi"], rows)[0]
 
     def value(self, params, feat) -> jax.Array:
         return self._apply(params, "val", feat)[0]

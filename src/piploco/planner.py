@@ -41,6 +41,10 @@ class ModelFns(NamedTuple):
     # (params, o, a) -> (o', r) on those params, used instead of dynamics and reward in the search.
     prepare: Callable | None = None
     dynamics_reward: Callable | None = None
+    # Optional, row-batched (``PlannerConfig.kernel='pallas'``): (params, o [n, obs]) -> a [n, A] and
+    # (params, o [n, obs], a [n, A]) -> (o' [n, obs], r [n]), one fused kernel each on ``prepare``'s params.
+    policy_rows: Callable | None = None
+    dynamics_reward_rows: Callable | None = None
 
 
 @struct.dataclass
@@ -186,6 +190,10 @@ class Planner:
             raise ConfigError(
                 f"planner.searched_actions {config.searched_actions} must index the {action_size} action dimensions"
             )
+        if config.kernel == "pallas" and (fns.policy_rows is None or fns.dynamics_reward_rows is None):
+            raise ConfigError(
+                "planner.kernel 'pallas' needs ModelFns' policy_rows and dynamics_reward_rows (make_planner has them)"
+            )
         self.fns, self.cfg, self.action_size = fns, config, action_size
         self.constraints = tuple(constraints)
         self.set_command = set_command or ObsLayout().set_command
@@ -284,7 +292,9 @@ class Planner:
         nus = jnp.concatenate([cmds, p_cmds])
         set_cmd = jax.vmap(self.set_command)
         policy = jax.vmap(self.fns.policy, in_axes=(None, 0))
-        if self.fns.dynamics_reward is not None:
+        if cfg.kernel == "pallas":  # one fused kernel per network stack and step
+            policy, dyn_rew = self.fns.policy_rows, self.fns.dynamics_reward_rows
+        elif self.fns.dynamics_reward is not None:
             dyn_rew = jax.vmap(self.fns.dynamics_reward, in_axes=(None, 0, 0))
         else:
             dynamics = jax.vmap(self.fns.dynamics, in_axes=(None, 0, 0))

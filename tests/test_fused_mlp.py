@@ -1,0 +1,112 @@
+"""The fused Pallas MLP (`piploco.fused_mlp`) against flax's MLP, and the planner on it against XLA's.
+
+On the CPU the kernel runs in Pallas' interpreter: these tests check its arithmetic (padding, blocks,
+ELU, several MLPs on one input, batching over robots) and that it lowers to a Triton kernel for a
+GPU (the lowering runs here; only Triton's own compile needs the GPU).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from piploco import fused_mlp as fm
+from piploco.config import ConfigError, ModelConfig, PlannerConfig
+from piploco.deploy import model_fns
+from piploco.go1.obs import ObsLayout
+from piploco.internal_model import InternalModel
+from piploco.networks import MLP
+from piploco.planner import Planner, joint_position_limits, roll_pitch_bounds
+
+from .conftest import fast_jit
+
+
+def _mlp(hidden, out, fin, seed):
+    net = MLP(hidden, out)
+    params = net.init(jax.random.PRNGKey(seed), jnp.zeros(fin))
+    # Nonzero biases, so that a bias read from the wrong block would show.
+    return net, jax.tree.map(lambda x: x + 0.05 * jnp.sign(x), params)
+
+
+def test_padded_widths_are_the_kernel_blocks():
+    assert [fm.padded(n) for n in (1, 12, 16, 17, 45, 57, 64, 65, 128, 200, 512)] == [
+        16, 16, 16, 32, 64, 64, 64, 128, 128, 256, 512,
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize("rows", [16, 32])
+def test_two_mlps_on_one_input_equal_flax_on_every_row(rows):
+    """Odd widths everywhere (input 13, hidden 80 and 33, outputs 5 and 1) and a row count that is no
+    multiple of the tile: every padding path, against flax's MLP at float32 matmul precision."""
+    (n1, p1), (n2, p2) = _mlp((80, 33), 5, 13, 0), _mlp((80, 33), 1, 13, 1)
+    x = jax.random.normal(jax.random.PRNGKey(2), (37, 13))
+    with jax.default_matmul_precision("highest"):
+        a, b = fm.fused_mlp(x, (fm.pack(p1), fm.pack(p2)), rows=rows)
+        np.testing.assert_allclose(a, n1.apply(p1, x), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(b, n2.apply(p2, x), rtol=1e-5, atol=1e-5)
+    assert a.shape == (37, 5) and b.shape == (37, 1) and float(jnp.std(b)) > 1e-3
+    assert [o.shape for o in fm.fused_mlp(x[:0], (fm.pack(p1),))] == [(0, 5)]
+
+
+def test_vmapped_over_robots_and_bfloat16_weights():
+    """vmap adds a grid axis (one robot per slice); bfloat16 weights compute each block in bfloat16
+    and accumulate in float32, close to float32."""
+    net, p = _mlp((64, 64), 7, 20, 3)
+    x = jax.random.normal(jax.random.PRNGKey(4), (3, 40, 20))
+    with jax.default_matmul_precision("highest"):
+        got = jax.vmap(lambda xi: fm.fused_mlp(xi, (fm.pack(p),))[0])(x)
+        np.testing.assert_allclose(got, net.apply(p, x), rtol=1e-5, atol=1e-5)
+    half = fm.fused_mlp(x[0], (fm.pack(p, jnp.bfloat16),))[0]
+    assert half.dtype == jnp.float32
+    err = float(jnp.max(jnp.abs(half - got[0])) / jnp.max(jnp.abs(got[0])))
+    assert 0 < err < 0.03
+
+
+def test_bad_inputs_are_refused():
+    _, p = _mlp((32,), 4, 10, 0)
+    with pytest.raises(ValueError, match="power of two"):
+        fm.fused_mlp(jnp.zeros((4, 10)), (fm.pack(p),), rows=24)
+    with pytest.raises(ValueError, match="input width 30"):
+        fm.fused_mlp(jnp.zeros((4, 30)), (fm.pack(p),))
+    with pytest.raises(ConfigError, match="planner.kernel"):
+        PlannerConfig(kernel="cuda").validate()
+    with pytest.raises(ConfigError, match="kernel_rows"):
+        PlannerConfig(kernel="pallas", kernel_rows=8).validate()
+
+
+def test_lowers_to_one_triton_kernel_for_a_gpu():
+    """The paper's [512, 256, 128] dynamics + reward networks lower, for CUDA, to one Triton call
+    over 544 / 16 = 34 programs: every op in the kernel body has a Triton lowering."""
+    (_, p1), (_, p2) = _mlp((512, 256, 128), 45, 57, 0), _mlp((512, 256, 128), 1, 57, 1)
+    f = jax.jit(lambda x: fm.fused_mlp(x, (fm.pack(p1), fm.pack(p2)), interpret=False))
+    text = f.trace(jnp.zeros((530, 57))).lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count("xla.gpu.triton") == 1 and "grid_x = 34" in text
+
+
+def test_planner_on_the_fused_kernels_plans_as_xla_does():
+    """``kernel='pallas'`` (dynamics + reward and the cloned policy as fused kernels in the search and
+    the final comparison) gives XLA's plan, returns and dreams, one robot and a vmapped pair."""
+    im = InternalModel(ModelConfig(variant="nlm", hidden=(64, 32)), 45, 12)
+    params = jax.tree.map(lambda x: x + 0.05 * jnp.sign(x), im.init(jax.random.PRNGKey(0)))
+    layout = ObsLayout()
+    cons = [joint_position_limits(layout), roll_pitch_bounds(layout)]
+    cfg = PlannerConfig(horizon=4, iterations=2, num_samples=40, num_policy_samples=6, num_elites=8)
+    out = []
+    for kernel in ("xla", "pallas"):
+        c = PlannerConfig(**{**cfg.__dict__, "kernel": kernel})
+        pl = Planner(model_fns(im, fused_rows=16 if kernel == "pallas" else None), 12, c, cons, layout.set_command)
+        st = jax.tree.map(lambda x: jnp.stack([x, x]), pl.init_state())
+        obs = jnp.zeros((2, 45)).at[:, 8].set(-1.0).at[1, 0].set(0.3)
+        keys = jax.random.split(jax.random.PRNGKey(2), 2)
+        plan = fast_jit(jax.vmap(pl.plan, in_axes=(None, 0, 0, None, 0)))
+        with jax.default_matmul_precision("highest"):
+            out.append(plan(params, st, obs, jnp.array([1.0, 0.3, 0.2]), keys))
+    (a0, c0, _, i0), (a1, c1, _, i1) = out
+    np.testing.assert_allclose(a0, a1, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(c0, c1, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(i0["return"], i1["return"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(i0["dream"], i1["dream"], rtol=1e-4, atol=1e-4)
+    with pytest.raises(ConfigError, match="policy_rows"):
+        Planner(model_fns(im), 12, PlannerConfig(kernel="pallas"), cons, layout.set_command)
