@@ -264,6 +264,7 @@ def main() -> None:
         "--fused-rows)",
     )
     p.add_argument("--fused-rows", type=int, nargs="+", default=[16], help="kernel_rows of the --fused-batches rows")
+    p.add_argument("--fused-unroll", action="store_true", help="also time kernel='pallas' unrolled at batch 1")
     p.add_argument(
         "--max-fleet", action="store_true", help="find and time the largest batch that fits (first precision)"
     )
@@ -288,7 +289,7 @@ def main() -> None:
     errors = {}
     if not args.no_precision_error:
         errors = {prec: precision_error(base, prec) for prec in args.precision if prec != "highest"}
-    if args.fused_batches:  # the fused kernels against XLA's, same precision and keys
+    if args.fused_batches or args.fused_unroll:  # the fused kernels against XLA's, same precision and keys
         for prec in args.precision:
             errors[f"pallas_vs_xla_{prec}"] = kernel_error(base, prec, args.fused_rows[0])
     if errors:
@@ -330,6 +331,9 @@ def main() -> None:
             fused = dataclasses.replace(base, kernel="pallas", kernel_rows=tile)
             for b in args.fused_batches:
                 add(bench(fused, b, prec, args.repeats, peaks[prec]))
+    if args.fused_unroll:
+        fused = dataclasses.replace(base, kernel="pallas", kernel_rows=args.fused_rows[0], unroll=True)
+        add(bench(fused, 1, args.precision[0], args.repeats, peaks[args.precision[0]]))
     if args.max_fleet:
         prec = args.precision[0]
         if args.fleet_memory_gib is not None:

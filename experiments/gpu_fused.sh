@@ -11,6 +11,6 @@ timeout ${FUSED_T:-150} python3 experiments/bench_fused_mlp.py ${FUSED_ARGS:---r
   --out "$OUT/bench_fused_mlp.json" 2>&1 | grep -v -i warp > "$OUT/bench_fused_mlp.log"
 tail -16 "$OUT/bench_fused_mlp.log"; pack
 XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 timeout ${PLANNER_T:-300} python3 experiments/bench_planner.py ${PLANNER_ARGS:---batches 1 256 1024 \
-  --precision default bfloat16 --fused-batches 1 256 1024 --fused-rows 16 64 --no-precision-error} --repeats 20 \
+  --precision default bfloat16 --fused-batches 1 256 1024 --fused-rows 16 64 --fused-unroll --no-precision-error} --repeats 20 \
   --out "$OUT/bench_planner_fused.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner_fused.log"
 tail -24 "$OUT/bench_planner_fused.log"; pack
