@@ -1,17 +1,19 @@
-"""The fused MLP kernel alone against XLA: the planner's per-step networks on its per-step rows.
+"""The fused MLP kernels alone against XLA: the planner's dreamed step, 60 dependent steps in a row.
 
-    python experiments/bench_fused_mlp.py [--rows 544 139264] [--tiles 16 64 128] [--dtypes float32 bfloat16]
-                                          [--repeats 50] [--out FILE]
+    python experiments/bench_fused_mlp.py [--robots 1 256] [--tiles 16 32 64] [--dtypes float32 bfloat16]
+                                          [--steps 60] [--repeats 20] [--out FILE]
 
-One dreamed step of one robot's planner runs the dynamics + reward networks ([512, 256, 128], input
-o_t + a_t = 57) on M + M_pi = 530 rows (544 padded) and the cloned policy (input 45, output 12) on
-M_pi = 30; a fleet of 256 robots is 256 x 544 = 139,264 rows. For each row count and dtype this
-times XLA (`InternalModel.dynamics_reward` on stacked heads, and `policy`, vmapped over the rows:
-what the planner's default ``kernel='xla'`` runs) against `fused_mlp` at each ``--tiles`` rows per
-program, and gives the largest difference from XLA's output at the same precision. Random weights
-(the cost does not depend on them); every function warmed up twice; medians of ``--repeats`` calls
-each ending in ``block_until_ready``. On a CPU the fused kernel runs in Pallas' interpreter: only its
-arithmetic means anything there.
+One dreamed step of one robot's planner runs the cloned policy ([512, 256, 128], o_t -> a_t) on its
+M_pi = 30 policy rows and then the dynamics + reward networks (o_t + a_t -> o_t+1, r) on all
+M + M_pi = 530 rows; a plan at Table I settings is 60 such steps one after the other (N = 6
+iterations x H = 10). This times exactly that chain, ``--steps`` steps in one jitted `lax.scan`
+(vmapped over ``--robots``), with XLA's kernels (`InternalModel.policy` and `dynamics_reward` on
+stacked heads, vmapped over the rows: the planner's default ``kernel='xla'``) against the fused
+kernels (`policy_rows`, `dynamics_reward_rows`: ``kernel='pallas'``) at each ``--tiles`` rows per
+program, and gives the largest difference of the last step's state from XLA's. Random weights (the
+cost does not depend on them); warmed up twice; medians of ``--repeats`` calls, each ending in
+``block_until_ready``. On a CPU the fused kernel runs in Pallas' interpreter: only its arithmetic
+means anything there.
 """
 
 from __future__ import annotations
@@ -28,64 +30,72 @@ from bench_planner import timed
 from piploco.config import ModelConfig
 from piploco.internal_model import InternalModel
 
-OBS, ACT = 45, 12
+OBS, ACT, M, P = 45, 12, 500, 30
+
+
+def chain(policy, dyn_rew, steps: int):
+    """(params, o [M + P, obs], a [M, A]) -> o after ``steps`` dreamed steps (the planner's step)."""
+
+    def run(params, o, a_given):
+        def step(o, _):
+            a = jnp.concatenate([a_given, jnp.clip(policy(params, o[M:]), -10.0, 10.0)])
+            o_next, r = dyn_rew(params, o, a)
+            return 0.5 * o_next + 0.01 * r[:, None], None
+
+        return jax.lax.scan(step, o, None, length=steps)[0]
+
+    return run
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--rows", type=int, nargs="+", default=[544, 139264])
-    p.add_argument("--tiles", type=int, nargs="+", default=[16, 64, 128])
+    p.add_argument("--robots", type=int, nargs="+", default=[1, 256])
+    p.add_argument("--tiles", type=int, nargs="+", default=[16, 32, 64])
     p.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"], choices=["float32", "bfloat16"])
-    p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--out", default=None)
     args = p.parse_args()
-    if any(t < 16 or t & (t - 1) for t in args.tiles) or min(args.rows) < 1:
-        p.error("--tiles must be powers of two >= 16 and --rows positive")
+    if any(t < 16 or t & (t - 1) for t in args.tiles) or min(args.robots) < 1 or args.steps < 1:
+        p.error("--tiles must be powers of two >= 16, --robots and --steps positive")
     im = InternalModel(ModelConfig(variant="nlm", hidden=(512, 256, 128)), OBS, ACT)
     params = im.init(jax.random.PRNGKey(0))
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     out = {"device": dev.device_kind, "jax": jax.__version__, "command": " ".join(["python", *sys.argv]), "rows": []}
+    xla = chain(jax.vmap(im.policy, in_axes=(None, 0)), jax.vmap(im.dynamics_reward, in_axes=(None, 0, 0)), args.steps)
     for dtype in args.dtypes:
         cast = jax.tree.map(lambda x, d=dtype: x.astype(d), params)
         stacked, packed = jax.jit(im.stack_heads)(cast), jax.jit(im.pack_fused)(cast)  # once per plan call
-        xla_dr = jax.jit(lambda p, o, a: jax.vmap(im.dynamics_reward, in_axes=(None, 0, 0))(p, o, a))
-        xla_pi = jax.jit(lambda p, o: jax.vmap(im.policy, in_axes=(None, 0))(p, o))
-        for n in args.rows:
-            k = jax.random.split(jax.random.PRNGKey(n), 2)
-            o, a = jax.random.normal(k[0], (n, OBS)), jax.random.normal(k[1], (n, ACT))
-            n_pi = max(16, n * 30 // 544)  # the policy rows that go with n dynamics rows
-            ref_dr, ref_pi = xla_dr(stacked, o, a), xla_pi(cast, o[:n_pi])
-            t_dr = float(np.median(timed(xla_dr, stacked, o, a, repeats=args.repeats)))
-            t_pi = float(np.median(timed(xla_pi, cast, o[:n_pi], repeats=args.repeats)))
-            row = {"dtype": dtype, "rows": n, "policy_rows": n_pi, "kernel": "xla", "dyn_rew_us": 1e6 * t_dr}
-            row["policy_us"] = 1e6 * t_pi
-            out["rows"].append(row)
-            print(json.dumps(row), flush=True)
+        for robots in args.robots:
+            k = jax.random.split(jax.random.PRNGKey(robots), 2)
+            o, a = 0.3 * jax.random.normal(k[0], (robots, M + P, OBS)), jax.random.normal(k[1], (robots, M, ACT))
+            f = jax.jit(jax.vmap(xla, in_axes=(None, 0, 0)))
+            ref = f(stacked, o, a)
+            t = float(np.median(timed(f, stacked, o, a, repeats=args.repeats)))
+            variants = [("xla", None, t, 0.0)]
             for tile in args.tiles:
-                f_dr = jax.jit(lambda p, o, a, t=tile: im.dynamics_reward_rows(p, o, a, rows=t))
-                f_pi = jax.jit(lambda p, o, t=tile: im.policy_rows(p, o, rows=t))
-                got_dr, got_pi = f_dr(packed, o, a), f_pi(packed, o[:n_pi])
-                err = max(
-                    float(jnp.max(jnp.abs(got_dr[0] - ref_dr[0]))),
-                    float(jnp.max(jnp.abs(got_dr[1] - ref_dr[1]))),
-                    float(jnp.max(jnp.abs(got_pi - ref_pi))),
+                fused = chain(
+                    lambda p, x, t=tile: im.policy_rows(p, x, rows=t),
+                    lambda p, x, y, t=tile: im.dynamics_reward_rows(p, x, y, rows=t),
+                    args.steps,
                 )
-                row = {"dtype": dtype, "rows": n, "policy_rows": n_pi, "kernel": "pallas", "tile": tile}
-                row["dyn_rew_us"] = 1e6 * float(np.median(timed(f_dr, packed, o, a, repeats=args.repeats)))
-                row["policy_us"] = 1e6 * float(np.median(timed(f_pi, packed, o[:n_pi], repeats=args.repeats)))
-                row["max_abs_diff_vs_xla"] = err
+                g = jax.jit(jax.vmap(fused, in_axes=(None, 0, 0)))
+                err = float(jnp.max(jnp.abs(g(packed, o, a) - ref)))
+                variants.append(("pallas", tile, float(np.median(timed(g, packed, o, a, repeats=args.repeats))), err))
+            for kernel, tile, t, err in variants:
+                row = {"dtype": dtype, "robots": robots, "kernel": kernel, "tile": tile, "median_ms": 1e3 * t}
+                row.update(us_per_step=1e6 * t / args.steps, max_abs_diff_vs_xla=err)
                 out["rows"].append(row)
                 print(json.dumps(row), flush=True)
             if args.out:
-                with open(args.out, "w") as f:
-                    json.dump(out, f, indent=2)
-    print(f"\n{'dtype':>9} {'rows':>7} {'kernel':>7} {'tile':>5} {'dyn+rew us':>11} {'policy us':>10} {'max diff':>9}")
+                with open(args.out, "w") as fh:
+                    json.dump(out, fh, indent=2)
+    print(f"\n{'dtype':>9} {'robots':>6} {'kernel':>7} {'tile':>5} {'ms':>9} {'us/step':>9} {'max diff':>9}")
     for r in out["rows"]:
-        diff = f"{r['max_abs_diff_vs_xla']:.1e}" if "tile" in r else ""
         print(
-            f"{r['dtype']:>9} {r['rows']:>7} {r['kernel']:>7} {r.get('tile', ''):>5} {r['dyn_rew_us']:>11.1f} "
-            f"{r['policy_us']:>10.1f} {diff:>9}"
+            f"{r['dtype']:>9} {r['robots']:>6} {r['kernel']:>7} {r['tile'] or '':>5} {r['median_ms']:>9.3f} "
+            f"{r['us_per_step']:>9.1f} {r['max_abs_diff_vs_xla']:>9.1e}"
         )
 
 

@@ -1,24 +1,27 @@
 """Fused MLP stacks: every layer of one or more ELU MLPs on the same input in one Pallas kernel.
 
-XLA runs an MLP as one matmul kernel per layer plus elementwise kernels, and writes every hidden
-activation to device memory and reads it back. `fused_mlp` keeps a tile of rows on chip through
-all the layers: one kernel launch per call, the weights read from cache, the activations never
-leaving the SM. It is what the planner's ``kernel='pallas'`` uses for the Dreamer's dynamics + reward
-networks (one kernel for both: they share the input) and the cloned policy, the per-step work of the
-dreams (issue 15: fewer, larger kernels per dependent model step).
+XLA runs an MLP as one matmul kernel per layer plus elementwise kernels. `fused_mlp` runs every
+layer of every MLP given for a tile of rows in one program: one kernel launch per call instead of
+about two per layer, which is what bounds the planner's single robot (issue 15: fewer, larger kernels
+per dependent model step). It is what the planner's ``kernel='pallas'`` uses for the Dreamer's
+dynamics + reward networks (one kernel for both: they share the input) and the cloned policy.
 
 `pack` pads a flax `networks.MLP`'s Dense layers once (per plan call, outside the loops) to the
 kernel's blocks: every width to a multiple of `CHUNK` (64) or, below it, to a power of two >= 16 (the
 Triton matmul's smallest side). Padded input columns meet zero weight rows, padded hidden units are
 ELU(0) = 0, padded output columns are cut off, so the result is the MLP's exactly (up to the matmul's
-summation order). Each layer is computed as CHUNK x CHUNK blocks: a layer's output blocks are the next
-layer's input blocks, so no activation is ever sliced or concatenated in registers.
+summation order). Each layer is a loop over CHUNK-wide column blocks of its output, each a loop over
+the input's blocks (one dot per layer in the compiled kernel, whose weight loads Triton pipelines);
+a layer's output for the tile goes to a scratch output in the weights' dtype (a few tens of KiB per
+program, cache-resident) that the next layer reads after a barrier.
 
 On a GPU the kernel compiles through Triton; elsewhere (CPU) it runs in Pallas' interpreter, slowly:
 the CPU path exists to test it against the XLA MLP (tests/test_fused_mlp.py), not to plan with.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -34,11 +37,6 @@ def padded(n: int) -> int:
     if n > CHUNK:
         return -(-n // CHUNK) * CHUNK
     return max(16, 1 << (n - 1).bit_length())
-
-
-def _blocks(n: int) -> list[tuple[int, int]]:
-    """(start, size) of the blocks of a padded width."""
-    return [(s, min(CHUNK, n - s)) for s in range(0, n, CHUNK)]
 
 
 @struct.dataclass
@@ -68,38 +66,66 @@ def _elu(x):
     return jnp.where(x > 0, x, jnp.exp(jnp.minimum(x, 0.0)) - 1.0)
 
 
-def _kernel(shapes, x_ref, *refs):
-    """One tile of rows through every MLP: ``shapes`` = per MLP, the padded widths (in, h1, ..., out)."""
-    n_w = sum(2 * (len(s) - 1) for s in shapes)
-    w_refs, o_refs = refs[:n_w], refs[n_w:]
-    x_blocks = [x_ref[:, pl.ds(s, c)] for s, c in _blocks(shapes[0][0])]
-    at = 0
-    for widths, o_ref in zip(shapes, o_refs):
-        h = x_blocks
-        for layer in range(len(widths) - 1):
-            w_ref, b_ref = w_refs[at], w_refs[at + 1]
+def _chunk(width: int) -> int:
+    """The block side along a padded width: `CHUNK`, or the whole width below it."""
+    return min(CHUNK, width)
+
+
+def _layer(in_ref, w_ref, b_ref, out_ref, act: bool) -> None:
+    """out = act(in @ w + b) for one tile of rows, block by block: a loop over the output's column
+    blocks, each a loop over the input's (scf.for loops: Triton compiles one dot per layer, not one
+    per block, and pipelines the weight loads)."""
+    (rows, k_w), n_w = in_ref.shape, w_ref.shape[1]
+    kc, nc = _chunk(k_w), _chunk(n_w)
+
+    def column(j, carry):
+        cols = pl.ds(pl.multiple_of(j * nc, nc), nc)
+
+        def add_block(k, acc):
+            ks = pl.ds(pl.multiple_of(k * kc, kc), kc)
+            w = w_ref[ks, cols]
+            return acc + jnp.dot(in_ref[:, ks].astype(w.dtype), w, preferred_element_type=jnp.float32)
+
+        acc = jax.lax.fori_loop(0, k_w // kc, add_block, jnp.zeros((rows, nc), jnp.float32) + b_ref[:, cols])
+        out_ref[:, cols] = (_elu(acc) if act else acc).astype(out_ref.dtype)
+        return carry
+
+    jax.lax.fori_loop(0, n_w // nc, column, 0)
+
+
+def _kernel(depths, barrier, x_ref, *refs):
+    """One tile of rows through every MLP (``depths``: their layer counts). ``refs``: every MLP's
+    (kernel, bias) refs, then their outputs, then their hidden activations (per MLP and hidden layer:
+    this tile's rows, written by one layer and read by the next after a barrier)."""
+    n_w, n_out = 2 * sum(depths), len(depths)
+    w_refs, o_refs, h_refs = refs[:n_w], refs[n_w : n_w + n_out], refs[n_w + n_out :]
+    at = hid = 0
+    for depth, o_ref in zip(depths, o_refs):
+        src = x_ref
+        for layer in range(depth):
+            last = layer == depth - 1
+            dst = o_ref if last else h_refs[hid]
+            _layer(src, w_refs[at], w_refs[at + 1], dst, act=not last)
             at += 2
-            last = layer == len(widths) - 2
-            out = []
-            for ns, nc in _blocks(widths[layer + 1]):
-                acc = jnp.zeros((h[0].shape[0], nc), jnp.float32) + b_ref[:, pl.ds(ns, nc)]
-                for (ks, kc), hk in zip(_blocks(widths[layer]), h):
-                    w = w_ref[pl.ds(ks, kc), pl.ds(ns, nc)]
-                    acc = acc + jnp.dot(hk.astype(w.dtype), w, preferred_element_type=jnp.float32)
-                out.append(acc if last else _elu(acc))
-            h = out
-        for (ns, nc), hn in zip(_blocks(widths[-1]), h):
-            o_ref[:, pl.ds(ns, nc)] = hn.astype(o_ref.dtype)
+            if not last:
+                hid += 1
+                barrier()  # the layer's stores seen by every thread of the program before the next reads
+            src = dst
 
 
 def fused_mlp(
-    x: jax.Array, mlps: tuple[Packed, ...], rows: int = 16, num_warps: int | None = None, interpret: bool | None = None
+    x: jax.Array,
+    mlps: tuple[Packed, ...],
+    rows: int = 16,
+    num_warps: int | None = None,
+    num_stages: int = 3,
+    interpret: bool | None = None,
 ) -> tuple[jax.Array, ...]:
     """Every MLP in ``mlps`` (`pack`'s, same input width) on ``x`` [n, in] in one kernel: their outputs
     [n, out_i], in x's dtype. ``rows``: the tile of rows per program (a power of two >= 16); one
     robot's planner has ~530 rows a step, so 16 spreads them over ~34 of the GPU's SMs.
-    ``num_warps``: Triton's per program (default rows / 8 within 4..16, so that a program's live
-    activations, up to rows x 512 float32, stay near 128 registers a thread).
+    ``num_warps`` (default rows / 16 within 4..8) and ``num_stages`` (the weight-load pipeline's
+    depth): Triton's, per program.
     ``interpret``: Pallas' interpreter instead of Triton (default: off a GPU)."""
     if rows < 16 or rows & (rows - 1):
         raise ValueError(f"fused_mlp rows must be a power of two >= 16, got {rows}")
@@ -112,21 +138,26 @@ def fused_mlp(
     n_p = -(-n // rows) * rows
     xp = jnp.pad(x, ((0, n_p - n), (0, shapes[0][0] - fin)))
     weights = [a for m in mlps for layer in m.layers for a in layer]
+    # Hidden activations in the weights' dtype: the next layer casts its input to it anyway.
+    hidden = [jax.ShapeDtypeStruct((n_p, k.shape[1]), k.dtype) for m in mlps for k, _ in m.layers[:-1]]
     full = lambda a: pl.BlockSpec(a.shape, lambda i: (0, 0))  # noqa: E731
+    tile = lambda a: pl.BlockSpec((rows, a.shape[1]), lambda i: (i, 0))  # noqa: E731
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
-    kw = {}
+    kw, barrier = {}, lambda: None  # the interpreter runs a program's ops in order
     if not interpret:
         from jax.experimental.pallas import triton as plt
 
-        warps = num_warps or max(4, min(16, rows // 8))
-        kw["compiler_params"] = plt.CompilerParams(num_warps=warps, num_stages=1)
+        warps = num_warps or max(4, min(8, rows // 16))
+        kw["compiler_params"] = plt.CompilerParams(num_warps=warps, num_stages=num_stages)
+        barrier = plt.debug_barrier
+    outputs = [jax.ShapeDtypeStruct((n_p, s[-1]), x.dtype) for s in shapes]
     outs = pl.pallas_call(
-        lambda *refs: _kernel(shapes, *refs),
-        out_shape=tuple(jax.ShapeDtypeStruct((n_p, s[-1]), x.dtype) for s in shapes),
+        functools.partial(_kernel, tuple(len(m.layers) for m in mlps), barrier),
+        out_shape=(*outputs, *hidden),
         grid=(n_p // rows,),
-        in_specs=[pl.BlockSpec((rows, shapes[0][0]), lambda i: (i, 0)), *(full(a) for a in weights)],
-        out_specs=tuple(pl.BlockSpec((rows, s[-1]), lambda i: (i, 0)) for s in shapes),
+        in_specs=[tile(xp), *(full(a) for a in weights)],
+        out_specs=tuple(tile(a) for a in (*outputs, *hidden)),
         interpret=interpret,
         **kw,
     )(xp, *weights)
