@@ -20,6 +20,7 @@ LAYERS = {
         "piploco.go1.control",
         "piploco.terrain",
         "piploco.networks",
+        "piploco.fused_mlp",
         "piploco.rewards",
         "piploco.render",
         "piploco.parallel",
