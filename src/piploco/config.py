@@ -728,7 +728,8 @@ class PlannerConfig:
     to the matmuls' summation order."""
     kernel_rows: int = 16
     """With ``kernel='pallas'``: rows per kernel program (a power of two >= 16). 16 spreads one robot's
-    ~530 rows over ~34 SMs (latency); fleets read the weights fewer times with 64 or 128."""
+    ~530 rows over ~34 programs (SMs); a larger tile reads the weights fewer times per row (for fleets;
+    which tile is fastest is not measured yet)."""
 
     def validate(self) -> None:
         require(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
