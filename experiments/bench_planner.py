@@ -117,7 +117,7 @@ def make(cfg: PlannerConfig, hidden=(512, 256, 128), heads: str = "stacked"):
     params = im.init(jax.random.PRNGKey(0))
     layout = ObsLayout()
     cons = [joint_position_limits(layout), roll_pitch_bounds(layout), command_bounds([-2, -2, -1], [2, 2, 1])]
-    fns = model_fns(im, heads == "stacked", cfg.kernel_rows if cfg.kernel == "pallas" else None)
+    fns = model_fns(im, heads == "stacked", cfg.fused_rows)
     planner = Planner(fns, ACT, cfg, cons, layout.set_command)
     sizes = {
         "dynamics": (OBS + ACT, *hidden, OBS),
@@ -213,29 +213,26 @@ def largest_fleet(cfg: PlannerConfig, precision: str, free_bytes: float, step: i
     }
 
 
+def first_actions(cfg: PlannerConfig, matmul: str, batch: int = 64) -> jax.Array:
+    """The first actions [batch, A] of `make`'s planner (its random model is the same for every cfg) on
+    `inputs`, at jax matmul precision ``matmul``."""
+    planner, params, _ = make(cfg)
+    with jax.default_matmul_precision(matmul):
+        return batched_plan(planner)(params, *inputs(planner, batch))[0]
+
+
 def precision_error(cfg: PlannerConfig, precision: str, batch: int = 64) -> float:
     """Max |first action| difference between ``precision`` and float32 ('highest') plans, same keys."""
-    planner, params, _ = make(cfg)
-    args = inputs(planner, batch)
-    with jax.default_matmul_precision("highest"):
-        ref = batched_plan(planner)(params, *args)[0]
-    cfg, matmul = _setting(cfg, precision)
-    planner = make(cfg)[0]
-    with jax.default_matmul_precision(matmul):
-        got = batched_plan(planner)(params, *args)[0]
-    return float(jnp.max(jnp.abs(ref - got)))
+    ref = first_actions(cfg, "highest", batch)
+    return float(jnp.max(jnp.abs(ref - first_actions(*_setting(cfg, precision), batch))))
 
 
 def kernel_error(cfg: PlannerConfig, precision: str, rows: int, batch: int = 64) -> float:
     """Max |first action| difference between the fused-kernel (``kernel='pallas'``) and XLA plans at
     ``precision``, same keys."""
     cfg, matmul = _setting(cfg, precision)
-    first = []
-    for c in (cfg, dataclasses.replace(cfg, kernel="pallas", kernel_rows=rows)):
-        planner, params, _ = make(c)
-        with jax.default_matmul_precision(matmul):
-            first.append(batched_plan(planner)(params, *inputs(planner, batch))[0])
-    return float(jnp.max(jnp.abs(first[0] - first[1])))
+    fused = dataclasses.replace(cfg, kernel="pallas", kernel_rows=rows)
+    return float(jnp.max(jnp.abs(first_actions(cfg, matmul, batch) - first_actions(fused, matmul, batch))))
 
 
 def main() -> None:

@@ -7,6 +7,8 @@ GPU (the lowering runs here; only Triton's own compile needs the GPU).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -95,8 +97,8 @@ def test_planner_on_the_fused_kernels_plans_as_xla_does():
     cfg = PlannerConfig(horizon=4, iterations=2, num_samples=40, num_policy_samples=6, num_elites=8)
     out = []
     for kernel in ("xla", "pallas"):
-        c = PlannerConfig(**{**cfg.__dict__, "kernel": kernel})
-        pl = Planner(model_fns(im, fused_rows=16 if kernel == "pallas" else None), 12, c, cons, layout.set_command)
+        c = dataclasses.replace(cfg, kernel=kernel)
+        pl = Planner(model_fns(im, fused_rows=c.fused_rows), 12, c, cons, layout.set_command)
         st = jax.tree.map(lambda x: jnp.stack([x, x]), pl.init_state())
         obs = jnp.zeros((2, 45)).at[:, 8].set(-1.0).at[1, 0].set(0.3)
         keys = jax.random.split(jax.random.PRNGKey(2), 2)

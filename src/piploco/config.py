@@ -731,6 +731,11 @@ class PlannerConfig:
     ~530 rows over ~34 programs (SMs); a larger tile reads the weights fewer times per row (for fleets;
     which tile is fastest is not measured yet)."""
 
+    @property
+    def fused_rows(self) -> int | None:
+        """``kernel_rows`` with ``kernel='pallas'``, else None (what `deploy.model_fns` takes)."""
+        return self.kernel_rows if self.kernel == "pallas" else None
+
     def validate(self) -> None:
         require(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
         require(self.kernel in ("xla", "pallas"), f"planner.kernel: 'xla' or 'pallas', not {self.kernel!r}")

@@ -94,7 +94,7 @@ def make_planner(
     kw.setdefault("obs_size", policy.obs_size)
     kw.setdefault("guard", tilt(layout))
     kw.setdefault("limit_distance", joint_limit_distance(layout))
-    fused = config.kernel_rows if config is not None and config.kernel == "pallas" else None
+    fused = None if config is None else config.fused_rows
     return Planner(dreamer_fns(policy, stacked_heads, fused), policy.action_size, config, constraints=constraints, **kw)
 
 

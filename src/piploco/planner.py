@@ -291,15 +291,16 @@ class Planner:
         M = acts.shape[0]
         nus = jnp.concatenate([cmds, p_cmds])
         set_cmd = jax.vmap(self.set_command)
-        policy = jax.vmap(self.fns.policy, in_axes=(None, 0))
         if cfg.kernel == "pallas":  # one fused kernel per network stack and step
             policy, dyn_rew = self.fns.policy_rows, self.fns.dynamics_reward_rows
-        elif self.fns.dynamics_reward is not None:
-            dyn_rew = jax.vmap(self.fns.dynamics_reward, in_axes=(None, 0, 0))
         else:
-            dynamics = jax.vmap(self.fns.dynamics, in_axes=(None, 0, 0))
-            reward = jax.vmap(self.fns.reward, in_axes=(None, 0, 0))
-            dyn_rew = lambda p, o, a: (dynamics(p, o, a), reward(p, o, a))  # noqa: E731
+            policy = jax.vmap(self.fns.policy, in_axes=(None, 0))
+            if self.fns.dynamics_reward is not None:
+                dyn_rew = jax.vmap(self.fns.dynamics_reward, in_axes=(None, 0, 0))
+            else:
+                dynamics = jax.vmap(self.fns.dynamics, in_axes=(None, 0, 0))
+                reward = jax.vmap(self.fns.reward, in_axes=(None, 0, 0))
+                dyn_rew = lambda p, o, a: (dynamics(p, o, a), reward(p, o, a))  # noqa: E731
         violation = jax.vmap(lambda o, a, nu: total_violation(self.constraints, o, a, nu))
 
         def step(carry, xs):
