@@ -115,8 +115,8 @@ def test_bfloat16_loss_is_mixed_precision_close_to_float32(variant):
     im = _model(variant)
     low = InternalModel(dataclasses.replace(im.cfg, compute_dtype="bfloat16"), OBS, A)
     p = im.init(jax.random.PRNGKey(0))
-    (l32, m32), g32 = jax.value_and_grad(im.loss, has_aux=True)(p, b)
-    (l16, m16), g16 = jax.value_and_grad(low.loss, has_aux=True)(p, b)
+    (l32, m32), g32 = fast_jit(jax.value_and_grad(im.loss, has_aux=True))(p, b)
+    (l16, m16), g16 = fast_jit(jax.value_and_grad(low.loss, has_aux=True))(p, b)
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(g16))
     np.testing.assert_allclose(float(l16), float(l32), rtol=1e-2)
     for name in ("model/dynamics_loss", "model/bc_error", "model/velocity_rmse"):
