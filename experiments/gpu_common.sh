@@ -6,6 +6,8 @@ TAG=${TAG:-run}
 source experiments/gpu_env.sh
 FINAL=${OUT:-/tmp/out}; OUT=/tmp/stage_$TAG; mkdir -p "$OUT" "$FINAL"
 pack() { tar czf "$FINAL/results_$TAG.tgz.tmp" -C "$OUT" . && mv "$FINAL/results_$TAG.tgz.tmp" "$FINAL/results_$TAG.tgz"; }
-(while sleep 15; do pack; done) & PACKER=$!
+# The packer's sleep is killed with it: a sleep left running would hold the caller's stdout open for up
+# to 15 s after the script ends (a test capturing the output, or the device call, waits on it).
+(trap 'kill $S 2>/dev/null; exit' TERM; while :; do sleep 15 & S=$!; wait $S; pack; done) & PACKER=$!
 trap 'kill $PACKER 2>/dev/null; pack' EXIT
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
