@@ -1,24 +1,26 @@
 """The fused MLP kernels alone against XLA: the planner's dreamed step, 60 dependent steps in a row.
 
-    python experiments/bench_fused_mlp.py [--robots 1 256] [--tiles 16 32 64] [--dtypes float32 bfloat16]
-                                          [--steps 60] [--repeats 20] [--out FILE]
+    python experiments/bench_fused_mlp.py [--robots 1 256] [--tiles 16 32 64] [--blocks 64] [--warps 0]
+                                          [--dtypes float32 bfloat16] [--steps 60] [--repeats 20] [--out FILE]
 
-One dreamed step of one robot's planner runs the cloned policy ([512, 256, 128], o_t -> a_t) on its
-M_pi = 30 policy rows and then the dynamics + reward networks (o_t + a_t -> o_t+1, r) on all
-M + M_pi = 530 rows; a plan at Table I settings is 60 such steps one after the other (N = 6
-iterations x H = 10). This times exactly that chain, ``--steps`` steps in one jitted `lax.scan`
-(vmapped over ``--robots``), with XLA's kernels (`InternalModel.policy` and `dynamics_reward` on
-stacked heads, vmapped over the rows: the planner's default ``kernel='xla'``) against the fused
-kernels (`policy_rows`, `dynamics_reward_rows`: ``kernel='pallas'``) at each ``--tiles`` rows per
-program, and gives the largest difference of the last step's state from XLA's. Random weights (the
-cost does not depend on them); warmed up twice; medians of ``--repeats`` calls, each ending in
-``block_until_ready``. On a CPU the fused kernel runs in Pallas' interpreter: only its arithmetic
-means anything there.
+One dreamed step of one robot's planner runs the cloned policy ([512, 256, 128], o_t -> a_t) on its M_pi = 30
+policy rows and then the dynamics + reward networks (o_t + a_t -> o_t+1, r) on all M + M_pi = 530 rows; a plan
+at Table I settings is 60 such steps one after the other (N = 6 iterations x H = 10). This times exactly that
+chain, ``--steps`` steps in one jitted `lax.scan` (vmapped over ``--robots``), with XLA's kernels
+(`InternalModel.policy` and `dynamics_reward` on stacked heads, vmapped over the rows: the planner's default
+``kernel='xla'``) against the fused kernels (`policy_rows`, `dynamics_reward_rows`: ``kernel='pallas'``) at
+each ``--tiles`` rows per program, ``--blocks`` matmul block side and ``--warps`` warps per program (0:
+`fused_mlp`'s default; the planner's kernel uses block 64 and the default warps), and gives the largest
+difference of the last step's state from XLA's. Random weights (the cost does not depend on them); warmed up
+twice; medians of ``--repeats`` calls, each ending in ``block_until_ready``. A setting Triton cannot compile
+(a block too large for shared memory, say) is recorded with its error's first line and the sweep goes on. On a
+CPU the fused kernel runs in Pallas' interpreter: only its arithmetic means anything there.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 
@@ -51,6 +53,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--robots", type=int, nargs="+", default=[1, 256])
     p.add_argument("--tiles", type=int, nargs="+", default=[16, 32, 64])
+    p.add_argument("--blocks", type=int, nargs="+", default=[64], help="fused_mlp's block: multiples of 64")
+    p.add_argument("--warps", type=int, nargs="+", default=[0], help="num_warps per program; 0: the default")
     p.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"], choices=["float32", "bfloat16"])
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--repeats", type=int, default=20)
@@ -58,6 +62,8 @@ def main() -> None:
     args = p.parse_args()
     if any(t < 16 or t & (t - 1) for t in args.tiles) or min(args.robots) < 1 or args.steps < 1:
         p.error("--tiles must be powers of two >= 16, --robots and --steps positive")
+    if any(b < 64 or b % 64 for b in args.blocks) or any(w < 0 for w in args.warps):
+        p.error("--blocks must be multiples of 64, --warps >= 0")
     im = InternalModel(ModelConfig(variant="nlm", hidden=(512, 256, 128)), OBS, ACT)
     params = im.init(jax.random.PRNGKey(0))
     dev = jax.devices()[0]
@@ -73,30 +79,48 @@ def main() -> None:
             f = jax.jit(jax.vmap(xla, in_axes=(None, 0, 0)))
             ref = f(stacked, o, a)
             t = float(np.median(timed(f, stacked, o, a, repeats=args.repeats)))
-            variants = [("xla", None, t, 0.0)]
-            for tile in args.tiles:
+            rows = [
+                {
+                    "kernel": "xla",
+                    "tile": None,
+                    "block": None,
+                    "warps": None,
+                    "median_ms": 1e3 * t,
+                    "max_abs_diff_vs_xla": 0.0,
+                }
+            ]
+            for tile, block, warps in itertools.product(args.tiles, args.blocks, args.warps):
+                kw = {"rows": tile, "block": block, "num_warps": warps or None}
                 fused = chain(
-                    lambda p, x, t=tile: im.policy_rows(p, x, rows=t),
-                    lambda p, x, y, t=tile: im.dynamics_reward_rows(p, x, y, rows=t),
+                    lambda p, x, kw=kw: im.policy_rows(p, x, **kw),
+                    lambda p, x, y, kw=kw: im.dynamics_reward_rows(p, x, y, **kw),
                     args.steps,
                 )
                 g = jax.jit(jax.vmap(fused, in_axes=(None, 0, 0)))
-                err = float(jnp.max(jnp.abs(g(packed, o, a) - ref)))
-                variants.append(("pallas", tile, float(np.median(timed(g, packed, o, a, repeats=args.repeats))), err))
-            for kernel, tile, t, err in variants:
-                row = {"dtype": dtype, "robots": robots, "kernel": kernel, "tile": tile, "median_ms": 1e3 * t}
-                row.update(us_per_step=1e6 * t / args.steps, max_abs_diff_vs_xla=err)
+                row = {"kernel": "pallas", "tile": tile, "block": block, "warps": warps or None}
+                try:
+                    err = float(jnp.max(jnp.abs(g(packed, o, a) - ref)))
+                    t = float(np.median(timed(g, packed, o, a, repeats=args.repeats)))
+                    rows.append(row | {"median_ms": 1e3 * t, "max_abs_diff_vs_xla": err})
+                except Exception as e:  # noqa: BLE001 -- one setting's compile failure ends only its row
+                    rows.append(row | {"median_ms": None, "error": str(e).strip().splitlines()[0][:200]})
+            for row in rows:
+                row = {"dtype": dtype, "robots": robots, **row}
+                if row["median_ms"] is not None:
+                    row["us_per_step"] = 1e3 * row["median_ms"] / args.steps
                 out["rows"].append(row)
                 print(json.dumps(row), flush=True)
             if args.out:
                 with open(args.out, "w") as fh:
                     json.dump(out, fh, indent=2)
-    print(f"\n{'dtype':>9} {'robots':>6} {'kernel':>7} {'tile':>5} {'ms':>9} {'us/step':>9} {'max diff':>9}")
+    cols = {"dtype": 9, "robots": 6, "kernel": 7, "tile": 5, "block": 5, "warps": 5}
+    print("\n" + " ".join(f"{k:>{w}}" for k, w in (*cols.items(), ("ms", 9), ("us/step", 9), ("max diff", 9))))
     for r in out["rows"]:
-        print(
-            f"{r['dtype']:>9} {r['robots']:>6} {r['kernel']:>7} {r['tile'] or '':>5} {r['median_ms']:>9.3f} "
-            f"{r['us_per_step']:>9.1f} {r['max_abs_diff_vs_xla']:>9.1e}"
-        )
+        head = " ".join(f"{r[k] or '':>{w}}" for k, w in cols.items())
+        if r["median_ms"] is None:
+            print(f"{head}  failed: {r['error'][:60]}")
+        else:
+            print(f"{head} {r['median_ms']:>9.3f} {r['us_per_step']:>9.1f} {r['max_abs_diff_vs_xla']:>9.1e}")
 
 
 if __name__ == "__main__":

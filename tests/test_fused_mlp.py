@@ -52,6 +52,17 @@ def test_two_mlps_on_one_input_equal_flax_on_every_row(rows):
     assert [o.shape for o in fm.fused_mlp(x[:0], (fm.pack(p1),))] == [(0, 5)]
 
 
+def test_larger_blocks_compute_the_same_layers():
+    """``block`` 128: a 256-wide layer in two 128 blocks each way, a 192-wide one in 64 blocks (the
+    largest side dividing both), the narrow input and output whole: flax's MLP again."""
+    net, p = _mlp((200, 192), 5, 13, 5)
+    x = jax.random.normal(jax.random.PRNGKey(6), (21, 13))
+    assert [fm._chunk(w, 128) for w in (16, 64, 192, 256)] == [16, 64, 64, 128]
+    with jax.default_matmul_precision("highest"):
+        got = fm.fused_mlp(x, (fm.pack(p),), block=128)[0]
+        np.testing.assert_allclose(got, net.apply(p, x), rtol=1e-5, atol=1e-5)
+
+
 def test_vmapped_over_robots_and_bfloat16_weights():
     """vmap adds a grid axis (one robot per slice); bfloat16 weights compute each block in bfloat16
     and accumulate in float32, close to float32."""
@@ -72,6 +83,8 @@ def test_bad_inputs_are_refused():
         fm.fused_mlp(jnp.zeros((4, 10)), (fm.pack(p),), rows=24)
     with pytest.raises(ValueError, match="input width 30"):
         fm.fused_mlp(jnp.zeros((4, 30)), (fm.pack(p),))
+    with pytest.raises(ValueError, match="block must be a positive multiple of 64, got 96"):
+        fm.fused_mlp(jnp.zeros((4, 10)), (fm.pack(p),), block=96)
     with pytest.raises(ConfigError, match="planner.kernel"):
         PlannerConfig(kernel="cuda").validate()
     with pytest.raises(ConfigError, match="kernel_rows"):
@@ -85,6 +98,9 @@ def test_lowers_to_one_triton_kernel_for_a_gpu():
     f = jax.jit(lambda x: fm.fused_mlp(x, (fm.pack(p1), fm.pack(p2)), interpret=False))
     text = f.trace(jnp.zeros((530, 57))).lower(lowering_platforms=("cuda",)).as_text()
     assert text.count("xla.gpu.triton") == 1 and "grid_x = 34" in text
+    big = jax.jit(lambda x: fm.fused_mlp(x, (fm.pack(p1), fm.pack(p2)), rows=64, block=256, interpret=False))
+    text = big.trace(jnp.zeros((530, 57))).lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count("xla.gpu.triton") == 1 and "grid_x = 9" in text  # 544 / 64 programs, 256-wide blocks
 
 
 def test_planner_on_the_fused_kernels_plans_as_xla_does():

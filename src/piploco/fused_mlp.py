@@ -22,6 +22,7 @@ the CPU path exists to test it against the XLA MLP (tests/test_fused_mlp.py), no
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +30,8 @@ from flax import struct
 from jax.experimental import pallas as pl
 
 CHUNK = 64
-"""The side of every matmul block (rows of a layer's input and columns of its output)."""
+"""The unit of the padded widths, and the default side of every matmul block (rows of a layer's
+input and columns of its output; `fused_mlp`'s ``block``)."""
 
 
 def padded(n: int) -> int:
@@ -66,17 +68,18 @@ def _elu(x):
     return jnp.where(x > 0, x, jnp.exp(jnp.minimum(x, 0.0)) - 1.0)
 
 
-def _chunk(width: int) -> int:
-    """The block side along a padded width: `CHUNK`, or the whole width below it."""
-    return min(CHUNK, width)
+def _chunk(width: int, block: int) -> int:
+    """The block side along a padded width: the largest divisor of it that divides ``block`` (a
+    multiple of `CHUNK`, as every padded width above `CHUNK` is), or the whole width up to `CHUNK`."""
+    return width if width <= CHUNK else math.gcd(width, block)
 
 
-def _layer(in_ref, w_ref, b_ref, out_ref, act: bool) -> None:
+def _layer(in_ref, w_ref, b_ref, out_ref, act: bool, block: int) -> None:
     """out = act(in @ w + b) for one tile of rows, block by block: a loop over the output's column
     blocks, each a loop over the input's (scf.for loops: Triton compiles one dot per layer, not one
     per block, and pipelines the weight loads)."""
     (rows, k_w), n_w = in_ref.shape, w_ref.shape[1]
-    kc, nc = _chunk(k_w), _chunk(n_w)
+    kc, nc = _chunk(k_w, block), _chunk(n_w, block)
 
     def column(j, carry):
         cols = pl.ds(pl.multiple_of(j * nc, nc), nc)
@@ -93,7 +96,7 @@ def _layer(in_ref, w_ref, b_ref, out_ref, act: bool) -> None:
     jax.lax.fori_loop(0, n_w // nc, column, 0)
 
 
-def _kernel(depths, barrier, x_ref, *refs):
+def _kernel(depths, block, barrier, x_ref, *refs):
     """One tile of rows through every MLP (``depths``: their layer counts). ``refs``: every MLP's
     (kernel, bias) refs, then their outputs, then their hidden activations (per MLP and hidden layer:
     this tile's rows, written by one layer and read by the next after a barrier)."""
@@ -105,7 +108,7 @@ def _kernel(depths, barrier, x_ref, *refs):
         for layer in range(depth):
             last = layer == depth - 1
             dst = o_ref if last else h_refs[hid]
-            _layer(src, w_refs[at], w_refs[at + 1], dst, act=not last)
+            _layer(src, w_refs[at], w_refs[at + 1], dst, not last, block)
             at += 2
             if not last:
                 hid += 1
@@ -117,18 +120,23 @@ def fused_mlp(
     x: jax.Array,
     mlps: tuple[Packed, ...],
     rows: int = 16,
+    block: int = CHUNK,
     num_warps: int | None = None,
     num_stages: int = 3,
     interpret: bool | None = None,
 ) -> tuple[jax.Array, ...]:
     """Every MLP in ``mlps`` (`pack`'s, same input width) on ``x`` [n, in] in one kernel: their outputs
     [n, out_i], in x's dtype. ``rows``: the tile of rows per program (a power of two >= 16); one
-    robot's planner has ~530 rows a step, so 16 spreads them over ~34 of the GPU's SMs.
+    robot's planner has ~530 rows a step, so 16 spreads them over ~34 of the GPU's SMs. ``block``:
+    the side of the matmul blocks each layer loops over (a multiple of `CHUNK`; fewer, larger dots per
+    program as it grows, more registers and shared memory per dot).
     ``num_warps`` (default rows / 16 within 4..8) and ``num_stages`` (the weight-load pipeline's
     depth): Triton's, per program.
     ``interpret``: Pallas' interpreter instead of Triton (default: off a GPU)."""
     if rows < 16 or rows & (rows - 1):
         raise ValueError(f"fused_mlp rows must be a power of two >= 16, got {rows}")
+    if block < CHUNK or block % CHUNK:
+        raise ValueError(f"fused_mlp block must be a positive multiple of {CHUNK}, got {block}")
     n, fin = x.shape
     shapes = tuple((m.layers[0][0].shape[0], *(k.shape[1] for k, _ in m.layers)) for m in mlps)
     if any(s[0] != shapes[0][0] for s in shapes) or padded(fin) != shapes[0][0]:
@@ -153,7 +161,7 @@ def fused_mlp(
         barrier = plt.debug_barrier
     outputs = [jax.ShapeDtypeStruct((n_p, s[-1]), x.dtype) for s in shapes]
     outs = pl.pallas_call(
-        functools.partial(_kernel, tuple(len(m.layers) for m in mlps), barrier),
+        functools.partial(_kernel, tuple(len(m.layers) for m in mlps), block, barrier),
         out_shape=(*outputs, *hidden),
         grid=(n_p // rows,),
         in_specs=[tile(xp), *(full(a) for a in weights)],

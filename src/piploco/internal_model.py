@@ -187,15 +187,17 @@ class InternalModel:
         dr = (fused_mlp.pack(params["dyn"]), fused_mlp.pack(params["rew"]))
         return {**params, "fused": {"dyn_rew": dr, "pi": (fused_mlp.pack(params["pi"]),)}}
 
-    def dynamics_reward_rows(self, params, feat, action, rows: int = 16) -> tuple[jax.Array, jax.Array]:
+    def dynamics_reward_rows(self, params, feat, action, rows: int = 16, **kernel) -> tuple[jax.Array, jax.Array]:
         """`dynamics` and `reward` of every row of feat [n, f] and action [n, A], through one fused
-        kernel (`pack_fused`'s params; ``rows`` per program)."""
-        d, r = fused_mlp.fused_mlp(jnp.concatenate([feat, action], -1), params["fused"]["dyn_rew"], rows)
+        kernel (`pack_fused`'s params; ``rows`` per program; ``kernel``: `fused_mlp.fused_mlp`'s
+        ``block`` / ``num_warps`` / ``num_stages``)."""
+        d, r = fused_mlp.fused_mlp(jnp.concatenate([feat, action], -1), params["fused"]["dyn_rew"], rows, **kernel)
         return feat[:, : self.obs_size] + d, r[:, 0]
 
-    def policy_rows(self, params, feat, rows: int = 16) -> jax.Array:
-        """`policy` of every row of feat [n, f] through one fused kernel (`pack_fused`'s params)."""
-        return fused_mlp.fused_mlp(feat, params["fused"]["pi"], rows)[0]
+    def policy_rows(self, params, feat, rows: int = 16, **kernel) -> jax.Array:
+        """`policy` of every row of feat [n, f] through one fused kernel (`pack_fused`'s params;
+        ``kernel`` as in `dynamics_reward_rows`)."""
+        return fused_mlp.fused_mlp(feat, params["fused"]["pi"], rows, **kernel)[0]
 
     def value(self, params, feat) -> jax.Array:
         return self._apply(params, "val", feat)[0]
