@@ -10,8 +10,9 @@ dynamics + reward networks (one kernel for both: they share the input) and the c
 kernel's blocks: every width to a multiple of `CHUNK` (64) or, below it, to a power of two >= 16 (the
 Triton matmul's smallest side). Padded input columns meet zero weight rows, padded hidden units are
 ELU(0) = 0, padded output columns are cut off, so the result is the MLP's exactly (up to the matmul's
-summation order). Each layer is a loop over CHUNK-wide column blocks of its output, each a loop over
-the input's blocks (one dot per layer in the compiled kernel, whose weight loads Triton pipelines);
+summation order). Each layer is a loop over ``block``-wide (default `CHUNK`) column blocks of its
+output, each a loop over the input's (one dot per layer in the compiled kernel, whose weight loads
+Triton pipelines);
 a layer's output for the tile goes to a scratch output in the weights' dtype (a few tens of KiB per
 program, cache-resident) that the next layer reads after a barrier.
 
