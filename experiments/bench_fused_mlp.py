@@ -30,6 +30,7 @@ import numpy as np
 from bench_planner import timed
 
 from piploco.config import ModelConfig
+from piploco.fused_mlp import CHUNK
 from piploco.internal_model import InternalModel
 
 OBS, ACT, M, P = 45, 12, 500, 30
@@ -53,7 +54,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--robots", type=int, nargs="+", default=[1, 256])
     p.add_argument("--tiles", type=int, nargs="+", default=[16, 32, 64])
-    p.add_argument("--blocks", type=int, nargs="+", default=[64], help="fused_mlp's block: multiples of 64")
+    p.add_argument("--blocks", type=int, nargs="+", default=[CHUNK], help=f"fused_mlp's block: multiples of {CHUNK}")
     p.add_argument("--warps", type=int, nargs="+", default=[0], help="num_warps per program; 0: the default")
     p.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"], choices=["float32", "bfloat16"])
     p.add_argument("--steps", type=int, default=60)
@@ -62,8 +63,8 @@ def main() -> None:
     args = p.parse_args()
     if any(t < 16 or t & (t - 1) for t in args.tiles) or min(args.robots) < 1 or args.steps < 1:
         p.error("--tiles must be powers of two >= 16, --robots and --steps positive")
-    if any(b < 64 or b % 64 for b in args.blocks) or any(w < 0 for w in args.warps):
-        p.error("--blocks must be multiples of 64, --warps >= 0")
+    if any(b < CHUNK or b % CHUNK for b in args.blocks) or any(w < 0 for w in args.warps):
+        p.error(f"--blocks must be multiples of {CHUNK}, --warps >= 0")
     im = InternalModel(ModelConfig(variant="nlm", hidden=(512, 256, 128)), OBS, ACT)
     params = im.init(jax.random.PRNGKey(0))
     dev = jax.devices()[0]

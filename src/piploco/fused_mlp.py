@@ -12,9 +12,8 @@ Triton matmul's smallest side). Padded input columns meet zero weight rows, padd
 ELU(0) = 0, padded output columns are cut off, so the result is the MLP's exactly (up to the matmul's
 summation order). Each layer is a loop over ``block``-wide (default `CHUNK`) column blocks of its
 output, each a loop over the input's (one dot per layer in the compiled kernel, whose weight loads
-Triton pipelines);
-a layer's output for the tile goes to a scratch output in the weights' dtype (a few tens of KiB per
-program, cache-resident) that the next layer reads after a barrier.
+Triton pipelines); a layer's output for the tile goes to a scratch output in the weights' dtype (a
+few tens of KiB per program, cache-resident) that the next layer reads after a barrier.
 
 On a GPU the kernel compiles through Triton; elsewhere (CPU) it runs in Pallas' interpreter, slowly:
 the CPU path exists to test it against the XLA MLP (tests/test_fused_mlp.py), not to plan with.
