@@ -441,6 +441,7 @@ def test_trunk_termination_ends_only_a_trunk_in_the_ground():
         randomization=RandomizationConfig(enabled=False),
         noise_level="none",
         termination="trunk",
+        barrier_relax=5.0,
     )
     env = Go1Env(cfg)
     reset, step = fast_jit(jax.vmap(env.reset)), fast_jit(jax.vmap(env.step))
@@ -455,6 +456,10 @@ def test_trunk_termination_ends_only_a_trunk_in_the_ground():
     assert control.has_fallen(0.40, -np.cos(np.deg2rad(70.0)), 0.15, 0.5)  # 'height_tilt' would end robot 2
     with pytest.raises(ConfigError, match="env.termination must be"):
         EnvConfig(termination="contact").validate()
+    # the unrelaxed barrier under 'trunk' diverged a GPU run (session 58): refused, unless the barrier is off
+    with pytest.raises(ConfigError, match="needs a finite env.barrier_relax"):
+        EnvConfig(termination="trunk").validate()
+    EnvConfig(termination="trunk", rewards=dataclasses.replace(EnvConfig().rewards, barrier=0.0)).validate()
 
 
 @pytest.mark.parametrize("suffix", [".mp4", ".gif"])

@@ -259,7 +259,7 @@ def test_gpu_train_script_runs_named_runs_side_by_side(tmp_path):
     before the shared overrides, every call accepted by piploco.train's parser; bad entries stop in one line."""
     from piploco.train import parse_args
 
-    runs = "nlm=nlm;nlm_s5=nlm --model.dynamics-stride 5;trunk=himloco --env.termination trunk"
+    runs = "nlm=nlm;nlm_s5=nlm --model.dynamics-stride 5;trunk=himloco --env.termination trunk --env.barrier-relax 5"
     done, _ = stubbed_gpu_script(tmp_path, "gpu_train.sh", {"XC": "0", "RUNS": runs}, "-", "--time-limit-s", "450")
     lines = (tmp_path / "calls.txt").read_text().splitlines()
     calls = [shlex.split(ln)[2:] for ln in lines if "piploco.train" in ln]  # without "-m piploco.train"
@@ -267,7 +267,8 @@ def test_gpu_train_script_runs_named_runs_side_by_side(tmp_path):
     cfgs = sorted((parse_args(a) for a in calls), key=lambda c: c.run_dir)  # launched side by side: any order
     assert [c.run_dir for c in cfgs] == ["runs/nlm", "runs/nlm_s5", "runs/trunk"]
     assert [c.model.dynamics_stride for c in cfgs] == [1, 5, 1] and cfgs[2].model.variant == "himloco"
-    assert cfgs[2].env.termination == "trunk" and all(c.time_limit_s == 450 for c in cfgs)
+    assert cfgs[2].env.termination == "trunk" and cfgs[2].env.barrier_relax == 5
+    assert all(c.time_limit_s == 450 for c in cfgs)
     for bad in ("nlm", "a=nlm;a=himloco", "b c=nlm"):
         done, _ = stubbed_gpu_script(tmp_path, "gpu_train.sh", {"RUNS": bad}, "-")
         assert done.returncode == 2 and len(done.stdout.strip().splitlines()) == 1, done.stdout

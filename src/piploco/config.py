@@ -311,7 +311,9 @@ class EnvConfig:
     over the terrain or tilted past arccos(``max_tilt_cos``), or (collision='full') a trunk or hip contact.
     'trunk': HIMLoco's rule, the trunk touching the terrain, tested kinematically (any point of the trunk
     collision box's surface below the terrain under it), since with feet-only collisions the trunk passes
-    through the ground."""
+    through the ground. 'trunk' keeps robots in poses the tilt test ends, where the joints go far past the
+    barrier's bounds: it needs a finite ``barrier_relax`` (unless ``rewards.barrier`` is 0); validate
+    refuses it under the unrelaxed barrier, with which a paper run diverged (session 58, docs/env.md)."""
     min_base_height: float = 0.15
     """Terminate when the trunk is lower than this above the terrain (m; termination 'height_tilt')."""
     max_tilt_cos: float = 0.5
@@ -336,7 +338,8 @@ class EnvConfig:
     which walking (the bounds' 0.5-99.5 percentiles) does not reach and exploration only rarely. ``inf``
     (default) is the paper's pure exponential, under which a thigh 3 rad past its data bound (inside its
     URDF range) gives e^33 ~ 2e14: that wrecked a CPU run with ``solver_iterations=1`` (docs/env.md,
-    "Barrier reward"); 5 is advised with cheaper solves. The metric ``barrier_far`` counts the robot-steps
+    "Barrier reward"); 5 is advised with cheaper solves and required with ``termination='trunk'``
+    (a trunk-terminated GPU run diverged unrelaxed, session 58). The metric ``barrier_far`` counts the robot-steps
     past B d = 5 either way."""
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
     commands: CommandConfig = field(default_factory=CommandConfig)
@@ -377,6 +380,11 @@ class EnvConfig:
         require(
             self.termination in ("height_tilt", "trunk"),
             f"env.termination must be 'height_tilt' or 'trunk', got {self.termination!r}",
+        )
+        require(
+            self.termination != "trunk" or self.barrier_relax < float("inf") or self.rewards.barrier == 0,
+            "env.termination='trunk' needs a finite env.barrier_relax (e.g. --env.barrier-relax 5): with the "
+            "unrelaxed barrier a trunk-terminated paper run diverged at iteration 130 (docs/env.md, 'Termination')",
         )
         require_range("env.reset_joint_scale", self.reset_joint_scale)
         require(self.reset_xy >= 0 and self.reset_yaw >= 0, "env.reset_xy and reset_yaw must be >= 0")
