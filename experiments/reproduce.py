@@ -121,6 +121,7 @@ def cell_config(base: TrainConfig, cell: Cell, protocol: dict, out: Path, args) 
         time_limit_s=args.time_limit_s,
     )
     cfg.validate()
+    cfg.check_trainable()  # every cell, before the first trains
     return cfg
 
 

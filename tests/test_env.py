@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from piploco.config import CommandConfig, ConfigError, EnvConfig, RandomizationConfig, TerrainConfig
+from piploco.config import CommandConfig, ConfigError, EnvConfig, RandomizationConfig, TerrainConfig, TrainConfig
 from piploco.env import PRIVILEGED_EXTRA, Go1Env, command_curriculum
 from piploco.go1 import constants as C
 
@@ -456,10 +456,17 @@ def test_trunk_termination_ends_only_a_trunk_in_the_ground():
     assert control.has_fallen(0.40, -np.cos(np.deg2rad(70.0)), 0.15, 0.5)  # 'height_tilt' would end robot 2
     with pytest.raises(ConfigError, match="env.termination must be"):
         EnvConfig(termination="contact").validate()
-    # the unrelaxed barrier under 'trunk' diverged a GPU run (session 58): refused, unless the barrier is off
+    # the unrelaxed barrier under 'trunk' diverged a GPU run (session 58): training refuses it, unless the
+    # barrier is off; such a run's config still validates, so its directory loads and evaluates
+    trunk = TrainConfig(env=EnvConfig(termination="trunk"))
+    trunk.validate()
     with pytest.raises(ConfigError, match="needs a finite env.barrier_relax"):
-        EnvConfig(termination="trunk").validate()
-    EnvConfig(termination="trunk", rewards=dataclasses.replace(EnvConfig().rewards, barrier=0.0)).validate()
+        trunk.check_trainable()
+    for env in (
+        dataclasses.replace(trunk.env, barrier_relax=5.0),
+        dataclasses.replace(trunk.env, rewards=dataclasses.replace(trunk.env.rewards, barrier=0.0)),
+    ):
+        TrainConfig(env=env).check_trainable()
 
 
 @pytest.mark.parametrize("suffix", [".mp4", ".gif"])

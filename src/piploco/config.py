@@ -312,8 +312,9 @@ class EnvConfig:
     'trunk': HIMLoco's rule, the trunk touching the terrain, tested kinematically (any point of the trunk
     collision box's surface below the terrain under it), since with feet-only collisions the trunk passes
     through the ground. 'trunk' keeps robots in poses the tilt test ends, where the joints go far past the
-    barrier's bounds: it needs a finite ``barrier_relax`` (unless ``rewards.barrier`` is 0); validate
-    refuses it under the unrelaxed barrier, with which a paper run diverged (session 58, docs/env.md)."""
+    barrier's bounds: it needs a finite ``barrier_relax`` (unless ``rewards.barrier`` is 0); training
+    (``TrainConfig.check_trainable``) refuses it under the unrelaxed barrier, with which a paper run
+    diverged (session 58, docs/env.md)."""
     min_base_height: float = 0.15
     """Terminate when the trunk is lower than this above the terrain (m; termination 'height_tilt')."""
     max_tilt_cos: float = 0.5
@@ -380,11 +381,6 @@ class EnvConfig:
         require(
             self.termination in ("height_tilt", "trunk"),
             f"env.termination must be 'height_tilt' or 'trunk', got {self.termination!r}",
-        )
-        require(
-            self.termination != "trunk" or self.barrier_relax < float("inf") or self.rewards.barrier == 0,
-            "env.termination='trunk' needs a finite env.barrier_relax (e.g. --env.barrier-relax 5): with the "
-            "unrelaxed barrier a trunk-terminated paper run diverged at iteration 130 (docs/env.md, 'Termination')",
         )
         require_range("env.reset_joint_scale", self.reset_joint_scale)
         require(self.reset_xy >= 0 and self.reset_yaw >= 0, "env.reset_xy and reset_yaw must be >= 0")
@@ -560,6 +556,15 @@ class TrainConfig:
     """Devices to shard the robots over (data parallel on a jax.sharding mesh); 0 uses all of them."""
     distributed: bool = resumable_field(False)
     """Call jax.distributed.initialize() first (several hosts; set its coordinator through the env)."""
+
+    def check_trainable(self) -> None:
+        """What only training refuses (a run directory trained so still loads and evaluates)."""
+        env = self.env
+        require(
+            env.termination != "trunk" or env.barrier_relax < float("inf") or env.rewards.barrier == 0,
+            "env.termination='trunk' needs a finite env.barrier_relax (e.g. --env.barrier-relax 5): with the "
+            "unrelaxed barrier a trunk-terminated paper run diverged at iteration 130 (docs/env.md, 'Termination')",
+        )
 
     def validate(self) -> None:
         self.env.validate()

@@ -202,6 +202,7 @@ class Run:
 
     def __init__(self, config: TrainConfig):
         config.validate()
+        config.check_trainable()
         if config.distributed and not _distributed_started():
             jax.distributed.initialize()
         if config.num_devices > len(jax.devices()):
