@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from bench_planner import timed
 
-from piploco.config import ModelConfig
+from piploco.config import ModelConfig, is_row_tile
 from piploco.fused_mlp import CHUNK
 from piploco.internal_model import InternalModel
 
@@ -61,7 +61,7 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--out", default=None)
     args = p.parse_args()
-    if any(t < 16 or t & (t - 1) for t in args.tiles) or min(args.robots) < 1 or args.steps < 1:
+    if not all(map(is_row_tile, args.tiles)) or min(args.robots) < 1 or args.steps < 1:
         p.error("--tiles must be powers of two >= 16, --robots and --steps positive")
     if any(b < CHUNK or b % CHUNK for b in args.blocks) or any(w < 0 for w in args.warps):
         p.error(f"--blocks must be multiples of {CHUNK}, --warps >= 0")

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from piploco.config import ModelConfig
+from piploco.config import ModelConfig, is_row_tile
 from piploco.deploy import model_fns
 from piploco.go1.obs import ObsLayout
 from piploco.internal_model import InternalModel
@@ -276,7 +276,7 @@ def main() -> None:
         p.error("--max-fleet on a device without memory_stats (the CPU) needs --fleet-memory-gib")
     if args.fleet_step < 1 or (args.fleet_memory_gib is not None and args.fleet_memory_gib <= 0):
         p.error("--fleet-step and --fleet-memory-gib must be positive")
-    if any(r < 16 or r & (r - 1) for r in args.fused_rows):
+    if not all(map(is_row_tile, args.fused_rows)):
         p.error(f"--fused-rows must be powers of two >= 16, got {args.fused_rows}")
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)

@@ -85,6 +85,11 @@ def cli(cls, *, args: Sequence[str], description: str, default=None):
             gc.enable()
 
 
+def is_row_tile(rows: int) -> bool:
+    """A fused kernel's row tile (``fused_mlp(rows=)``, ``planner.kernel_rows``): a power of two >= 16."""
+    return rows >= 16 and rows & (rows - 1) == 0
+
+
 def require_range(name: str, lo_hi: tuple[float, float]) -> None:
     lo, hi = lo_hi
     require(math.isfinite(lo) and math.isfinite(hi) and lo <= hi, f"{name}: need a finite range lo <= hi, got {lo_hi}")
@@ -754,7 +759,7 @@ class PlannerConfig:
         require(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
         require(self.kernel in ("xla", "pallas"), f"planner.kernel: 'xla' or 'pallas', not {self.kernel!r}")
         require(
-            self.kernel_rows >= 16 and self.kernel_rows & (self.kernel_rows - 1) == 0,
+            is_row_tile(self.kernel_rows),
             f"planner.kernel_rows must be a power of two >= 16, got {self.kernel_rows}",
         )
         require(self.act in ("plan", "policy"), f"planner.act: 'plan' or 'policy', not {self.act!r}")

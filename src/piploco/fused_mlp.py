@@ -29,6 +29,8 @@ import jax.numpy as jnp
 from flax import struct
 from jax.experimental import pallas as pl
 
+from piploco.config import is_row_tile
+
 CHUNK = 64
 """The unit of the padded widths, and the default side of every matmul block (rows of a layer's
 input and columns of its output; `fused_mlp`'s ``block``)."""
@@ -133,7 +135,7 @@ def fused_mlp(
     ``num_warps`` (default rows / 16 within 4..8) and ``num_stages`` (the weight-load pipeline's
     depth): Triton's, per program.
     ``interpret``: Pallas' interpreter instead of Triton (default: off a GPU)."""
-    if rows < 16 or rows & (rows - 1):
+    if not is_row_tile(rows):
         raise ValueError(f"fused_mlp rows must be a power of two >= 16, got {rows}")
     if block < CHUNK or block % CHUNK:
         raise ValueError(f"fused_mlp block must be a positive multiple of {CHUNK}, got {block}")
