@@ -34,7 +34,9 @@ env)
   done
   grep -E "^ +(feet|full) |only|step," "$OUT/bench_env.log" ;;
 train)
-  timeout ${TRAIN_T:-250} python3 experiments/bench_train.py --envs 4096 --steps 24 ${TRAIN_ARGS:---iterations 10 --variants none nlm} \
+  # brax's rollout (24 steps) unless TRAIN_ARGS names its own --steps (then the recorded command has one)
+  STEPS="--steps 24"; [[ " ${TRAIN_ARGS:-} " == *" --steps "* ]] && STEPS=""
+  timeout ${TRAIN_T:-250} python3 experiments/bench_train.py --envs 4096 $STEPS ${TRAIN_ARGS:---iterations 10 --variants none nlm} \
     --out "$OUT/bench_train.json" 2>&1 | grep -v -i warp > "$OUT/bench_train.log"
   tail -6 "$OUT/bench_train.log"; pack ;;
 esac; done

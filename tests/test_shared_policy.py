@@ -254,6 +254,17 @@ def test_gpu_train_script_resumes_a_run_left_on_a_warm_machine(tmp_path):
     assert "--resume" not in argv
 
 
+def test_gpu_bench_train_takes_the_rollout_length_from_train_args(tmp_path):
+    """gpu_bench.sh train: brax's 24-step rollout by default; a --steps in TRAIN_ARGS replaces it, so the
+    command bench_train.py records holds one --steps."""
+    for env, steps in (({}, ["24"]), ({"TRAIN_ARGS": "--steps 100 --iterations 4 --variants nlm"}, ["100"])):
+        done, _ = stubbed_gpu_script(tmp_path, "gpu_bench.sh", env, "train")
+        line = [ln for ln in (tmp_path / "calls.txt").read_text().splitlines() if "bench_train.py" in ln]
+        assert done.returncode == 0 and len(line) == 1, done.stdout + done.stderr
+        argv = shlex.split(line[0])
+        assert [argv[i + 1] for i, a in enumerate(argv) if a == "--steps"] == steps, argv
+
+
 def test_gpu_train_script_runs_named_runs_side_by_side(tmp_path):
     """RUNS="NAME=VARIANT [FLAGS];...": one piploco.train per run, each in runs/NAME with its own flags
     before the shared overrides, every call accepted by piploco.train's parser; bad entries stop in one line."""
