@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import re
 import sys
 import time
@@ -298,6 +299,7 @@ def main() -> None:
             with open(args.out, "w") as f:
                 out = {"device": dev.device_kind, "backend": jax.default_backend(), "jax": jax.__version__}
                 out["command"] = " ".join(["python", *sys.argv])
+                out["xla_flags"] = os.environ.get("XLA_FLAGS", "")  # read once at start: part of the command
                 out.update(matmul_tflops={k: v / 1e12 for k, v in peaks.items()}, precision_error=errors, rows=rows)
                 out.update(max_fleet=fleet)
                 json.dump(out, f, indent=2)

@@ -2,7 +2,8 @@
 # GPU benchmarks, by stage: planner (bench_planner), env (bench_env sweep and the physics-only
 # split), train (bench_train: piploco none/nlm against brax ppo.train), profile (experiments/profile.py:
 # top ops and the split by scope of env.step at 8192 robots, a paper-preset NLM iteration, one plan).
-# Usage (device machine): bash experiments/gpu_bench.sh [profile] [planner] [env] [train]
+# flags (bench_planner at batch 1 under XLA flag sets).
+# Usage (device machine): bash experiments/gpu_bench.sh [profile] [planner] [flags] [env] [train]
 TAG=bench_${1:-all}; source experiments/gpu_common.sh
 for stage in "$@"; do case $stage in
 profile)
@@ -19,6 +20,20 @@ planner)
     --batches 1 --precision default --unroll --unroll-batches 1 --no-precision-error --repeats 20 \
     --out "$OUT/bench_planner_cmdbuf.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner_cmdbuf.log"
   tail -4 "$OUT/bench_planner_cmdbuf.log"; pack ;;
+flags)
+  # Issue 15's batch-1 latency under XLA flag sets, one process each (XLA reads XLA_FLAGS once, at start;
+  # each JSON records its set). PLANNER_FLAGS="NAME=FLAGS;NAME=FLAGS..." replaces the default sets: Triton
+  # GEMMs for every matmul (their epilogues fuse the ELUs, about half the kernels per dreamed step) and
+  # CUDA-graph command buffers over the loops and from one kernel up. A flag this XLA lacks fails its row only.
+  CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_graph_min_graph_size=1"
+  IFS=';' read -ra SETS <<< "${PLANNER_FLAGS:-base=;triton=--xla_gpu_triton_gemm_any=true;cmdbuf=$CB;triton_cmdbuf=--xla_gpu_triton_gemm_any=true $CB}"
+  for e in "${SETS[@]}"; do
+    n=${e%%=*}; f=${e#*=}; echo "== $n: XLA_FLAGS='$f'"
+    XLA_FLAGS="$f" timeout ${FLAGS_T:-110} python3 experiments/bench_planner.py --batches 1 --precision default \
+      --unroll --unroll-batches 1 --no-precision-error --repeats 20 --out "$OUT/bench_planner_flags_$n.json" 2>&1 \
+      | grep -v -i warp > "$OUT/bench_planner_flags_$n.log"
+    tail -5 "$OUT/bench_planner_flags_$n.log"; pack
+  done ;;
 env)
   # ENV_N runs only the first N configurations (a short call).
   B="timeout 120 python3 experiments/bench_env.py --steps 20 --repeats 3"; i=0

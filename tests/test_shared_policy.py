@@ -265,6 +265,18 @@ def test_gpu_bench_train_takes_the_rollout_length_from_train_args(tmp_path):
         assert [argv[i + 1] for i, a in enumerate(argv) if a == "--steps"] == steps, argv
 
 
+def test_gpu_bench_flags_runs_one_planner_process_per_flag_set(tmp_path):
+    """gpu_bench.sh flags: one bench_planner.py process per PLANNER_FLAGS set, each its own JSON."""
+    env = {"PLANNER_FLAGS": "base=;two=--xla_a=1 --xla_b=2"}
+    done, _ = stubbed_gpu_script(tmp_path, "gpu_bench.sh", env, "flags")
+    lines = [shlex.split(ln) for ln in (tmp_path / "calls.txt").read_text().splitlines() if "bench_planner.py" in ln]
+    assert done.returncode == 0 and len(lines) == 2, done.stdout + done.stderr
+    assert [Path(a[a.index("--out") + 1]).name for a in lines] == [
+        f"bench_planner_flags_{n}.json" for n in ("base", "two")
+    ]
+    assert "== two: XLA_FLAGS='--xla_a=1 --xla_b=2'" in done.stdout
+
+
 def test_gpu_train_script_runs_named_runs_side_by_side(tmp_path):
     """RUNS="NAME=VARIANT [FLAGS];...": one piploco.train per run, each in runs/NAME with its own flags
     before the shared overrides, every call accepted by piploco.train's parser; bad entries stop in one line."""
