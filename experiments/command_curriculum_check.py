@@ -1,7 +1,7 @@
 """How often HIMLoco's command-curriculum check would pass for a trained policy, against the window rule.
 
     python experiments/command_curriculum_check.py RUN [--robots 128] [--seconds 40] [--max-level 9]
-        [--train-robots 4096] [--draws 20000] [--json FILE]
+        [--train-robots 4096] [--draws 20000] [--termination height_tilt|trunk] [--json FILE]
 
 Rolls the run's actor out with its training noise (sampled actions, as in a rollout) on its training
 terrain and randomization, the command curriculum frozen at the run's initial vx range, robots spread over
@@ -15,6 +15,9 @@ group. Then, at --train-robots robots:
   share x episodes per robot-step) episodes on that step; --draws Monte Carlo draws of that many of the
   measured scores estimate the chance that both groups' means exceed 0.8, and so the iterations to the
   first widening (a check every episode length of steps).
+
+``--termination`` ends episodes by another rule than the run trained with (HIMLoco's 'trunk' contact
+against the default 'height_tilt'): how much of a policy's score the rule itself decides.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ def main() -> None:
     ap.add_argument("--train-robots", type=int, default=4096)
     ap.add_argument("--draws", type=int, default=20000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--termination", default="", help="replace the run's env.termination (default: the run's)")
     ap.add_argument("--json", default="")
     args = ap.parse_args()
     if min(args.robots, args.train_robots, args.draws) < 1 or args.seconds <= 0 or args.max_level < 0:
@@ -55,7 +59,7 @@ def main() -> None:
         )
     # a bad run stops here in one line, before anything compiles
     policy, weights, env = policy_on_training_terrain(
-        "command_curriculum_check.py", args.run, args.max_level, auto_reset=True
+        "command_curriculum_check.py", args.run, args.max_level, auto_reset=True, termination=args.termination
     )
     train = policy.config
     cfg = train.env
@@ -108,6 +112,7 @@ def main() -> None:
         "command": " ".join(["python", *sys.argv]),
         "robots": n,
         "seconds": args.seconds,
+        "termination": cfg.termination if not args.termination else args.termination,
         "mean_terrain_level": float(level.mean()),
         "vx_range": list(cfg.commands.vx_range),
         "groups": groups,

@@ -9,10 +9,11 @@ from piploco.config import ConfigError
 from piploco.env import Go1Env
 
 
-def policy_on_training_terrain(script: str, run: str, max_level: int, auto_reset: bool):
+def policy_on_training_terrain(script: str, run: str, max_level: int, auto_reset: bool, termination: str = ""):
     """(policy, weights, env): the run's actor and its training terrain and randomization, robots spread over
-    levels 0..``max_level``, the run's initial command ranges (no command curriculum). A bad run or config
-    stops in one line naming ``script``, before anything compiles."""
+    levels 0..``max_level``, the run's initial command ranges (no command curriculum); ``termination``, if
+    given, replaces the run's (`EnvConfig.termination`). A bad run or config stops in one line naming
+    ``script``, before anything compiles."""
     try:
         policy, weights = load_policy(run)
         cfg = policy.config.env
@@ -21,6 +22,7 @@ def policy_on_training_terrain(script: str, run: str, max_level: int, auto_reset
             auto_reset=auto_reset,
             terrain=dataclasses.replace(cfg.terrain, max_init_level=min(max_level, cfg.terrain.num_rows - 1)),
             commands=dataclasses.replace(cfg.commands, curriculum=False),
+            termination=termination or cfg.termination,
         )
         env_cfg.validate()
     except (CheckpointError, ConfigError) as e:
