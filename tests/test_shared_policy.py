@@ -461,3 +461,15 @@ def test_command_curriculum_check_pass_chance_matches_hand_values():
         for k in range(1, 15)
     )
     assert abs(check(mixed, lam, 40000, rng) - exact) < 0.01
+
+
+def test_training_terrain_env_takes_another_termination_rule():
+    """run_env.policy_on_training_terrain (command_curriculum_check.py / termination_check.py): the run's
+    rule by default, ``termination`` replaces it, and a bad rule stops in one line naming the script."""
+    rollout_env = import_script("run_env").policy_on_training_terrain
+    policy, _, env = rollout_env("x.py", "pretrained", 9, auto_reset=True)
+    assert env.config.termination == policy.config.env.termination == "height_tilt"
+    assert not env.config.commands.curriculum and env.config.auto_reset
+    assert rollout_env("x.py", "pretrained", 9, auto_reset=True, termination="trunk")[2].config.termination == "trunk"
+    with pytest.raises(SystemExit, match="x.py: env.termination must be"):
+        rollout_env("x.py", "pretrained", 9, auto_reset=True, termination="contact")
