@@ -112,7 +112,7 @@ def main() -> None:
         "command": " ".join(["python", *sys.argv]),
         "robots": n,
         "seconds": args.seconds,
-        "termination": cfg.termination if not args.termination else args.termination,
+        "termination": env.config.termination,
         "mean_terrain_level": float(level.mean()),
         "vx_range": list(cfg.commands.vx_range),
         "groups": groups,

@@ -23,8 +23,9 @@ planner)
 flags)
   # Issue 15's batch-1 latency under XLA flag sets, one process each (XLA reads XLA_FLAGS once, at start;
   # each JSON records its set). PLANNER_FLAGS="NAME=FLAGS;NAME=FLAGS..." replaces the default sets: Triton
-  # GEMMs for every matmul (their epilogues fuse the ELUs, about half the kernels per dreamed step) and
-  # CUDA-graph command buffers over the loops and from one kernel up. A flag this XLA lacks fails its row only.
+  # GEMMs allowed for every matmul (a Triton GEMM can take the ELU into its epilogue, one kernel where
+  # cuBLAS needs two, where XLA picks it) and CUDA-graph command buffers over the loops, from one kernel
+  # up. A flag this XLA lacks fails its row only.
   CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_graph_min_graph_size=1"
   IFS=';' read -ra SETS <<< "${PLANNER_FLAGS:-base=;triton=--xla_gpu_triton_gemm_any=true;cmdbuf=$CB;triton_cmdbuf=--xla_gpu_triton_gemm_any=true $CB}"
   for e in "${SETS[@]}"; do

@@ -170,6 +170,10 @@ def test_policy_loader_and_checkpoint_errors(trained, tmp_path):
     # Loading and refusing leave no orbax worker threads behind (they would race the CLI's parsing).
     assert not [t.name for t in threading.enumerate() if t.name.startswith("metadata_store")]
     assert main(["--preset", "cpu", "--ppo.num-envs", "-3"]) == 2
+    # Trunk termination under the unrelaxed barrier (a GPU run diverged so): refused before anything is written.
+    trunk = tmp_path / "trunk"
+    assert main(["--preset", "cpu", "--env.termination", "trunk", "--run-dir", str(trunk)]) == 2
+    assert not trunk.exists()
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(trained, tmp_path, capsys):
