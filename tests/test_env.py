@@ -441,7 +441,6 @@ def test_trunk_termination_ends_only_a_trunk_in_the_ground():
         randomization=RandomizationConfig(enabled=False),
         noise_level="none",
         termination="trunk",
-        barrier_relax=5.0,
     )
     env = Go1Env(cfg)
     reset, step = fast_jit(jax.vmap(env.reset)), fast_jit(jax.vmap(env.step))
