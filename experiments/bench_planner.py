@@ -145,9 +145,11 @@ def inputs(planner: Planner, batch: int):
 KERNEL = re.compile(r"= [^=]*? (fusion|custom-call|while|conditional|sort)\(")
 
 
-def kernel_count(plan, *args) -> int:
-    """Kernel-launching instructions (fusions, library calls, loops, sorts) in the compiled HLO."""
-    return len(KERNEL.findall(plan.lower(*args).compile().as_text()))
+def compiled_stats(plan, *args) -> tuple[int, int | None]:
+    """(kernel-launching instructions in the compiled HLO: fusions, library calls, loops, sorts; XLA's
+    memory footprint of one call in bytes, None where the backend gives none), from one compile."""
+    compiled = plan.lower(*args).compile()
+    return len(KERNEL.findall(compiled.as_text())), compiled_footprint_bytes(compiled)
 
 
 def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: float, heads: str = "stacked") -> dict:
@@ -158,7 +160,7 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
     warm: list = []
     with jax.default_matmul_precision(matmul):
         t = timed(plan, params, *args, repeats=repeats, warm=warm)
-        kernels = kernel_count(plan, params, *args)
+        kernels, footprint = compiled_stats(plan, params, *args)
     med = float(np.median(t))
     rate = flops * batch / med
     stats = jax.devices()[0].memory_stats() or {}  # None on the CPU
@@ -180,6 +182,8 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
         "us_per_model_step": 1e6 * med / (cfg.iterations * cfg.horizon),
         "hlo_kernels": kernels,
         "warmup_s": warm[0],
+        # This row's program alone: arguments + outputs + temporaries - aliased (XLA's memory analysis).
+        "footprint_gib": footprint / 2**30 if footprint is not None else None,
         # The device's peak bytes in use so far in this process (monotone over the rows; GPU only).
         "peak_memory_gib": stats.get("peak_bytes_in_use", float("nan")) / 2**30,
     }
@@ -352,7 +356,7 @@ def main() -> None:
             for h in (5, 20):
                 add(bench(dataclasses.replace(base, horizon=h), b, prec, args.repeats, peaks[prec]))
     head = f"{'batch':>6} {'M':>5} {'H':>3} {'precision':>9} {'median ms':>10} {'p99 ms':>8} "
-    head += f"{'plans/s':>10} {'TFLOP/s':>8} {'peak %':>7} {'us/step':>8} {'kernels':>7}  variant"
+    head += f"{'plans/s':>10} {'TFLOP/s':>8} {'peak %':>7} {'us/step':>8} {'kernels':>7} {'GiB':>7}  variant"
     print("\n" + head)
     for r in rows:
         flags = (
@@ -366,7 +370,7 @@ def main() -> None:
             f"{r['batch']:>6} {r['samples']:>5} {r['horizon']:>3} {r['precision']:>9} {r['median_ms']:>10.3f} "
             f"{r['p99_ms']:>8.3f} {r['plans_per_s']:>10,.0f} {r['tflop_per_s']:>8.2f} "
             f"{100 * r['fraction_of_matmul_peak']:>6.1f}% {r['us_per_model_step']:>8.1f} {r['hlo_kernels']:>7}"
-            f"  {variant}"
+            f" {r['footprint_gib'] if r['footprint_gib'] is not None else float('nan'):>7.3f}  {variant}"
         )
 
 
