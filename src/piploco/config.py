@@ -316,8 +316,8 @@ class EnvConfig:
     over the terrain or tilted past arccos(``max_tilt_cos``), or (collision='full') a trunk or hip contact.
     'trunk': HIMLoco's rule, the trunk touching the terrain, tested kinematically (any point of the trunk
     collision box's surface below the terrain under it), since with feet-only collisions the trunk passes
-    through the ground. 'trunk' keeps robots in poses the tilt test ends, where the joints go far past the
-    barrier's bounds: it needs a finite ``barrier_relax`` (unless ``rewards.barrier`` is 0); training
+    through the ground. 'trunk' keeps robots in poses the tilt test ends (in a GPU run the joints then went
+    far past the barrier's bounds): it needs a finite ``barrier_relax`` (unless ``rewards.barrier`` is 0); training
     (``TrainConfig.check_trainable``) refuses it under the unrelaxed barrier, with which a paper run
     diverged (session 58, docs/env.md)."""
     min_base_height: float = 0.15
