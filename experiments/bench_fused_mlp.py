@@ -30,7 +30,7 @@ import numpy as np
 from bench_planner import timed
 
 from piploco.config import ModelConfig, is_row_tile
-from piploco.fused_mlp import CHUNK
+from piploco.fused_mlp import CHUNK, is_block
 from piploco.internal_model import InternalModel
 
 OBS, ACT, M, P = 45, 12, 500, 30
@@ -63,7 +63,7 @@ def main() -> None:
     args = p.parse_args()
     if not all(map(is_row_tile, args.tiles)) or min(args.robots) < 1 or args.steps < 1:
         p.error("--tiles must be powers of two >= 16, --robots and --steps positive")
-    if any(b < CHUNK or b % CHUNK for b in args.blocks) or any(w < 0 for w in args.warps):
+    if not all(map(is_block, args.blocks)) or any(w < 0 for w in args.warps):
         p.error(f"--blocks must be multiples of {CHUNK}, --warps >= 0")
     im = InternalModel(ModelConfig(variant="nlm", hidden=(512, 256, 128)), OBS, ACT)
     params = im.init(jax.random.PRNGKey(0))

@@ -36,6 +36,11 @@ CHUNK = 64
 input and columns of its output; `fused_mlp`'s ``block``)."""
 
 
+def is_block(block: int) -> bool:
+    """A matmul block side (``fused_mlp(block=)``): a positive multiple of `CHUNK`."""
+    return block >= CHUNK and block % CHUNK == 0
+
+
 def padded(n: int) -> int:
     """A width's padded size: a multiple of `CHUNK`, or below it a power of two >= 16."""
     if n > CHUNK:
@@ -137,7 +142,7 @@ def fused_mlp(
     ``interpret``: Pallas' interpreter instead of Triton (default: off a GPU)."""
     if not is_row_tile(rows):
         raise ValueError(f"fused_mlp rows must be a power of two >= 16, got {rows}")
-    if block < CHUNK or block % CHUNK:
+    if not is_block(block):
         raise ValueError(f"fused_mlp block must be a positive multiple of {CHUNK}, got {block}")
     n, fin = x.shape
     shapes = tuple((m.layers[0][0].shape[0], *(k.shape[1] for k, _ in m.layers)) for m in mlps)
