@@ -279,6 +279,9 @@ def test_command_curriculum_widens_once_per_episode_length_when_both_groups_pass
     lucky = check(with_stats(*passing, n, window=window))
     np.testing.assert_allclose(np.asarray(lucky.vx_range), [[-1.2, 1.2]] * 6, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(lucky.tracking_score[0]), [0.5, 0.5], rtol=1e-6)
+    # The sample that decided is kept beside it: each group's check-step mean, then its episode count.
+    np.testing.assert_allclose(np.asarray(lucky.check_sample), [[0.875, 0.85, 2.0, 2.0]] * 6, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(early.check_sample), np.asarray(task.check_sample))
     windowed = dataclasses.replace(cfg, commands=dataclasses.replace(cfg.commands, curriculum_sample="window"))
     by_window = fast_jit(lambda t: command_curriculum(t, windowed))(with_stats(*passing, n, window=window))
     np.testing.assert_array_equal(np.asarray(by_window.vx_range), np.asarray(task.vx_range))

@@ -96,6 +96,8 @@ class TaskState:
     #                        (max episode length x the term's maximum) and their count; policy steps;
     #                        the sum and count of the episodes that ended on a check's step (HIMLoco's sample)
     tracking_score: jax.Array  # [2] the last check's window mean score (low group, high-velocity group)
+    check_sample: jax.Array  # [4] the last check's HIMLoco sample (episodes ending on its step): each
+    #                          group's mean score, then each group's episode count (low, high)
 
 
 @struct.dataclass
@@ -312,6 +314,7 @@ class Go1Env:
             ep_tracking=jnp.zeros(()),
             curriculum=jnp.zeros(CURRICULUM_STATS),
             tracking_score=jnp.zeros(2),
+            check_sample=jnp.zeros(4),
         )
         return data, task
 
@@ -469,6 +472,11 @@ class Go1Env:
                 "command_vx_max": task.vx_range[1],
                 "command_score_low": task.tracking_score[0],
                 "command_score_high": task.tracking_score[1],
+                # What the check decides on (curriculum_sample 'check_step'): a few robots' mean and count.
+                "command_check_score_low": task.check_sample[0],
+                "command_check_score_high": task.check_sample[1],
+                "command_check_episodes_low": task.check_sample[2],
+                "command_check_episodes_high": task.check_sample[3],
             }
         )
         if cfg.auto_reset:
@@ -522,7 +530,9 @@ class Go1Env:
             level = jnp.maximum(level, 0)
         new_data, new_task = self._spawn(key, level, task.col, task.vx_range, task.high_vel)
         # What outlives an episode: the key stream, the group and the curriculum's statistics.
-        new_task = new_task.replace(key=task.key, curriculum=task.curriculum, tracking_score=task.tracking_score)
+        new_task = new_task.replace(
+            key=task.key, curriculum=task.curriculum, tracking_score=task.tracking_score, check_sample=task.check_sample
+        )
         pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
         return jax.tree.map(pick, new_data, data), jax.tree.map(pick, new_task, task)
 
@@ -603,6 +613,10 @@ class Go1Env:
             "command_vx_max",
             "command_score_low",
             "command_score_high",
+            "command_check_score_low",
+            "command_check_score_high",
+            "command_check_episodes_low",
+            "command_check_episodes_high",
         ]
         return {n: jnp.zeros(()) for n in names}
 
@@ -615,7 +629,8 @@ def command_curriculum(task: TaskState, config: EnvConfig) -> TaskState:
     both groups score above 0.8, the high-velocity group's vx range widens by 0.2 per side, up to
     ``commands.max_vx``. ``commands.curriculum_sample`` picks the scored episodes: HIMLoco's, those that
     end on the check's step ('check_step'), or all since the last check ('window'). The logged
-    ``tracking_score`` is always the window's mean (the check-step sample is a few robots).
+    ``tracking_score`` is always the window's mean (the check-step sample is a few robots);
+    ``check_sample`` holds the check-step sample's means and episode counts, whichever decides.
     """
     commands = config.commands
     if not commands.curriculum:
@@ -627,12 +642,15 @@ def command_curriculum(task: TaskState, config: EnvConfig) -> TaskState:
         n = jnp.sum(count * group)
         return jnp.sum(total * group) / jnp.maximum(n, 1.0), n > 0
 
-    passed, logged = [], []
+    passed, logged, sampled, counts = [], [], [], []
     for group in (~task.high_vel, task.high_vel):
         window, any_finished = group_mean(acc[:, 0], acc[:, 1], group)
         logged.append(jnp.where(any_finished, window, 0.0))
+        on_step, any_on_step = group_mean(acc[:, 3], acc[:, 4], group)
+        sampled.append(jnp.where(any_on_step, on_step, 0.0))
+        counts.append(jnp.sum(acc[:, 4] * group))
         if commands.curriculum_sample == "check_step":
-            score, any_scored = group_mean(acc[:, 3], acc[:, 4], group)
+            score, any_scored = on_step, any_on_step
         else:
             score, any_scored = window, any_finished
         passed.append(any_scored & (score > 0.8))
@@ -640,10 +658,12 @@ def command_curriculum(task: TaskState, config: EnvConfig) -> TaskState:
     lo = jnp.where(grow, jnp.maximum(task.vx_range[..., 0] - 0.2, -commands.max_vx), task.vx_range[..., 0])
     hi = jnp.where(grow, jnp.minimum(task.vx_range[..., 1] + 0.2, commands.max_vx), task.vx_range[..., 1])
     score = jnp.where(due, jnp.stack(logged), task.tracking_score)  # [2] broadcast to [N, 2]
+    sample = jnp.where(due, jnp.stack(sampled + counts), task.check_sample)  # [4] broadcast to [N, 4]
     # The statistics start over; the step count keeps its remainder, so checks stay one episode length apart.
     fresh = jnp.zeros_like(acc).at[:, 2].set(jnp.mod(acc[:, 2], config.episode_steps))
     return task.replace(
         vx_range=jnp.stack([lo, hi], -1),
         curriculum=jnp.where(due, fresh, acc),
         tracking_score=jnp.broadcast_to(score, task.tracking_score.shape),
+        check_sample=jnp.broadcast_to(sample, task.check_sample.shape),
     )
