@@ -301,6 +301,19 @@ def parser() -> argparse.ArgumentParser:
         default="float32",
         help="the planner's networks' weights and activations (PlannerConfig.compute_dtype)",
     )
+    ap.add_argument(
+        "--planner-kernel",
+        choices=["xla", "pallas"],
+        default="xla",
+        help="how the planner's networks run: XLA's kernels or one fused Pallas kernel per network stack "
+        "and dreamed step (PlannerConfig.kernel)",
+    )
+    ap.add_argument(
+        "--planner-rows",
+        type=int,
+        default=PlannerConfig.kernel_rows,
+        help="with --planner-kernel pallas: rows per kernel program (PlannerConfig.kernel_rows)",
+    )
     ap.add_argument("--max-roll-pitch", type=float, default=0.3, help="the roll / pitch constraint bound (rad)")
     ap.add_argument(
         "--max-pitch", type=float, default=None, help="a separate pitch bound (rad; default: --max-roll-pitch)"
@@ -377,6 +390,8 @@ def checked_planner_config(args) -> PlannerConfig:
         search_near_limit=args.search_near_limit,
         action_trust_region=args.action_trust_region,
         compute_dtype=args.planner_dtype,
+        kernel=args.planner_kernel,
+        kernel_rows=args.planner_rows,
         act=args.act,
         governor_iterations=args.governor_iterations,
         governor_elites=args.governor_elites,

@@ -15,7 +15,7 @@
 # off (extreme and step-down), plans applied only when feasible (extreme and step-down), the model-error gate
 # off (extreme and step-down), a stronger action prior, a tighter roll/pitch bound, a fallback margin,
 # the paper's shift warm start, the ramp with the planner's networks in bfloat16
-# (--planner-dtype bfloat16), the ramp with the search varying only the calves, only the rear right calf
+# (--planner-dtype bfloat16), the same through the fused kernel (--planner-kernel pallas), the ramp with the search varying only the calves, only the rear right calf
 # (the one joint near a limit under the policy), or thighs and calves (--searched-joints), or, per call, the
 # joints the policy plan's dream brings within 0.1 rad of a limit (--search-near-limit 0.1), and that
 # per-call search with the guard inside it (extreme_ramp_2_near_limit_guard; nominal_ and step_down_near_limit_guard
@@ -70,6 +70,7 @@ if [ "$VARIANTS" != 0 ]; then
            "extreme_margin_0.1 --fallback-margin 0.1" \
            "extreme_shift --warm-start shift" \
            "extreme_ramp_2_bf16 --command-ramp 2 --planner-dtype bfloat16" \
+           "extreme_ramp_2_bf16_fused --command-ramp 2 --planner-dtype bfloat16 --planner-kernel pallas" \
            "extreme_ramp_2_search_calf --command-ramp 2 --searched-joints calf" \
            "extreme_ramp_2_search_RR_calf --command-ramp 2 --searched-joints RR_calf_joint" \
            "extreme_ramp_2_search_thigh_calf --command-ramp 2 --searched-joints thigh calf" \

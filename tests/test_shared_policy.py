@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from piploco.checkpoint import load_policy
-from piploco.config import PRETRAINED, PRETRAINED_RUN, ConfigError, PlannerConfig, TrainConfig
+from piploco.config import PRETRAINED, PRETRAINED_RUN, ConfigError, TrainConfig
 from piploco.deploy import Controller, layout_of, make_planner
 from piploco.evaluate import EvalConfig, evaluate
 from piploco.planner import joint_position_limits
@@ -203,7 +203,7 @@ def test_gpu_planner_script_asks_only_for_runs_the_experiment_script_accepts(tmp
     it would make on the GPU parses, passes the script's own checks, and writes under a name of its own."""
     done, calls = stubbed_gpu_script(tmp_path, "gpu_planner.sh", {"VSEED": "1"})
     assert done.returncode == 0, done.stderr[-1500:]
-    assert len(calls) == 3 + 35  # three experiments, every variant
+    assert len(calls) == 3 + 36  # three experiments, every variant
     checked_tags(calls)
     assert all(a[a.index("--seed") + 1] == "1" for a in calls[3:])
 
@@ -354,35 +354,31 @@ def test_bfloat16_planner_moves_the_first_action_less_than_resampling_does(share
     """compute_dtype='bfloat16' on the shared checkpoint: the networks compute in bfloat16, the plan
     comes back in float32, and with the same key its first action is closer to the float32 plan's
     than the float32 planner's own first actions under two keys are to each other (the tolerance:
-    the sampling noise). Observations: the cloned policy dreamed from standing under (2, 2, 0.5)."""
+    the sampling noise; experiments/planner_tolerance.py, which checks the fused kernel the same way on
+    a GPU). Observations: the cloned policy dreamed from standing under (2, 2, 0.5)."""
+    tol = import_script("planner_tolerance")
     policy, weights = load_policy(shared_run)
-    params, layout, im = weights["params"]["im"], layout_of(policy), policy.im
-    target = jnp.array([2.0, 2.0, 0.5])
-    o = jnp.zeros(policy.obs_size).at[layout.slice("gravity")].set(jnp.array([0.0, 0.0, -1.0]))
-    obs = []
-    for _ in range(24):
-        oc = layout.set_command(o, target)
-        a = im.policy(params, oc)
-        o = layout.set_last_action(im.dynamics(params, oc, a), a)
-        obs.append(o)
-    obs = jnp.stack(obs[6::3])
-    cfg = PlannerConfig(command_low=(-2.5, -2.5, -1.5), command_high=(2.5, 2.5, 1.5))
-    cons = (joint_position_limits(layout),)
-    f32, bf16 = (make_planner(policy, dataclasses.replace(cfg, compute_dtype=d), cons) for d in ("float32", "bfloat16"))
+    params = weights["params"]["im"]
+    obs = tol.dreamed_observations(policy, params)
+    cfg = tol.base_config()
+    cons = (joint_position_limits(layout_of(policy)),)
+    bf16_cfg = dataclasses.replace(cfg, compute_dtype="bfloat16")
     # The fleet's planner runs the two heads one after the other (the plans are the same: test_planner.py).
-    assert f32.fns.prepare is not None and make_planner(policy, cfg, cons, stacked_heads=False).fns.prepare is None
+    assert make_planner(policy, cfg, cons).fns.prepare is not None
+    assert make_planner(policy, cfg, cons, stacked_heads=False).fns.prepare is None
+    bf16 = make_planner(policy, bf16_cfg, cons)
+    target = jnp.asarray(tol.TARGET)
     assert "bf16" in str(jax.make_jaxpr(bf16.plan)(params, bf16.init_state(), obs[0], target, jax.random.PRNGKey(0)))
 
-    def first_actions(planner, seeds):  # one compile per planner, every seed through it
-        plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, None, 0, None, None)))  # matmul-bound: optimized
-        return [plan(params, planner.init_state(), obs, target, jax.random.PRNGKey(s))[0] for s in seeds]
-
-    (a32, a32_other), (a16,) = first_actions(f32, (0, 1)), first_actions(bf16, (0,))
+    a32, a32_other = tol.first_actions(policy, params, obs, cfg, (0, 1))
+    (a16,) = tol.first_actions(policy, params, obs, bf16_cfg, (0,))
     assert a16.dtype == jnp.float32
     chex.assert_tree_all_finite(a16)
-    rms = lambda x, y: float(jnp.mean(jnp.sqrt(jnp.mean(jnp.square(x - y), -1))))  # noqa: E731
     # Measured on a 2-core AMD EPYC (jax 0.10.2): bfloat16 vs float32 0.10, key 0 vs key 1 0.16.
-    assert rms(a16, a32) < rms(a32_other, a32), (rms(a16, a32), rms(a32_other, a32))
+    assert tol.rms(a16, a32) < tol.rms(a32_other, a32), (tol.rms(a16, a32), tol.rms(a32_other, a32))
+    # The script's one-line refusals of a bad setting, before anything loads.
+    assert tol.main([str(shared_run), "--setting", "x=float16/xla"]) == 2
+    assert tol.main([str(shared_run), "--setting", "x=bfloat16/pallas/24"]) == 2
 
 
 def test_records_summary_matches_hand_values(tmp_path, capsys, monkeypatch):
