@@ -35,9 +35,11 @@ def test_shapes_dtypes_and_no_recompile(randomized):
     # reset and step agree leaf by leaf on shape and dtype (what makes jit reuse its program)
     chex.assert_trees_all_equal_shapes_and_dtypes(s, s3)
     assert set(s.metrics) == set(s3.metrics)
-    others = {"nan_resets", "barrier_far", "terrain_level"} | {
-        f"command_{k}" for k in ("vx_max", "score_low", "score_high")
-    }
+    others = (
+        {"nan_resets", "barrier_far", "terrain_level"}
+        | {f"command_{k}" for k in ("vx_max", "score_low", "score_high")}
+        | {f"command_check_{k}_{g}" for k in ("score", "episodes") for g in ("low", "high")}
+    )
     assert all(k.startswith(("reward/", "episode/")) or k in others for k in s3.metrics)
     assert others <= set(s3.metrics)
     np.testing.assert_allclose(s3.obs["history"][:, 0], s3.obs["state"])
