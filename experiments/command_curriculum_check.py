@@ -1,7 +1,7 @@
 """How often HIMLoco's command-curriculum check would pass for a trained policy, against the window rule.
 
     python experiments/command_curriculum_check.py RUN [--robots 128] [--seconds 40] [--max-level 9]
-        [--train-robots 4096] [--draws 20000] [--termination height_tilt|trunk] [--json FILE]
+        [--train-robots 4096] [--draws 20000] [--termination height_tilt|trunk] [--deterministic] [--json FILE]
 
 Rolls the run's actor out with its training noise (sampled actions, as in a rollout) on its training
 terrain and randomization, the command curriculum frozen at the run's initial vx range, robots spread over
@@ -18,6 +18,8 @@ group. Then, at --train-robots robots:
 
 ``--termination`` ends episodes by another rule than the run trained with (HIMLoco's 'trunk' contact
 against the default 'height_tilt'): how much of a policy's score the rule itself decides.
+``--deterministic`` acts with the actor's mean instead (no training noise), and ``--max-level 0`` keeps
+every robot on the easiest row: how much of the score the exploration noise and the terrain take.
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=20000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--termination", default="", help="replace the run's env.termination (default: the run's)")
+    ap.add_argument("--deterministic", action="store_true", help="act with the actor's mean (no training noise)")
     ap.add_argument("--json", default="")
     args = ap.parse_args()
     if min(args.robots, args.train_robots, args.draws) < 1 or args.seconds <= 0 or args.max_level < 0:
@@ -63,7 +66,7 @@ def main() -> None:
     )
     train = policy.config
     cfg = train.env
-    act = policy.make_act(**weights, deterministic=False)
+    act = policy.make_act(**weights, deterministic=args.deterministic)
     n, steps = args.robots, int(round(args.seconds / env.dt))
 
     def rollout(key):
@@ -113,6 +116,8 @@ def main() -> None:
         "robots": n,
         "seconds": args.seconds,
         "termination": env.config.termination,
+        "deterministic": args.deterministic,
+        "max_level": args.max_level,
         "mean_terrain_level": float(level.mean()),
         "vx_range": list(cfg.commands.vx_range),
         "groups": groups,
