@@ -21,7 +21,7 @@ import sys
 import jax
 import jax.numpy as jnp
 
-from piploco.checkpoint import load_policy
+from piploco.checkpoint import CheckpointError, load_policy
 from piploco.config import ConfigError, PlannerConfig
 from piploco.deploy import layout_of, make_planner
 from piploco.planner import joint_position_limits
@@ -108,7 +108,11 @@ def main(argv=None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    out = tolerance(args.run_dir, settings)
+    try:
+        out = tolerance(args.run_dir, settings)
+    except (CheckpointError, ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     command = "python experiments/planner_tolerance.py " + " ".join(argv or sys.argv[1:])
     out.update(run_dir=str(args.run_dir), command=command)
     out["device"] = jax.devices()[0].device_kind

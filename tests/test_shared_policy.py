@@ -379,6 +379,7 @@ def test_bfloat16_planner_moves_the_first_action_less_than_resampling_does(share
     # The script's one-line refusals of a bad setting, before anything loads.
     assert tol.main([str(shared_run), "--setting", "x=float16/xla"]) == 2
     assert tol.main([str(shared_run), "--setting", "x=bfloat16/pallas/24"]) == 2
+    assert tol.main([str(shared_run.parent / "no_such_run")]) == 2
 
 
 def test_records_summary_matches_hand_values(tmp_path, capsys, monkeypatch):
