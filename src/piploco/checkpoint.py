@@ -161,7 +161,9 @@ class Checkpointer:
             raise CheckpointError(f"checkpoint {step} in {self.run_dir} {what}: {msg}") from None
 
     def restore_state(self, abstract_state, step: int | None = None):
-        return self._restore("state", abstract_state, step, "does not match this config")
+        return self._restore(
+            "state", abstract_state, step, "does not match this config or this piploco version's training state"
+        )
 
     def restore_policy(self, abstract_policy, step: int | None = None):
         return self._restore("policy", abstract_policy, step, "is unreadable or mismatched")
