@@ -15,8 +15,9 @@
 # off (extreme and step-down), plans applied only when feasible (extreme and step-down), the model-error gate
 # off (extreme and step-down), a stronger action prior, a tighter roll/pitch bound, a fallback margin,
 # the paper's shift warm start, the ramp with the planner's networks in bfloat16
-# (--planner-dtype bfloat16), the same through the fused kernel (--planner-kernel pallas), the ramp with the search varying only the calves, only the rear right calf
-# (the one joint near a limit under the policy), or thighs and calves (--searched-joints), or, per call, the
+# (--planner-dtype bfloat16), the same through the fused kernel (--planner-kernel pallas), the ramp
+# with the search varying only the calves, only the rear right calf (the one joint near a limit under
+# the policy), or thighs and calves (--searched-joints), or, per call, the
 # joints the policy plan's dream brings within 0.1 rad of a limit (--search-near-limit 0.1), and that
 # per-call search with the guard inside it (extreme_ramp_2_near_limit_guard; nominal_ and step_down_near_limit_guard
 # for the other two experiments; extreme_ramp_2_near_limit_0.05_guard: the same within 0.05 rad), and the

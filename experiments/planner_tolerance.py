@@ -41,9 +41,7 @@ def parse_setting(text: str) -> tuple[str, dict]:
         if not parts[2].isdigit():
             raise ConfigError(f"--setting {text!r}: ROWS must be an integer")
         over["kernel_rows"] = int(parts[2])
-    if over["compute_dtype"] not in ("float32", "bfloat16"):
-        raise ConfigError(f"--setting {text!r}: DTYPE must be float32 or bfloat16")
-    return name, over
+    return name, over  # the values are PlannerConfig.validate's to check
 
 
 def dreamed_observations(policy, params, target=TARGET) -> jax.Array:
@@ -65,9 +63,9 @@ def base_config() -> PlannerConfig:
     return PlannerConfig(command_low=(-2.5, -2.5, -1.5), command_high=(2.5, 2.5, 1.5))
 
 
-def first_actions(policy, params, obs, cfg: PlannerConfig, seeds, target=TARGET, **planner_kwargs):
+def first_actions(policy, params, obs, cfg: PlannerConfig, seeds, target=TARGET):
     """The first action of ``cfg``'s plan at each observation, one [6, 12] array per key seed."""
-    planner = make_planner(policy, cfg, (joint_position_limits(layout_of(policy)),), **planner_kwargs)
+    planner = make_planner(policy, cfg, (joint_position_limits(layout_of(policy)),))
     plan = jax.jit(jax.vmap(planner.plan, in_axes=(None, None, 0, None, None)))  # one compile, every seed
     command = jnp.asarray(target)
     return [plan(params, planner.init_state(), obs, command, jax.random.PRNGKey(s))[0] for s in seeds]
@@ -79,17 +77,19 @@ def rms(x: jax.Array, y: jax.Array) -> float:
 
 
 def tolerance(run_dir, settings: dict[str, dict]) -> dict:
-    """{'resampling': float32 key 0 vs key 1, NAME: that setting vs float32, key 0} and the pass flags."""
+    """{'resampling': float32 key 0 vs key 1, NAME: that setting vs float32, key 0} and the pass flags.
+    Every setting is validated before the run directory is read (a ConfigError or CheckpointError)."""
+    base = base_config()
+    configs = {name: dataclasses.replace(base, **over) for name, over in settings.items()}
+    for cfg in configs.values():
+        cfg.validate()
     policy, weights = load_policy(run_dir)
     params = weights["params"]["im"]
     obs = dreamed_observations(policy, params)
-    base = base_config()
     a32, a32_other = first_actions(policy, params, obs, base, (0, 1))
     out = {"resampling": rms(a32_other, a32), "settings": {}}
     for name, over in settings.items():
-        cfg = dataclasses.replace(base, **over)
-        cfg.validate()
-        (a,) = first_actions(policy, params, obs, cfg, (0,))
+        (a,) = first_actions(policy, params, obs, configs[name], (0,))
         d = rms(a, a32)
         out["settings"][name] = {**over, "rms_vs_float32": d, "within_tolerance": d < out["resampling"]}
     return out
@@ -102,14 +102,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="write the result as JSON here")
     args = p.parse_args(argv)
     try:
-        settings = dict(parse_setting(s) for s in args.setting)
-        for over in settings.values():
-            dataclasses.replace(base_config(), **over).validate()
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    try:
-        out = tolerance(args.run_dir, settings)
+        out = tolerance(args.run_dir, dict(parse_setting(s) for s in args.setting))
     except (CheckpointError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

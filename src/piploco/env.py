@@ -638,22 +638,19 @@ def command_curriculum(task: TaskState, config: EnvConfig) -> TaskState:
     acc = task.curriculum  # [N, CURRICULUM_STATS]
     due = jnp.max(acc[:, 2]) >= config.episode_steps
 
-    def group_mean(total, count, group):
+    def group_mean(total, count, group):  # (the group's mean, 0 where it has no episode; its episode count)
         n = jnp.sum(count * group)
-        return jnp.sum(total * group) / jnp.maximum(n, 1.0), n > 0
+        return jnp.where(n > 0, jnp.sum(total * group) / jnp.maximum(n, 1.0), 0.0), n
 
     passed, logged, sampled, counts = [], [], [], []
     for group in (~task.high_vel, task.high_vel):
-        window, any_finished = group_mean(acc[:, 0], acc[:, 1], group)
-        logged.append(jnp.where(any_finished, window, 0.0))
-        on_step, any_on_step = group_mean(acc[:, 3], acc[:, 4], group)
-        sampled.append(jnp.where(any_on_step, on_step, 0.0))
-        counts.append(jnp.sum(acc[:, 4] * group))
-        if commands.curriculum_sample == "check_step":
-            score, any_scored = on_step, any_on_step
-        else:
-            score, any_scored = window, any_finished
-        passed.append(any_scored & (score > 0.8))
+        window, n_window = group_mean(acc[:, 0], acc[:, 1], group)
+        on_step, n_on_step = group_mean(acc[:, 3], acc[:, 4], group)
+        logged.append(window)
+        sampled.append(on_step)
+        counts.append(n_on_step)
+        score, n = (on_step, n_on_step) if commands.curriculum_sample == "check_step" else (window, n_window)
+        passed.append((n > 0) & (score > 0.8))
     grow = due & passed[0] & passed[1]
     lo = jnp.where(grow, jnp.maximum(task.vx_range[..., 0] - 0.2, -commands.max_vx), task.vx_range[..., 0])
     hi = jnp.where(grow, jnp.minimum(task.vx_range[..., 1] + 0.2, commands.max_vx), task.vx_range[..., 1])
