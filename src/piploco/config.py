@@ -568,7 +568,8 @@ class TrainConfig:
         require(
             env.termination != "trunk" or env.barrier_relax < float("inf") or env.rewards.barrier == 0,
             "env.termination='trunk' needs a finite env.barrier_relax (e.g. --env.barrier-relax 5): with the "
-            "unrelaxed barrier a trunk-terminated paper run diverged at iteration 130 (docs/env.md, 'Termination')",
+            "unrelaxed barrier a trunk-terminated paper run reached -2.7e12 reward per step; relaxed, one still "
+            "diverged (docs/env.md, 'Termination')",
         )
 
     def validate(self) -> None:
