@@ -36,7 +36,7 @@ def test_shapes_dtypes_and_no_recompile(randomized):
     chex.assert_trees_all_equal_shapes_and_dtypes(s, s3)
     assert set(s.metrics) == set(s3.metrics)
     others = (
-        {"nan_resets", "barrier_far", "terrain_level"}
+        {"nan_resets", "barrier_far", "action_abs_max", "terrain_level"}
         | {f"command_{k}" for k in ("vx_max", "score_low", "score_high")}
         | {f"command_check_{k}_{g}" for k in ("score", "episodes") for g in ("low", "high")}
     )
@@ -44,6 +44,13 @@ def test_shapes_dtypes_and_no_recompile(randomized):
     assert others <= set(s3.metrics)
     np.testing.assert_allclose(s3.obs["history"][:, 0], s3.obs["state"])
     np.testing.assert_allclose(s3.obs["history"][:, 1], s2.obs["state"])
+    # each robot's largest |action| after the clip, the one a runaway actor shows first
+    np.testing.assert_allclose(s3.metrics["action_abs_max"], 0.0)
+    big = jnp.zeros((NUM, 12)).at[:, 3].set(-1e4).at[0, 5].set(0.7)
+    clip = randomized.env.config.clip_actions
+    np.testing.assert_allclose(randomized.step(s3, big).metrics["action_abs_max"], clip)
+    half = jnp.zeros((NUM, 12)).at[:, 7].set(0.5).at[:, 2].set(-0.25)
+    np.testing.assert_allclose(randomized.step(s3, half).metrics["action_abs_max"], 0.5)
 
 
 def test_pd_stand_upright_for_two_seconds(nominal):

@@ -342,3 +342,20 @@ def test_training_spreads_the_first_episodes_over_the_episode_length(tmp_path):
             assert steps.min() >= 0 and steps.max() < config.env.episode_steps and len(set(steps)) > 20
         else:
             assert np.all(steps == 0)
+
+
+def test_max_kl_holds_the_actor_critic_for_the_rest_of_the_iteration(tmp_path):
+    from piploco.trainer import Trainer
+
+    with pytest.raises(ConfigError, match="ppo.max_kl must be > 0"):
+        dataclasses.replace(TrainConfig().ppo, max_kl=0.0).validate()
+    cfg = tiny(tmp_path / "r", num_seeds=1)
+    # 2 epochs x 2 minibatches; the first minibatch's KL is 0 up to rounding (the rollout's own actor), every
+    # later one's is the first step's (~1e-3): past a limit of 1e-9 the actor-critic is held from the second on
+    ppo = dataclasses.replace(cfg.ppo, num_envs=8, num_steps=4, num_minibatches=2, num_epochs=2, max_kl=1e-9)
+    trainer = Trainer(dataclasses.replace(cfg, ppo=ppo))
+    ts, metrics = fast_jit(lambda k: trainer.iteration(trainer.init(k)))(jax.random.PRNGKey(0))  # runs once
+    assert float(metrics["train/kl_stopped"]) == 0.75  # held in 3 of the 4 minibatches
+    adam_count = lambda opt: [int(s.count) for s in jax.tree.leaves(opt, is_leaf=lambda s: hasattr(s, "mu"))]  # noqa: E731
+    assert adam_count(ts.opt_ac) == [1]  # one actor-critic step, its optimizer state held with it
+    assert adam_count(ts.opt_im) == [4]  # the internal model is stepped on every minibatch

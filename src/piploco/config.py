@@ -433,6 +433,9 @@ class PPOConfig:
     """Lower bound of the adaptive learning rate."""
     max_lr: float = 1e-2
     """Upper bound of the adaptive learning rate."""
+    max_kl: float = float("inf")
+    """KL limit per iteration: once a minibatch's KL from the rollout policy exceeds it, the actor-critic
+    is not stepped again until the next rollout (the internal model still is). ``inf``: off, as in HIMLoco."""
     max_grad_norm: float = 1.0
     """Global-norm gradient clip."""
     init_std: float = 1.0
@@ -458,6 +461,7 @@ class PPOConfig:
             self.schedule in ("adaptive", "fixed"), f"ppo.schedule must be 'adaptive' or 'fixed', got {self.schedule!r}"
         )
         require(0 < self.min_lr <= self.max_lr, "ppo.min_lr must be in (0, max_lr]")
+        require(self.max_kl > 0, f"ppo.max_kl must be > 0 (inf: off), got {self.max_kl}")
         require(
             self.desired_kl > 0 and self.max_grad_norm > 0 and self.init_std > 0, "ppo kl/grad-norm/std must be > 0"
         )

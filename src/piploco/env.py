@@ -468,6 +468,9 @@ class Go1Env:
                 # Robots with a joint 0.45 rad past a barrier bound (B d > 5, where the exponential's
                 # e^5 = 148 grows fast and env.barrier_relax = 5 would relax it) this step.
                 "barrier_far": (barrier_exponent(kin["q"], cfg.barrier_bounds) > BARRIER_FAR).astype(jnp.float32),
+                # Each robot's largest |action| after the clip: 2.3 for the bundled policy's sampled actions,
+                # 43 for a paper run that diverged (its actor's means ran to tens; docs/env.md, "Barrier").
+                "action_abs_max": jnp.max(jnp.abs(action), axis=-1),
                 "terrain_level": task.level.astype(jnp.float32),
                 "command_vx_max": task.vx_range[1],
                 "command_score_low": task.tracking_score[0],
@@ -609,6 +612,7 @@ class Go1Env:
             "episode/fall",
             "nan_resets",
             "barrier_far",
+            "action_abs_max",
             "terrain_level",
             "command_vx_max",
             "command_score_low",
