@@ -10,7 +10,7 @@ import numpy as np
 import optax
 import pytest
 
-from piploco.config import EnvConfig, ModelConfig, PPOConfig, TerrainConfig, TrainConfig
+from piploco.config import ConfigError, EnvConfig, ModelConfig, PPOConfig, TerrainConfig, TrainConfig
 from piploco.go1.obs import LIN_VEL_SCALE
 from piploco.internal_model import InternalModel, ModelBatch, sinkhorn, swav_loss
 from piploco.trainer import Trainer
@@ -236,3 +236,30 @@ def test_actor_gradients_do_not_reach_the_internal_model():
     assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(g["im"]))
     assert any(float(jnp.max(jnp.abs(x))) > 0 for x in jax.tree.leaves(g["ac"]))
     assert tr.policy.actor_in_size == 45 + 3 + 2 * 45
+
+
+def test_normalize_dreams_puts_the_dreamed_observations_on_the_observations_scale():
+    base = TrainConfig(
+        env=EnvConfig(terrain=TerrainConfig(kind="flat")),
+        ppo=PPOConfig(num_envs=4, num_minibatches=1, actor_hidden=(16,), critic_hidden=(16,)),
+        model=ModelConfig(variant="nlm", horizon=2, hidden=(16,), estimator_hidden=(8,)),
+    )
+    with pytest.raises(ConfigError, match="normalize_dreams needs ppo.normalize_obs"):
+        dataclasses.replace(base.ppo, normalize_obs=False, normalize_dreams=True).validate()
+    obs = {
+        "state": 3.0 * jax.random.normal(jax.random.PRNGKey(1), (4, 45)),
+        "history": 3.0 * jax.random.normal(jax.random.PRNGKey(2), (4, 6, 45)),
+        "privileged_state": jnp.zeros((4, Trainer(base).priv_size)),
+    }
+    ins = {}
+    for on in (False, True):
+        tr = Trainer(dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, normalize_dreams=on)))
+        params, ns, npv = tr.policy.init(jax.random.PRNGKey(0))
+        ns = ns.update(2.0 + 0.5 * jax.random.normal(jax.random.PRNGKey(3), (64, 45)))  # mean ~2, std ~0.5
+        ins[on] = np.asarray(fast_jit(tr.policy.inputs)(params, ns, npv, obs)[0])
+    raw = np.asarray(jax.vmap(tr.im.actor_extra, (None, 0, 0))(params["im"], obs["state"], obs["history"]))
+    dreams = raw[:, 3:].reshape(4, 2, 45)  # [v_hat (3), 2 dreamed observations]
+    np.testing.assert_allclose(ins[False][:, 48:], raw[:, 3:], rtol=1e-5, atol=1e-5)  # off: as trained so far
+    np.testing.assert_allclose(ins[True][:, 48:], np.asarray(ns.normalize(dreams)).reshape(4, -1), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ins[True][:, :48], ins[False][:, :48])  # the observation and v_hat as before
+    assert np.abs(ins[True][:, 48:]).max() == pytest.approx(5.0)  # clipped at 5 std, like the observation

@@ -446,6 +446,10 @@ class PPOConfig:
     """Critic MLP widths."""
     normalize_obs: bool = True
     """Running mean/std normalization of actor and critic observations (saved with the policy)."""
+    normalize_dreams: bool = False
+    """With ``normalize_obs``, also normalize the dreamed observations the NLM / PLM actor sees by the same
+    running statistics (clipped at 5 std), so every observation-space input reaches it on one scale; off:
+    raw, as every policy before session 60 trained (no effect for the other variants)."""
 
     def validate(self) -> None:
         require(self.num_envs >= 1 and self.num_steps >= 1, "ppo.num_envs and ppo.num_steps must be >= 1")
@@ -462,6 +466,10 @@ class PPOConfig:
         )
         require(0 < self.min_lr <= self.max_lr, "ppo.min_lr must be in (0, max_lr]")
         require(self.max_kl > 0, f"ppo.max_kl must be > 0 (inf: off), got {self.max_kl}")
+        require(
+            self.normalize_obs or not self.normalize_dreams,
+            "ppo.normalize_dreams needs ppo.normalize_obs (the dreams take the observations' running statistics)",
+        )
         require(
             self.desired_kl > 0 and self.max_grad_norm > 0 and self.init_std > 0, "ppo kl/grad-norm/std must be > 0"
         )

@@ -228,8 +228,10 @@ class InternalModel:
         return out
 
     # ---- what the actor sees --------------------------------------------------------------------
-    def actor_extra(self, params, obs: jax.Array, history: jax.Array) -> jax.Array:
-        """[v_hat, y_t] for one robot (obs [obs], history [M_env, obs]); callers stop gradients."""
+    def actor_extra(self, params, obs: jax.Array, history: jax.Array, frame_norm=None) -> jax.Array:
+        """[v_hat, y_t] for one robot (obs [obs], history [M_env, obs]); callers stop gradients.
+        ``frame_norm`` (observations [..., obs] -> the same shape), where given, maps the dreamed observations
+        NLM and PLM pass on (`ppo.normalize_dreams`)."""
         v = self.cfg.variant
         if v == "none":
             return jnp.zeros(0)
@@ -239,11 +241,12 @@ class InternalModel:
         window = obs[None] if v == "nlm" else history[: self.window]
         v_hat = self.velocity(params, history)
         dreamed, _, _ = self.dream(params, window)
+        seen = dreamed if frame_norm is None else frame_norm(dreamed)
         if v == "nlm":
-            return jnp.concatenate([v_hat, dreamed.reshape(-1)])
+            return jnp.concatenate([v_hat, seen.reshape(-1)])
         z = self.encode(params, window)
         if v == "plm":
-            return jnp.concatenate([v_hat, z, dreamed.reshape(-1)])
+            return jnp.concatenate([v_hat, z, seen.reshape(-1)])
         return jnp.concatenate([v_hat, self.encode(params, dreamed[::-1]), z])  # flm: future and past latents
 
     # ---- training losses ------------------------------------------------------------------------

@@ -68,7 +68,9 @@ class Policy:
     def inputs(self, params, norm_state, norm_priv, obs):
         """(actor input, critic input) for a batch of observations; internal-model outputs carry no gradient."""
         s, hist, priv, _ = split_obs(obs)
-        extra = jax.lax.stop_gradient(jax.vmap(self.im.actor_extra, (None, 0, 0))(params["im"], s, hist))
+        frame_norm = norm_state.normalize if self.config.ppo.normalize_dreams else None
+        extra = jax.vmap(lambda s1, h1: self.im.actor_extra(params["im"], s1, h1, frame_norm))(s, hist)
+        extra = jax.lax.stop_gradient(extra)
         if self.config.ppo.normalize_obs:
             s, priv = norm_state.normalize(s), norm_priv.normalize(priv)
         return jnp.concatenate([s, extra], -1), priv
