@@ -30,7 +30,7 @@ import sys
 
 import jax
 import numpy as np
-from run_env import policy_on_training_terrain
+from run_env import policy_on_training_terrain, sampled_rollout
 
 
 def check_step_pass(scores: np.ndarray, episodes_per_step: float, draws: int, rng) -> float:
@@ -69,21 +69,12 @@ def main() -> None:
     act = policy.make_act(**weights, deterministic=args.deterministic)
     n, steps = args.robots, int(round(args.seconds / env.dt))
 
-    def rollout(key):
-        k_reset, key = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+    def record(state, nxt):
+        ended = nxt.task.curriculum[:, :2] - state.task.curriculum[:, :2]  # (score x done, done)
+        return ended, nxt.metrics["episode/fall"], nxt.metrics["terrain_level"]
 
-        def step(carry, _):
-            state, key = carry
-            key, k_act = jax.random.split(key)
-            nxt = jax.vmap(env.step)(state, act(state.obs, k_act))
-            ended = nxt.task.curriculum[:, :2] - state.task.curriculum[:, :2]  # (score x done, done)
-            return (nxt, key), (ended, nxt.metrics["episode/fall"], nxt.metrics["terrain_level"])
-
-        _, recs = jax.lax.scan(step, (state, key), None, steps)
-        return state.task.high_vel, recs
-
-    high, (ended, fell, level) = jax.jit(rollout)(jax.random.PRNGKey(args.seed))
+    first, _, (ended, fell, level) = jax.jit(sampled_rollout(env, act, n, steps, record))(jax.random.PRNGKey(args.seed))
+    high = first.task.high_vel
     high, ended, fell, level = (np.asarray(x) for x in (high, ended, fell, level))
     done = ended[..., 1] > 0
     scores, falls = ended[..., 0][done], fell[done] > 0

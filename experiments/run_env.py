@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
+
 from piploco.checkpoint import CheckpointError, load_policy
 from piploco.config import ConfigError
 from piploco.env import Go1Env
@@ -28,3 +30,23 @@ def policy_on_training_terrain(script: str, run: str, max_level: int, auto_reset
     except (CheckpointError, ConfigError) as e:
         raise SystemExit(f"{script}: {e}") from None
     return policy, weights, Go1Env(env_cfg)
+
+
+def sampled_rollout(env: Go1Env, act, robots: int, steps: int, record):
+    """A jit-able ``rollout(key) -> (first state, last state, records)``: ``robots`` fresh robots stepped
+    ``steps`` times by ``act(obs, key)``, ``record(state, next_state)`` kept at every step (stacked first)."""
+
+    def rollout(key):
+        k_reset, key = jax.random.split(key)
+        first = jax.vmap(env.reset)(jax.random.split(k_reset, robots))
+
+        def step(carry, _):
+            state, key = carry
+            key, k_act = jax.random.split(key)
+            nxt = jax.vmap(env.step)(state, act(state.obs, k_act))
+            return (nxt, key), record(state, nxt)
+
+        (last, _), records = jax.lax.scan(step, (first, key), None, steps)
+        return first, last, records
+
+    return rollout
