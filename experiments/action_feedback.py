@@ -1,6 +1,6 @@
 """How an NLM / PLM actor feeds its own previous action back: its actions, its Dreamer inputs, its loop gain.
 
-    python experiments/action_feedback.py RUN [RUN ...] [--robots 64] [--seconds 2] [--seed 0] [--json FILE]
+    python experiments/action_feedback.py RUN [RUN ...] [--robots 64] [--seconds 5] [--seed 0] [--json FILE]
 
 Rolls each run's actor out with its training noise (sampled actions) on its training terrain and
 randomization, then reports over robots and steps:
@@ -33,7 +33,12 @@ SCRIPT = "action_feedback.py"
 
 def quantiles(x) -> dict:
     x = np.asarray(x, np.float64).ravel()
-    return {"median": float(np.median(x)), "p99": float(np.percentile(x, 99)), "max": float(x.max())}
+    return {
+        "mean": float(x.mean()),
+        "median": float(np.median(x)),
+        "p99": float(np.percentile(x, 99)),
+        "max": float(x.max()),
+    }
 
 
 def feedback(run: str, robots: int, seconds: float, seed: int) -> dict:
@@ -87,7 +92,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="+", help="run directories (or pretrained)")
     p.add_argument("--robots", type=int, default=64)
-    p.add_argument("--seconds", type=float, default=2.0)
+    p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default="")
     args = p.parse_args()
@@ -100,7 +105,10 @@ def main() -> None:
         print(run + (" (dreams normalized)" if r["normalize_dreams"] else ""))
         for k in [k for k in r if k.endswith("_abs_max") or k.startswith("gain")]:
             q = r[k]
-            print(f"  {k:28s} median {q['median']:8.3f}  p99 {q['p99']:8.3f}  max {q['max']:8.3f}", flush=True)
+            print(
+                f"  {k:28s} mean {q['mean']:8.3f}  median {q['median']:8.3f}  p99 {q['p99']:8.3f}  max {q['max']:8.3f}",
+                flush=True,
+            )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(
