@@ -7,6 +7,7 @@ randomization, then reports over robots and steps:
 - each robot's largest |action| after the clip (the `action_abs_max` metric training logs);
 - each robot's largest |input| the actor takes from the Dreamer's dreamed observations (raw unless the run
   trained with `ppo.normalize_dreams`), against its largest |observation input| (normalized, clipped at 5);
+- what the run's observation normalizer holds for the previous action, and its actor's largest output weight;
 - on the robots' final states, the gain from the previous action to the action's mean: the largest singular
   value of the 12 x 12 Jacobian d mean / d previous action, through the observation input alone, through the
   dreams alone (the previous action set in the observation the Dreamer dreams from and in the history's
@@ -76,9 +77,15 @@ def feedback(run: str, robots: int, seconds: float, seed: int) -> dict:
     _, last_state, (action, dream, observed) = jax.jit(rollout)(jax.random.PRNGKey(seed))
     s, h, _, _ = split_obs(last_state.obs)
     g_obs, g_dream, g_both = jax.jit(jax.vmap(gains))(s, h)
+    actor = params["ac"]["params"]["actor"]
+    out_layer = actor[max(actor, key=lambda k: int(k.split("_")[-1]))]["kernel"]  # Dense_<last>
     return {
         "run": run,
         "normalize_dreams": cfg.ppo.normalize_dreams,
+        # what the observation normalizer learned of the previous action, and the actor's output weights
+        "previous_action_running_mean_abs_max": float(jnp.max(jnp.abs(ns.mean[last]))),
+        "previous_action_running_std_max": float(jnp.max(jnp.sqrt(ns.var[last]))),
+        "actor_output_weight_abs_max": float(jnp.max(jnp.abs(out_layer))),
         "action_abs_max": quantiles(action),
         "dream_input_abs_max": quantiles(dream),
         "observation_input_abs_max": quantiles(observed),
@@ -103,7 +110,10 @@ def main() -> None:
         r = feedback(run, args.robots, args.seconds, args.seed)
         rows.append(r)
         print(run + (" (dreams normalized)" if r["normalize_dreams"] else ""))
-        for k in [k for k in r if k.endswith("_abs_max") or k.startswith("gain")]:
+        mean, std = r["previous_action_running_mean_abs_max"], r["previous_action_running_std_max"]
+        print(f"  previous action's running mean up to +-{mean:.2f}, std up to {std:.2f}; ", end="")
+        print(f"actor output weights up to {r['actor_output_weight_abs_max']:.3f}")
+        for k in [k for k in r if isinstance(r[k], dict)]:
             q = r[k]
             print(
                 f"  {k:28s} mean {q['mean']:8.3f}  median {q['median']:8.3f}  p99 {q['p99']:8.3f}  max {q['max']:8.3f}",
