@@ -177,14 +177,14 @@ class Trainer:
             up_im, opt_im = self.tx_im.update(grads["im"], ts.opt_im, ts.params["im"])
             apply = lambda p, u: jax.tree.map(lambda a, b: a - lr * b, p, u)  # noqa: E731
             params = {"ac": apply(ts.params["ac"], up_ac), "im": apply(ts.params["im"], up_im)}
-            if stopped is not None:
-                held = stopped | (metrics["train/kl"] > self.config.ppo.max_kl)
-                keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(held, b, a), new, old)  # noqa: E731
-                params["ac"], opt_ac = keep(params["ac"], ts.params["ac"]), keep(opt_ac, ts.opt_ac)
-                metrics["train/kl_stopped"] = held.astype(jnp.float32)
         metrics["train/grad_norm"] = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads["ac"])))
         new_lr = adapt_learning_rate(lr, metrics["train/kl"], self.config.ppo)
-        if stopped is not None:  # the minibatch that stops it adapts the rate; the held ones measure nothing new
+        if stopped is not None:
+            held = stopped | (metrics["train/kl"] > self.config.ppo.max_kl)
+            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(held, b, a), new, old)  # noqa: E731
+            params["ac"], opt_ac = keep(params["ac"], ts.params["ac"]), keep(opt_ac, ts.opt_ac)
+            metrics["train/kl_stopped"] = held.astype(jnp.float32)
+            # the minibatch that stops the actor-critic adapts the rate; the held ones measure nothing new
             new_lr = jnp.where(stopped, lr, new_lr)
         return ts.replace(params=params, opt_ac=opt_ac, opt_im=opt_im, lr=new_lr), metrics
 
@@ -217,8 +217,6 @@ class Trainer:
         n_mb = p.num_minibatches
         per_mb = p.num_envs // n_mb
 
-        early_stop = p.max_kl != float("inf")
-
         def epoch(carry, _):
             ts, stopped, key = carry
             key, k_perm = jax.random.split(key)
@@ -228,15 +226,14 @@ class Trainer:
                 ts, stopped = carry
                 take = lambda x: jnp.take(x, idx, axis=1)  # noqa: E731  env axis; whole sequences
                 mb = jax.tree.map(lambda x: take(x).reshape((-1,) + x.shape[2:]), ppo_full)
-                ts, metrics = self.update_minibatch(
-                    ts, mb, jax.tree.map(take, model_full), stopped if early_stop else None
-                )
-                return (ts, metrics["train/kl_stopped"] > 0 if early_stop else stopped), metrics
+                ts, metrics = self.update_minibatch(ts, mb, jax.tree.map(take, model_full), stopped)
+                return (ts, None if stopped is None else metrics["train/kl_stopped"] > 0), metrics
 
             (ts, stopped), metrics = jax.lax.scan(minibatch, (ts, stopped), perm)
             return (ts, stopped, key), metrics
 
-        (ts, _, key), upd_metrics = jax.lax.scan(epoch, (ts, jnp.zeros((), bool), key), None, length=p.num_epochs)
+        stopped = jnp.zeros((), bool) if p.max_kl != float("inf") else None  # ppo.max_kl's early stop, or none
+        (ts, _, key), upd_metrics = jax.lax.scan(epoch, (ts, stopped, key), None, length=p.num_epochs)
         curriculum = getattr(self.env, "update_curriculum", None)  # the env's hook between iterations
         if curriculum is not None:
             env_state = curriculum(env_state, roll_metrics)
