@@ -166,23 +166,85 @@ def test_randomization_ranges(randomized):
     assert float(nd.friction) == 1.0 and float(nd.payload) == 0.0 and int(nd.delay) == 0
 
 
-def test_base_force_is_a_one_substep_kick(randomized):
-    """HIMLoco's base force lasts one physics substep of every 8th policy step (a kick): its effect on
-    the base velocity is F * dt_physics / M, not the 4x of a force held over the policy step."""
+def _yawed(state, yaw: float):
+    """``state`` with every trunk turned to ``yaw`` about the vertical."""
+    quat = jnp.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    qpos = state.pipeline_state.qpos.at[:, 3:7].set(quat)
+    return state.replace(pipeline_state=state.pipeline_state.replace(qpos=qpos))
+
+
+def test_base_force_is_a_one_substep_kick_in_the_trunk_frame(randomized):
+    """HIMLoco's base force (`_disturbance_robots`): drawn for every robot when the one clock reaches a
+    multiple of 8 policy steps, seen by the critic in that step's observation only, and acting on the next
+    step's first physics substep in the trunk's frame (LOCAL_SPACE): its effect on the base velocity is
+    R F dt_physics / M, not the 4x of a force held over the policy step."""
     env = randomized.env
-    s = randomized.fresh(seed=3)
-    kick = randomized.step(s, jnp.zeros((NUM, 12)))  # step 0: a force is drawn and kicks
-    quiet = randomized.step(s.replace(task=s.task.replace(step=s.task.step + 1)), jnp.zeros((NUM, 12)))
-    force = np.asarray(kick.task.force)
-    assert np.all(np.abs(force) <= env.config.randomization.base_force) and np.abs(force).max() > 5.0
+    interval = env.config.randomization.force_interval
+    force_slice = slice(env.config.obs_size + 3, env.config.obs_size + 6)  # after o_t and the linear velocity
+    s = _yawed(randomized.fresh(seed=3), np.pi / 2)
+    # robots of every episode age, the clock one step before a kick is drawn
+    s = s.replace(task=s.task.replace(step=jnp.array([0, 3, 250, 799]), clock=jnp.full(NUM, interval - 1)))
+    drawn = randomized.step(s, jnp.zeros((NUM, 12)))
+    force = np.asarray(drawn.task.force)
+    assert np.all(np.abs(force) <= env.config.randomization.base_force) and np.all(np.abs(force).max(1) > 1.0)
+    np.testing.assert_allclose(np.asarray(drawn.obs["privileged_state"][:, force_slice]), 0.1 * force, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(drawn.task.clock), interval)
+    kick = randomized.step(drawn, jnp.zeros((NUM, 12)))  # acts now, once
+    quiet = randomized.step(drawn.replace(task=drawn.task.replace(force=jnp.zeros((NUM, 3)))), jnp.zeros((NUM, 12)))
+    np.testing.assert_array_equal(np.asarray(kick.task.force), 0.0)  # not drawn again until clock 16
+    np.testing.assert_array_equal(np.asarray(kick.obs["privileged_state"][:, force_slice]), 0.0)
     np.testing.assert_array_equal(np.asarray(kick.pipeline_state.xfrc_applied), 0.0)  # nothing held after it
     mass = env.mj_model.body_mass.sum() + np.asarray(s.task.domain.payload)
-    impulse = force[:, :2] * env.config.physics_dt / mass[:, None]  # the kick's delta-v in x, y
+    world = np.stack([-force[:, 1], force[:, 0]], 1)  # the trunk's x, y turned 90 deg about z
+    impulse = world * env.config.physics_dt / mass[:, None]  # the kick's delta-v in x, y
     dv = np.asarray(kick.pipeline_state.qvel[:, :2] - quiet.pipeline_state.qvel[:, :2])
     big = np.abs(impulse) > 0.005
-    assert big.sum() >= 2
+    assert big.sum() >= 3
     ratio = dv[big] / impulse[big]
-    assert np.all((ratio > 0.5) & (ratio < 1.6)), ratio  # a held force would give about 4
+    assert np.all((ratio > 0.5) & (ratio < 1.6)), ratio  # a held force would give about 4, a world-frame one
+    # the wrong components
+
+
+def test_perturbations_keep_one_clock_across_episodes_or_follow_each_episode():
+    """`_perturb` alone, both ``randomization.perturbation`` settings, robots of different episode ages:
+    'himloco' pushes and draws kicks by the one clock (every robot at once, HIMLoco's common_step_counter),
+    'episode' (runs before session 61) by each robot's episode step, kicking on the drawing step in the
+    world frame and holding the force for the observation."""
+    base = EnvConfig(terrain=TerrainConfig(kind="flat"))
+    push_every = int(round(base.randomization.push_interval_s / base.dt))
+    out = {}
+    for mode in ("himloco", "episode"):
+        rand = dataclasses.replace(base.randomization, perturbation=mode)
+        env = Go1Env(dataclasses.replace(base, randomization=rand))
+        s = _yawed(jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 4)), np.pi / 2)
+        perturb = fast_jit(jax.vmap(env._perturb))
+        keys = jax.random.split(jax.random.PRNGKey(1), 4)
+        steps = jnp.array([push_every, 5, 8, 16])  # one robot at its episode's push step, one on neither
+
+        def at(clock, force=None, s=s, steps=steps):
+            force = jnp.zeros((4, 3)) if force is None else force
+            task = s.task.replace(step=steps, clock=jnp.full(4, clock), force=force)
+            return s.pipeline_state, task
+
+        out[mode] = {
+            "push": perturb(*at(push_every), keys),  # the clock at a push, no robot's episode there but the first
+            "draw": perturb(*at(7), keys),  # the clock one step before a kick
+            "act": perturb(*at(8, jnp.array([[10.0, 0.0, 0.0]] * 4)), keys),  # a force drawn on the last step
+        }
+    qvel0 = np.asarray(s.pipeline_state.qvel[:, :2])
+    h, e = out["himloco"], out["episode"]
+    pushed = lambda r: np.any(np.asarray(r[0].qvel[:, :2]) != qvel0, axis=1)  # noqa: E731
+    assert pushed(h["push"]).all() and pushed(e["push"]).tolist() == [True, False, False, False]
+    assert not pushed(h["draw"]).any() and not pushed(h["act"]).any()
+    # himloco: drawn at clock 7 for every robot, no kick then; the drawn force acts at clock 8, turned by the yaw
+    assert np.all(np.abs(np.asarray(h["draw"][1].force)).max(1) > 0) and np.all(np.asarray(h["draw"][2]) == 0)
+    np.testing.assert_allclose(np.asarray(h["act"][2]), [[0.0, 10.0, 0.0]] * 4, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(h["act"][1].force), 0.0)
+    # episode: robots at episode steps 800, 8 and 16 draw and kick now, in the world frame; the other holds its
+    kicked = np.abs(np.asarray(e["act"][2])).max(1) > 0
+    assert kicked.tolist() == [True, False, True, True]
+    np.testing.assert_array_equal(np.asarray(e["act"][2])[kicked], np.asarray(e["act"][1].force)[kicked])
+    np.testing.assert_array_equal(np.asarray(e["act"][1].force)[1], [10.0, 0.0, 0.0])
 
 
 def test_commands_zero_small_and_heading(randomized):
@@ -345,6 +407,7 @@ def test_terrain_curriculum_promote_demote_and_wrap(small_mixed_env):
         (EnvConfig(terrain=TerrainConfig(num_rows=-1)), "num_rows"),
         (EnvConfig(randomization=RandomizationConfig(friction=(1.0, 0.5))), "friction"),
         (EnvConfig(randomization=RandomizationConfig(max_delay_substeps=7)), "max_delay"),
+        (EnvConfig(randomization=RandomizationConfig(perturbation="isaac")), "perturbation"),
         (EnvConfig(commands=CommandConfig(curriculum_sample="all")), "curriculum_sample"),
     ],
 )

@@ -65,6 +65,9 @@ def read_config(run_dir: str | Path) -> TrainConfig:
             saved["env"].setdefault("random_initial_step", False)
             if isinstance(saved["env"].get("commands"), dict):
                 saved["env"]["commands"].setdefault("curriculum_sample", "window")
+            # Runs written before session 61 timed kicks and pushes by each robot's episode steps.
+            if isinstance(saved["env"].get("randomization"), dict):
+                saved["env"]["randomization"].setdefault("perturbation", "episode")
         return config_from_dict(TrainConfig, saved)
     except (json.JSONDecodeError, TypeError, AttributeError) as e:
         raise CheckpointError(f"unreadable {path}: {e}") from None

@@ -257,6 +257,17 @@ class RandomizationConfig:
     """Pushes set the base xy velocity to U(-v, v) m/s."""
     push_interval_s: float = 16.0
     """Seconds between pushes."""
+    perturbation: str = "himloco"
+    """How kicks and pushes are timed and framed. 'himloco' (default), as HIMLoco's ``legged_robot.py``:
+    one clock for every robot (its ``common_step_counter``: policy steps since the env started, kept
+    across resets), so every robot is kicked when the clock reaches a multiple of ``force_interval`` and
+    pushed at each multiple of the push interval, whatever its episode's age; the force is drawn in the
+    trunk's frame (``LOCAL_SPACE``), acts on the next step's first physics substep, and the critic sees it
+    in the observation of the step that draws it only (zero otherwise). 'episode': piploco's before
+    session 61: each robot's episode steps time both (a robot is pushed only at its episode's 800th
+    step), the force acts in the world frame on the step that draws it, and the critic sees the last
+    kick's force for ``force_interval`` steps. A run directory whose config predates this field reads as
+    'episode', which it trained with."""
 
     def validate(self) -> None:
         for name in ("friction", "payload", "com_shift", "kp_factor", "kd_factor", "motor_strength"):
@@ -266,6 +277,10 @@ class RandomizationConfig:
         require(self.base_force >= 0 and self.push_vel >= 0, "randomization forces must be >= 0")
         require(self.force_interval >= 1, "randomization.force_interval must be >= 1")
         require(self.push_interval_s > 0, "randomization.push_interval_s must be > 0")
+        require(
+            self.perturbation in ("himloco", "episode"),
+            f"randomization.perturbation must be 'himloco' or 'episode', got {self.perturbation!r}",
+        )
 
 
 @dataclass(frozen=True)

@@ -82,8 +82,12 @@ class TaskState:
     last_last_action: jax.Array  # [12]
     last_qd: jax.Array  # [12]
     last_feet_pos: jax.Array  # [4, 3] world
-    force: jax.Array  # [3] external force on the trunk (N)
+    force: jax.Array  # [3] the base force (N): under 'himloco' perturbations the kick drawn on this step, in
+    #                   the trunk's frame, to act on the next one (0 on other steps); under 'episode' the last
+    #                   kick's, in the world frame
     step: jax.Array  # [] int32 policy steps in this episode
+    clock: jax.Array  # [] int32 policy steps since the env started, the same for every robot and kept across
+    #                   resets (HIMLoco's common_step_counter): what times 'himloco' kicks and pushes
     level: jax.Array  # [] int32 terrain row
     col: jax.Array  # [] int32 terrain column
     origin: jax.Array  # [3] spawn tile origin
@@ -304,6 +308,7 @@ class Go1Env:
             last_feet_pos=jnp.zeros((4, 3)),
             force=jnp.zeros(3),
             step=jnp.zeros((), jnp.int32),
+            clock=jnp.zeros((), jnp.int32),
             level=jnp.asarray(level, jnp.int32),
             col=jnp.asarray(col, jnp.int32),
             origin=origin,
@@ -328,16 +333,19 @@ class Go1Env:
         return m.replace(geom_friction=friction, body_mass=mass, body_ipos=ipos)
 
     @jax.named_scope("physics")
-    def physics(self, data: mjx.Data, action: jax.Array, task: TaskState) -> tuple[mjx.Data, jax.Array]:
-        """Run ``substeps`` PD-controlled physics steps; returns (data, last torque [12])."""
+    def physics(
+        self, data: mjx.Data, action: jax.Array, task: TaskState, kick: jax.Array | None = None
+    ) -> tuple[mjx.Data, jax.Array]:
+        """Run ``substeps`` PD-controlled physics steps; returns (data, last torque [12]). ``kick`` [3]: a
+        world-frame force on the trunk for the first substep only (`_perturb`'s), none if None."""
         cfg = self.config
         model = self.randomized_model(task.domain) if cfg.randomization.enabled else self.mjx_model
         target = control.joint_targets(action, cfg.action_scale)
         prev_target = control.joint_targets(task.last_action, cfg.action_scale)
         d = task.domain
-        # HIMLoco's base force acts on the first physics substep of a resampling step only (Isaac Gym's
-        # apply_rigid_body_force_tensors lasts one simulate()): a kick, not a held force.
-        kick = jnp.where(self._kick_step(task), task.force, 0.0)  # force stays 0 without randomization
+        # HIMLoco's base force acts on one physics substep only (Isaac Gym's apply_rigid_body_force_tensors
+        # lasts one simulate()): a kick, not a held force.
+        kick = jnp.zeros(3) if kick is None else kick
 
         def substep(data, i):
             tgt = jnp.where(i < task.domain.delay, prev_target, target)
@@ -352,33 +360,46 @@ class Go1Env:
         return data, taus[-1]
 
     @jax.named_scope("perturb")
-    def _perturb(self, data: mjx.Data, task: TaskState, key: jax.Array) -> tuple[mjx.Data, TaskState]:
-        """A random base force drawn every ``force_interval`` steps (`physics` applies it as a one-substep
-        kick), velocity pushes every ``push_interval_s``, and this step's action delay (HIMLoco draws it
-        in 0..decimation-1 substeps at every step)."""
+    def _perturb(self, data: mjx.Data, task: TaskState, key: jax.Array) -> tuple[mjx.Data, TaskState, jax.Array]:
+        """Before this step's physics: a random base force every ``force_interval`` steps, velocity pushes
+        every ``push_interval_s`` and this step's action delay (HIMLoco draws it in 0..decimation-1
+        substeps at every step). Returns (data, task, the world-frame kick for this step's first substep).
+
+        'himloco' (``randomization.perturbation``), as HIMLoco's ``_post_physics_step_callback``: with
+        ``clock`` the policy steps done so far, the force drawn when the clock reaches a multiple of
+        ``force_interval`` (on this step, ``clock + 1``) is stored in the trunk's frame for this step's
+        observation and acts on the next step's first substep, rotated by the trunk's orientation then;
+        pushes come when the clock is a multiple of the push interval. 'episode': both by the robot's
+        episode steps; the force drawn on the step that kicks, in the world frame, and held for the
+        observation until the next."""
         r = self.config.randomization
         if not r.enabled:
-            return data, task
+            return data, task, jnp.zeros(3)
         k_force, k_push, k_delay = jax.random.split(key, 3)
         delay = jax.random.randint(k_delay, (), 0, r.max_delay_substeps + 1)
         new_force = jax.random.uniform(k_force, (3,), minval=-r.base_force, maxval=r.base_force)
-        force = jnp.where(self._kick_step(task), new_force, task.force)
         push_every = max(int(round(r.push_interval_s / self.dt)), 1)
-        push = (task.step > 0) & (task.step % push_every == 0)
+        if r.perturbation == "himloco":
+            rot = quat_to_mat(data.qpos[3:7] / jnp.linalg.norm(data.qpos[3:7]))
+            kick = rot @ task.force  # drawn on the last step, in the trunk's frame (LOCAL_SPACE)
+            force = jnp.where((task.clock + 1) % r.force_interval == 0, new_force, 0.0)
+            push = (task.clock > 0) & (task.clock % push_every == 0)
+        else:
+            kick_step = task.step % r.force_interval == 0
+            force = jnp.where(kick_step, new_force, task.force)
+            kick = jnp.where(kick_step, force, 0.0)
+            push = (task.step > 0) & (task.step % push_every == 0)
         push_v = jax.random.uniform(k_push, (2,), minval=-r.push_vel, maxval=r.push_vel)
         qvel = data.qvel.at[:2].set(jnp.where(push, push_v, data.qvel[:2]))
-        return data.replace(qvel=qvel), task.replace(force=force, domain=task.domain.replace(delay=delay))
-
-    def _kick_step(self, task: TaskState) -> jax.Array:
-        return task.step % self.config.randomization.force_interval == 0
+        return data.replace(qvel=qvel), task.replace(force=force, domain=task.domain.replace(delay=delay)), kick
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         cfg = self.config
         task = state.task
         key, k_perturb, k_cmd, k_reset = jax.random.split(task.key, 4)
         action = jnp.clip(action, -cfg.clip_actions, cfg.clip_actions)
-        data, task = self._perturb(state.pipeline_state, task, k_perturb)
-        data, tau = self.physics(data, action, task)
+        data, task, kick = self._perturb(state.pipeline_state, task, k_perturb)
+        data, tau = self.physics(data, action, task, kick)
 
         bad = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
         # Work on a finite state so that nothing below sees NaN; the robot is reset anyway.
@@ -450,6 +471,7 @@ class Go1Env:
             last_qd=kin["qd"],
             last_feet_pos=kin["feet_pos"],
             step=task.step + 1,
+            clock=task.clock + 1,
             ep_return=ep_return,
             ep_barrier=ep_barrier,
             ep_tracking=ep_tracking,
@@ -532,9 +554,16 @@ class Go1Env:
             )
             level = jnp.maximum(level, 0)
         new_data, new_task = self._spawn(key, level, task.col, task.vx_range, task.high_vel)
-        # What outlives an episode: the key stream, the group and the curriculum's statistics.
+        # What outlives an episode: the key stream, the group, the curriculum's statistics and the one clock;
+        # under 'himloco' perturbations also the kick just drawn (HIMLoco's reset keeps its force tensor).
+        keep_force = self.config.randomization.perturbation == "himloco"
         new_task = new_task.replace(
-            key=task.key, curriculum=task.curriculum, tracking_score=task.tracking_score, check_sample=task.check_sample
+            key=task.key,
+            curriculum=task.curriculum,
+            tracking_score=task.tracking_score,
+            check_sample=task.check_sample,
+            clock=task.clock,
+            force=task.force if keep_force else new_task.force,
         )
         pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
         return jax.tree.map(pick, new_data, data), jax.tree.map(pick, new_task, task)

@@ -44,7 +44,8 @@ class KeepFirstTask:
 
     brax resets a finished env by restoring the ``pipeline_state`` and ``obs`` of its first state; it
     knows nothing of the Go1 state's ``task`` (command, curriculum, domain parameters, history). This
-    keeps the first task in ``info`` and restores it, with the running key, on the step after a done.
+    keeps the first task in ``info`` and restores it, with the running key and the robots' one clock
+    (which times HIMLoco's kicks and pushes), on the step after a done.
     """
 
     def __init__(self, env):
@@ -60,7 +61,7 @@ class KeepFirstTask:
         return state.replace(info=dict(state.info, first_task=state.task, needs_reset=jnp.zeros(())))
 
     def step(self, state, action):
-        first = state.info["first_task"].replace(key=state.task.key)
+        first = state.info["first_task"].replace(key=state.task.key, clock=state.task.clock)
         task = jax.tree.map(lambda a, b: jnp.where(state.info["needs_reset"] > 0, a, b), first, state.task)
         nxt = self.env.step(state.replace(task=task), action)
         return nxt.replace(info=dict(nxt.info, needs_reset=jnp.asarray(nxt.done, jnp.float32)))
