@@ -171,7 +171,8 @@ def test_cli_presets_and_overrides():
 
 
 def test_keep_first_task_restores_the_task_after_a_done():
-    """What brax's AutoResetWrapper cannot restore (the Go1 state's task) comes back from info."""
+    """What brax's AutoResetWrapper cannot restore (the Go1 state's task) comes back from info; the key
+    and the robots' one clock run on."""
     from flax import struct
 
     from piploco.wrappers import KeepFirstTask
@@ -180,6 +181,7 @@ def test_keep_first_task_restores_the_task_after_a_done():
     class Task:
         key: jax.Array
         steps: jax.Array
+        clock: jax.Array
 
     @struct.dataclass
     class State:
@@ -191,18 +193,19 @@ def test_keep_first_task_restores_the_task_after_a_done():
         config = EnvConfig(auto_reset=False)
 
         def reset(self, key):
-            return State(Task(key, jnp.zeros(())), jnp.zeros(()), {})
+            return State(Task(key, jnp.zeros(()), jnp.zeros(())), jnp.zeros(()), {})
 
         def step(self, state, action):
-            steps = state.task.steps + 1
-            return state.replace(task=state.task.replace(steps=steps), done=(steps >= 3).astype(jnp.float32))
+            steps, clock = state.task.steps + 1, state.task.clock + 1
+            done = (steps >= 3).astype(jnp.float32)
+            return state.replace(task=state.task.replace(steps=steps, clock=clock), done=done)
 
     env = KeepFirstTask(Counter())
     s = env.reset(jax.random.PRNGKey(0))
     seen = []
     for _ in range(5):
         s = env.step(s, None)
-        seen.append((int(s.task.steps), float(s.info["needs_reset"])))
-    assert seen == [(1, 0.0), (2, 0.0), (3, 1.0), (1, 0.0), (2, 0.0)]
+        seen.append((int(s.task.steps), int(s.task.clock), float(s.info["needs_reset"])))
+    assert seen == [(1, 1, 0.0), (2, 2, 0.0), (3, 3, 1.0), (1, 4, 0.0), (2, 5, 0.0)]
     with pytest.raises(ValueError, match="auto_reset=False"):
         KeepFirstTask(type("AutoResetting", (), {"config": EnvConfig()})())
