@@ -273,14 +273,14 @@ class RandomizationConfig:
         for name in ("friction", "payload", "com_shift", "kp_factor", "kd_factor", "motor_strength"):
             require_range(f"randomization.{name}", getattr(self, name))
         require(self.friction[0] > 0, "randomization.friction must be > 0")
-        require(0 <= self.max_delay_substeps <= 3, "randomization.max_delay_substeps must be in 0..3")
-        require(self.base_force >= 0 and self.push_vel >= 0, "randomization forces must be >= 0")
-        require(self.force_interval >= 1, "randomization.force_interval must be >= 1")
-        require(self.push_interval_s > 0, "randomization.push_interval_s must be > 0")
         require(
             self.perturbation in ("himloco", "episode"),
             f"randomization.perturbation must be 'himloco' or 'episode', got {self.perturbation!r}",
         )
+        require(0 <= self.max_delay_substeps <= 3, "randomization.max_delay_substeps must be in 0..3")
+        require(self.base_force >= 0 and self.push_vel >= 0, "randomization forces must be >= 0")
+        require(self.force_interval >= 1, "randomization.force_interval must be >= 1")
+        require(self.push_interval_s > 0, "randomization.push_interval_s must be > 0")
 
 
 @dataclass(frozen=True)
