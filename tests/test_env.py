@@ -209,12 +209,13 @@ def test_perturbations_keep_one_clock_across_episodes_or_follow_each_episode():
     """`_perturb` alone, both ``randomization.perturbation`` settings, robots of different episode ages:
     'himloco' pushes and draws kicks by the one clock (every robot at once, HIMLoco's common_step_counter),
     'episode' (runs before session 61) by each robot's episode step, kicking on the drawing step in the
-    world frame and holding the force for the observation."""
+    world frame and holding the force for the observation; ``push_vel`` 0 means no pushes."""
     base = EnvConfig(terrain=TerrainConfig(kind="flat"))
     push_every = int(round(base.randomization.push_interval_s / base.dt))
     out = {}
-    for mode in ("himloco", "episode"):
-        rand = dataclasses.replace(base.randomization, perturbation=mode)
+    for mode, push_vel in (("himloco", 1.0), ("episode", 1.0), ("still", 0.0)):
+        rule = "himloco" if mode == "still" else mode
+        rand = dataclasses.replace(base.randomization, perturbation=rule, push_vel=push_vel)
         env = Go1Env(dataclasses.replace(base, randomization=rand))
         s = _yawed(jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 4)), np.pi / 2)
         perturb = fast_jit(jax.vmap(env._perturb))
@@ -235,6 +236,7 @@ def test_perturbations_keep_one_clock_across_episodes_or_follow_each_episode():
     h, e = out["himloco"], out["episode"]
     pushed = lambda r: np.any(np.asarray(r[0].qvel[:, :2]) != qvel0, axis=1)  # noqa: E731
     assert pushed(h["push"]).all() and pushed(e["push"]).tolist() == [True, False, False, False]
+    assert not pushed(out["still"]["push"]).any()  # push_vel 0 turns pushes off; it does not stop the robots
     assert not pushed(h["draw"]).any() and not pushed(h["act"]).any()
     # himloco: drawn at clock 7 for every robot, no kick then; the drawn force acts at clock 8, turned by the yaw
     assert np.all(np.abs(np.asarray(h["draw"][1].force)).max(1) > 0) and np.all(np.asarray(h["draw"][2]) == 0)

@@ -254,7 +254,7 @@ class RandomizationConfig:
     force_interval: int = 8
     """Policy steps between base-force kicks."""
     push_vel: float = 1.0
-    """Pushes set the base xy velocity to U(-v, v) m/s."""
+    """Pushes set the base xy velocity to U(-v, v) m/s; 0: no pushes."""
     push_interval_s: float = 16.0
     """Seconds between pushes."""
     perturbation: str = "himloco"
