@@ -389,10 +389,10 @@ class Go1Env:
             force = jnp.where(kick_step, new_force, task.force)
             kick = jnp.where(kick_step, force, 0.0)
             push = (task.step > 0) & (task.step % push_every == 0)
-        push = push & (r.push_vel > 0)  # push_vel 0: no pushes (HIMLoco's push_robots off), not a stop
-        push_v = jax.random.uniform(k_push, (2,), minval=-r.push_vel, maxval=r.push_vel)
-        qvel = data.qvel.at[:2].set(jnp.where(push, push_v, data.qvel[:2]))
-        return data.replace(qvel=qvel), task.replace(force=force, domain=task.domain.replace(delay=delay)), kick
+        if r.push_vel > 0:  # 0: no pushes (HIMLoco's push_robots off), not a stop
+            push_v = jax.random.uniform(k_push, (2,), minval=-r.push_vel, maxval=r.push_vel)
+            data = data.replace(qvel=data.qvel.at[:2].set(jnp.where(push, push_v, data.qvel[:2])))
+        return data, task.replace(force=force, domain=task.domain.replace(delay=delay)), kick
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         cfg = self.config
