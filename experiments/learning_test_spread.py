@@ -1,6 +1,6 @@
 """The spread behind the CPU learning test's threshold (tests/test_training.py).
 
-    python experiments/learning_test_spread.py [--seeds 8] [--iterations 40] [--window 10] [--out FILE]
+    python experiments/learning_test_spread.py [--seeds 8] [--iterations 40] [--window 10] [--critic-obs C] [--out FILE]
 
 Trains the test's tiny config (tests/test_training.py::tiny) for several seeds at once (one
 vmapped program) and, as the control that must fail the test, the same seeds with the learning
@@ -77,13 +77,18 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=40)
     ap.add_argument("--window", type=int, default=10)
     ap.add_argument("--group", type=int, default=3, help="seeds per test run (TrainConfig.num_seeds of the test)")
+    ap.add_argument(
+        "--critic-obs", choices=("himloco", "clean"), default=None, help="env.critic_obs (default: the test's)"
+    )
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     cfg = tiny("/tmp/unused", num_iterations=args.iterations)
+    if args.critic_obs:
+        cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, critic_obs=args.critic_obs))
     trainer = Trainer(cfg)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(args.seeds))
     out = {"cpu": cpu_name(), "jax": jax.__version__, "seeds": args.seeds, "iterations": args.iterations}
-    out["window"], out["group"] = args.window, args.group
+    out["window"], out["group"], out["critic_obs"] = args.window, args.group, cfg.env.critic_obs
     out["command"] = " ".join(["python", *sys.argv])
     for name, frozen in (("learning", False), ("frozen_lr0", True)):
         t0 = time.perf_counter()
@@ -98,6 +103,7 @@ def main() -> None:
                 f"gain_of_{args.group}_seed_means_min_max": group_range(g, args.group),
                 "first_window_mean": curves[:, : args.window].mean(1).round(5).tolist(),
                 "last_window_mean": curves[:, -args.window :].mean(1).round(5).tolist(),
+                "curves": curves.round(6).tolist(),  # [seeds, iterations]: gains at any shorter length
             }
             print(name, metric, json.dumps(out[name][metric][f"gain_of_{args.group}_seed_means_min_max"]), flush=True)
     if args.out:

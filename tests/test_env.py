@@ -13,7 +13,7 @@ import pytest
 from mujoco import mjx
 
 from piploco.config import CommandConfig, ConfigError, EnvConfig, RandomizationConfig, TerrainConfig, TrainConfig
-from piploco.env import PRIVILEGED_EXTRA, Go1Env, command_curriculum
+from piploco.env import NUM_HEIGHTS, PRIVILEGED_EXTRA, Go1Env, command_curriculum
 from piploco.go1 import constants as C
 
 from .conftest import NUM, fast_jit
@@ -187,7 +187,8 @@ def test_base_force_is_a_one_substep_kick_in_the_trunk_frame(randomized):
     drawn = randomized.step(s, jnp.zeros((NUM, 12)))
     force = np.asarray(drawn.task.force)
     assert np.all(np.abs(force) <= env.config.randomization.base_force) and np.all(np.abs(force).max(1) > 1.0)
-    np.testing.assert_allclose(np.asarray(drawn.obs["privileged_state"][:, force_slice]), 0.1 * force, rtol=1e-6)
+    # in N, as HIMLoco's critic sees it (critic_obs 'himloco'; x 0.1 under 'clean')
+    np.testing.assert_allclose(np.asarray(drawn.obs["privileged_state"][:, force_slice]), force, rtol=1e-6)
     np.testing.assert_array_equal(np.asarray(drawn.task.clock), interval)
     kick = randomized.step(drawn, jnp.zeros((NUM, 12)))  # acts now, once
     quiet = randomized.step(drawn.replace(task=drawn.task.replace(force=jnp.zeros((NUM, 3)))), jnp.zeros((NUM, 12)))
@@ -203,6 +204,38 @@ def test_base_force_is_a_one_substep_kick_in_the_trunk_frame(randomized):
     ratio = dv[big] / impulse[big]
     assert np.all((ratio > 0.5) & (ratio < 1.6)), ratio  # a held force would give about 4, a world-frame one
     # the wrong components
+
+
+def test_critic_sees_the_actors_noisy_observation_as_himloco_does_or_the_clean_one(randomized):
+    """``critic_obs='himloco'`` (HIMLoco's ``compute_observations``): the critic's o_t is the actor's, noise
+    sample and all, its heights carry uniform noise of +-0.1 m x noise level x their scale 5, and the
+    force is in N. 'clean': o_t is ``clean_observation`` (noise-free), the heights are noise-free, the
+    force x 0.1. Both from the same state, the other slices equal."""
+    env = randomized.env
+    n = env.config.obs_size
+    h = slice(n + 6, n + 6 + NUM_HEIGHTS)  # after o_t, the linear velocity and the force
+    s = randomized.step(randomized.fresh(seed=5), jnp.zeros((NUM, 12)))
+    s = s.replace(task=s.task.replace(force=jnp.tile(jnp.array([10.0, -20.0, 5.0]), (NUM, 1))))
+    clean_env = Go1Env(dataclasses.replace(env.config, critic_obs="clean"))
+
+    def observe(e):
+        return jax.jit(jax.vmap(lambda d, t, r: e._observe(d, t, r > 0)[0]["privileged_state"]))(
+            s.pipeline_state, s.task, s.done
+        )
+
+    him, clean = np.asarray(observe(env)), np.asarray(observe(clean_env))
+    o = np.asarray(jax.jit(jax.vmap(env.clean_observation))(s))
+    np.testing.assert_allclose(clean[:, :n], o, atol=1e-6)  # 'clean': the noise-free o_t
+    noise = him[:, :n] - o  # 'himloco': o_t with the actor's noise, within the layout's bounds
+    bound = np.asarray(env.layout.noise()) * 1.0  # noise level 'medium'
+    assert np.all(np.abs(noise) <= bound + 1e-6) and np.abs(noise).max() > 0.5 * bound.max()
+    dh = (him[:, h] - clean[:, h]).ravel()  # U(-0.5, 0.5): 0.1 m x level 1 x scale 5
+    assert np.abs(dh).max() <= 0.5 + 1e-6 and np.abs(dh).max() > 0.45
+    assert 0.22 < np.abs(dh).mean() < 0.28, np.abs(dh).mean()  # 0.25 for a uniform draw
+    np.testing.assert_allclose(him[:, n + 3 : n + 6], np.asarray(s.task.force), rtol=1e-6)
+    np.testing.assert_allclose(clean[:, n + 3 : n + 6], 0.1 * np.asarray(s.task.force), rtol=1e-6)
+    np.testing.assert_array_equal(him[:, n : n + 3], clean[:, n : n + 3])  # the linear velocity
+    np.testing.assert_array_equal(him[:, h.stop :], clean[:, h.stop :])  # domain and contacts
 
 
 def test_perturbations_keep_one_clock_across_episodes_or_follow_each_episode():
@@ -410,6 +443,8 @@ def test_terrain_curriculum_promote_demote_and_wrap(small_mixed_env):
         (EnvConfig(randomization=RandomizationConfig(friction=(1.0, 0.5))), "friction"),
         (EnvConfig(randomization=RandomizationConfig(max_delay_substeps=7)), "max_delay"),
         (EnvConfig(randomization=RandomizationConfig(perturbation="isaac")), "perturbation"),
+        (EnvConfig(critic_obs="noisy"), "critic_obs"),
+        (EnvConfig(terrain=TerrainConfig(height_sampling="nearest")), "height_sampling"),
         (EnvConfig(commands=CommandConfig(curriculum_sample="all")), "curriculum_sample"),
     ],
 )

@@ -51,6 +51,7 @@ def test_gpu_checkpoint_loads_and_evaluates_on_the_cpu(shared_run):
     assert env.barrier_bounds == "urdf" and env.commands.curriculum_sample == "window" and not env.random_initial_step
     assert env.barrier_relax == math.inf  # trained with the paper's unrelaxed barrier
     assert env.randomization.perturbation == "episode"  # kicks and pushes by each robot's episode steps
+    assert env.critic_obs == "clean" and env.terrain.height_sampling == "bilinear"  # as before session 62
     assert weights["params"]["im"]["dyn"]["params"]["Dense_0"]["kernel"].shape[-1] == 512
     out = evaluate(dataclasses.replace(WALK, run_dir=str(shared_run)))["mjx"]
     assert out["fall_rate"] == 0.0 and out["lin_rmse"] < 0.5, out
@@ -67,6 +68,8 @@ def test_the_bundled_policy_walks_on_the_cpu():
     assert cfg.env.commands.curriculum_sample == "check_step" and cfg.env.random_initial_step
     assert cfg.env.barrier_relax == math.inf  # the paper's unrelaxed barrier
     assert cfg.env.randomization.perturbation == "episode"  # trained before HIMLoco's one clock (session 61)
+    assert cfg.env.critic_obs == "clean"  # and before HIMLoco's noisy critic input (session 62)
+    assert cfg.env.terrain.height_sampling == "bilinear"  # and its lowest-of-three height reads
     summary = json.loads((PRETRAINED_RUN / "summary.json").read_text())
     assert summary["iterations"] == 220 and summary["final"]["command_vx_max"] > 1.0  # the range widened
     out = evaluate(WALK)["mjx"]

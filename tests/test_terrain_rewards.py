@@ -67,6 +67,27 @@ def test_height_scan_on_a_known_plane():
     assert scan.shape == (187,)
 
 
+def test_himloco_height_sampling_takes_the_lowest_of_three_neighbouring_samples():
+    """HIMLoco's ``_get_heights``: floor index (px, py), then min(h[px, py], h[px + 1, py], h[px, py + 1]).
+    On a step along x it reads the lower side a whole cell before the riser, where bilinear ramps; on a
+    plane rising in x it reads the cell's corner, where bilinear is exact."""
+    hs = 0.1
+    heights = np.zeros((6, 8), np.float32)
+    heights[:, 4:] = 0.2  # a 0.2 m riser between x = 0.3 and 0.4 (samples ix 3 and 4)
+    heights[3, 1] = -0.1  # a pit at (x, y) = (0.1, 0.3)
+    terrain = T.Terrain(jnp.asarray(heights), jnp.zeros((1, 1, 3)), jnp.zeros(1, jnp.int32), hs, False)
+    xy = jnp.array([[0.35, 0.1], [0.45, 0.1], [0.05, 0.25], [0.15, 0.35], [0.05, 0.35]])
+    # floor indices (ix, iy): (3, 1), (4, 1), (0, 2), (1, 3), (0, 3): the sample, +x and +y neighbours
+    np.testing.assert_allclose(T.height_at(terrain, xy, "himloco"), [0.0, 0.2, 0.0, -0.1, -0.1], atol=1e-6)
+    np.testing.assert_allclose(T.height_at(terrain, xy), [0.1, 0.2, -0.025, -0.025, -0.025], atol=1e-6)
+    ramp = jnp.asarray(np.tile(0.3 * np.arange(8) * hs, (6, 1)).astype(np.float32))
+    plane = T.Terrain(ramp, terrain.origins, terrain.col_types, hs, False)
+    corner = 0.3 * np.floor(np.asarray(xy[:, 0]) / hs) * hs
+    np.testing.assert_allclose(T.height_at(plane, xy, "himloco"), corner, atol=1e-6)
+    with pytest.raises(ValueError, match="height sampling"):
+        T.height_at(terrain, xy, "nearest")
+
+
 def _q(**kw):
     z3, z12 = jnp.zeros(3), jnp.zeros(12)
     base = dict(

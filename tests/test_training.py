@@ -25,16 +25,18 @@ from piploco.train import Run, main, programs
 
 from .conftest import fast_jit, tiny_train_config
 
-ITERS = 40
+ITERS = 60
 SEEDS = 4  # the learning test averages vmapped seeds: one seed's gain spans the frozen policy's
-# The gain of the per-step reward, mean of iterations 31-40 minus mean of 1-10, averaged over SEEDS
-# seeds must exceed this. `python experiments/learning_test_spread.py --seeds 12 --group 4` measured,
-# over 12 seeds on a 2-core Intel Xeon (experiments/results/learning_test_spread_cpu2.json, the env
-# with the data-fitted barrier bounds), single-seed gains of 0.0020..0.0111 learning and
-# 0.0001..0.0039 with the learning rate frozen at 0; averaged over 4 seeds (every choice of 4 of the
-# 12), 0.0046..0.0099 learning and 0.0005..0.0034 frozen. A different CPU's floating point moves the
-# trajectory as a different seed does. The threshold sits mid-gap.
-MIN_GAIN = 0.0040
+# The gain of the per-step reward, mean of iterations 51-60 minus mean of 1-10, averaged over SEEDS
+# seeds must exceed this. `python experiments/learning_test_spread.py --seeds 12 --group 4 --iterations 60`
+# measured, over 12 seeds on a 2-core AMD EPYC (experiments/results/learning_test_spread_s62/, the
+# critic's input as HIMLoco's), single-seed gains of 0.0056..0.0125 learning and -0.0025..0.0026 with
+# the learning rate frozen at 0; averaged over 4 seeds (every choice of 4 of the 12), 0.0073..0.0117
+# learning and -0.0011..0.0019 frozen. A different CPU's floating point moves the trajectory as a
+# different seed does. The threshold sits mid-gap. (At 40 iterations the same measurement overlapped:
+# 4-seed means 0.0023..0.0068 learning against 0.0003..0.0033 frozen, and 0.0019..0.0096 learning with
+# the clean critic input: too short a run to tell learning from the frozen policy's drift on any CPU.)
+MIN_GAIN = 0.0045
 
 
 def tiny(run_dir, **kw):
@@ -56,7 +58,7 @@ def _final_state(run_dir, cfg):
 def test_tiny_go1_run_improves_without_recompiling(trained):
     run_dir, summary = trained
     history = json.loads((run_dir / "history.json").read_text())
-    assert [h["iteration"] for h in history] == [10, 20, 30, 40]
+    assert [h["iteration"] for h in history] == [10, 20, 30, 40, 50, 60]
     # Chunk means over 10 iterations, averaged over the seeds (see MIN_GAIN for the measured spread).
     first, last = history[0]["reward/total"], history[-1]["reward/total"]
     assert last - first > MIN_GAIN, (first, last, history[0]["per_seed"]["reward/total"])
@@ -72,13 +74,13 @@ def test_kill_and_resume_reproduces_the_uninterrupted_run_exactly(trained, tmp_p
 
     run_a, _ = trained
     run_b = tmp_path / "b"
-    # A run "killed" after its checkpoint at 30: run_a's directory as it stood then...
+    # A run "killed" after its checkpoint at 50: run_a's directory as it stood then...
     (run_b / "checkpoints").mkdir(parents=True)
     shutil.copy(run_a / "config.json", run_b / "config.json")
-    shutil.copytree(run_a / "checkpoints" / "30", run_b / "checkpoints" / "30")
+    shutil.copytree(run_a / "checkpoints" / "50", run_b / "checkpoints" / "50")
     ha = json.loads((run_a / "history.json").read_text())
-    logged = ha[:3]
-    stale = dict(logged[-1], iteration=40)  # ...having logged iteration 40, whose checkpoint never came
+    logged = ha[:5]
+    stale = dict(logged[-1], iteration=60)  # ...having logged iteration 60, whose checkpoint never came
     (run_b / "history.json").write_text(json.dumps(logged + [stale]))
     Run(tiny(run_b, resume=True))()
     _, _, chunk, _ = programs(tiny(run_b))
@@ -87,8 +89,8 @@ def test_kill_and_resume_reproduces_the_uninterrupted_run_exactly(trained, tmp_p
     b = _final_state(run_b, tiny(run_b))
     chex.assert_trees_all_equal(a, b)  # same tree, every leaf bit for bit
     hb = json.loads((run_b / "history.json").read_text())
-    assert [h["iteration"] for h in hb] == [10, 20, 30, 40]  # the curve before the kill is kept
-    assert hb[:3] == logged  # 40 recomputed, as the uninterrupted run logged it:
+    assert [h["iteration"] for h in hb] == [10, 20, 30, 40, 50, 60]  # the curve before the kill is kept
+    assert hb[:5] == logged  # 60 recomputed, as the uninterrupted run logged it:
     assert ha[-1]["reward/total"] == hb[-1]["reward/total"] and ha[-1]["train/kl"] == hb[-1]["train/kl"]
 
 

@@ -63,8 +63,13 @@ def read_config(run_dir: str | Path) -> TrainConfig:
             # Runs written before session 52 scored every episode since the last curriculum check and
             # started every first episode at step 0.
             saved["env"].setdefault("random_initial_step", False)
+            # Runs written before session 62 read the scan and base height bilinearly.
+            if isinstance(saved["env"].get("terrain"), dict):
+                saved["env"]["terrain"].setdefault("height_sampling", "bilinear")
             if isinstance(saved["env"].get("commands"), dict):
                 saved["env"]["commands"].setdefault("curriculum_sample", "window")
+            # Runs written before session 62 gave the critic the clean o_t and heights, the force x 0.1.
+            saved["env"].setdefault("critic_obs", "clean")
             # Runs written before session 61 timed kicks and pushes by each robot's episode steps.
             if isinstance(saved["env"].get("randomization"), dict):
                 saved["env"]["randomization"].setdefault("perturbation", "episode")

@@ -162,8 +162,18 @@ class TerrainConfig:
     """'step_down': height of the drop (m)."""
     step_distance: float = 1.0
     """'step_down': distance from the spawn point to the edge (m, along +x)."""
+    height_sampling: str = "himloco"
+    """How the 187-point scan and the base-height region read the grid. 'himloco' (HIMLoco's
+    ``_get_heights``): the lowest of the sample at the point's cell corner and its +x and +y neighbours.
+    'bilinear': interpolated, the surface the physics sees (piploco before session 62; a run directory
+    whose config predates this field reads as 'bilinear'). Foot heights, spawn heights and the trunk
+    test read bilinearly either way."""
 
     def validate(self) -> None:
+        require(
+            self.height_sampling in ("himloco", "bilinear"),
+            f"terrain.height_sampling must be 'himloco' or 'bilinear', got {self.height_sampling!r}",
+        )
         require(
             self.kind in ("flat", "mixed", "step_down"),
             f"terrain.kind must be 'flat', 'mixed' or 'step_down', got {self.kind!r}",
@@ -310,6 +320,13 @@ class EnvConfig:
     """Actions are clipped to +-this."""
     noise_level: str = "medium"
     """Observation noise: none, low (0.5x), medium (1x HIMLoco), high (2x)."""
+    critic_obs: str = "himloco"
+    """What the critic's ``privileged_state`` holds. 'himloco' (HIMLoco's ``compute_observations``):
+    o_t with the actor's own noise sample, the base force unscaled (N), and the 187 heights with
+    uniform noise of +-0.1 m x the noise level (+-0.5 in their scaled units at 'medium'). 'clean': o_t,
+    the force x 0.1 and the heights noise-free (piploco before session 62; a run directory whose config
+    predates this field reads as 'clean'). Either way ``Go1Env.clean_observation`` gives the noise-free
+    o_t, which deployment judges its constraints on."""
     only_positive_rewards: bool = False
     """Clip each step's total reward at 0 (legged_gym's option against learning to fall early).
     Off by default: HIMLoco's figures allow negative totals."""
@@ -388,6 +405,10 @@ class EnvConfig:
         require(
             self.noise_level in NOISE_LEVELS,
             f"env.noise_level must be one of {tuple(NOISE_LEVELS)}, got {self.noise_level!r}",
+        )
+        require(
+            self.critic_obs in ("himloco", "clean"),
+            f"env.critic_obs must be 'himloco' or 'clean', got {self.critic_obs!r}",
         )
         require(0 < self.physics_dt <= 0.02, f"env.physics_dt must be in (0, 0.02], got {self.physics_dt}")
         require(self.substeps >= 1, f"env.substeps must be >= 1, got {self.substeps}")

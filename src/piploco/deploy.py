@@ -184,8 +184,9 @@ def closed_loop(
     def step(carry, k):
         state, c = carry
         action, command, c, extras = controller.act(c, state.obs, target, k)
-        nxt = hold(jax.vmap(env.step)(state, action))
-        o_next = nxt.obs["privileged_state"][:, : env.config.obs_size]  # the noise-free o_{t+1}
+        nxt = jax.vmap(env.step)(state, action)
+        o_next = jax.vmap(env.clean_observation)(nxt)  # the noise-free o_{t+1}, under the env's own command
+        nxt = hold(nxt)
         roll, pitch = roll_pitch(o_next[:, layout.gravity])
         rec = {
             "obs": state.obs["state"],

@@ -12,8 +12,11 @@ Observations are a dict:
 
 * ``state``: o_t [45] (or [42] without base angular velocity), noisy; its layout is `piploco.go1.obs`.
 * ``history``: [M, 45] the last M noisy observations, newest first.
-* ``privileged_state``: critic input, noise-free: o_t, true base linear velocity * 2, external force
-  * 0.1, 187 terrain heights, friction, payload, CoM shift, foot contacts.
+* ``privileged_state``: critic input: o_t, true base linear velocity * 2, external force, 187 terrain
+  heights, friction, payload, CoM shift, foot contacts. Under ``EnvConfig.critic_obs='himloco'`` (the
+  default, HIMLoco's) o_t carries the actor's noise sample, the heights their own noise and the force is
+  in N; under 'clean' o_t and the heights are noise-free and the force x 0.1. ``clean_observation`` gives
+  the noise-free o_t either way.
 * ``velocity``: [3] the true base linear velocity (m/s, base frame), the velocity estimator's target.
 """
 
@@ -53,6 +56,8 @@ sys.stdout.write(
 
 NUM_HEIGHTS = terrain_lib.SCAN_POINTS.shape[0]
 PRIVILEGED_EXTRA = 3 + 3 + NUM_HEIGHTS + 1 + 1 + 3 + 4
+HEIGHT_SCALE = 5.0  # HIMLoco's obs_scales.height_measurements
+HEIGHT_NOISE_M = 0.1  # HIMLoco's noise_scales.height_measurements (m, at noise level 1)
 CURRICULUM_STATS = 5  # TaskState.curriculum's columns
 
 
@@ -575,7 +580,8 @@ class Go1Env:
         rot = quat_to_mat(data.qpos[3:7] / jnp.linalg.norm(data.qpos[3:7]))
         base_pos = data.qpos[:3]
         yaw = yaw_of(rot)
-        scan = terrain_lib.height_scan(self.terrain, base_pos, yaw)
+        sampling = self.config.terrain.height_sampling
+        scan = terrain_lib.height_scan(self.terrain, base_pos, yaw, sampling=sampling)
         return {
             "rot": rot,
             "base_pos": base_pos,
@@ -586,10 +592,9 @@ class Go1Env:
             "qd": data.qvel[6:],
             "feet_pos": data.geom_xpos[self._feet],
             "scan": scan,
-            # HIMLoco's _get_base_heights: the mean over its 7 x 9 region under the trunk (bilinear heights
-            # here; HIMLoco takes the lowest of three neighbouring cells).
+            # HIMLoco's _get_base_heights: the mean over its 7 x 9 region under the trunk, read as the scan.
             "base_height": base_pos[2]
-            - jnp.mean(terrain_lib.height_scan(self.terrain, base_pos, yaw, terrain_lib.BASE_HEIGHT_POINTS)),
+            - jnp.mean(terrain_lib.height_scan(self.terrain, base_pos, yaw, terrain_lib.BASE_HEIGHT_POINTS, sampling)),
         }
 
     def _count_contacts(self, data: mjx.Data, geoms: np.ndarray) -> jax.Array:
@@ -603,7 +608,11 @@ class Go1Env:
     def _observe(self, data, task: TaskState, reset, kin=None) -> tuple[dict, TaskState]:
         """(obs dict, task with updated history) for the current state."""
         kin = kin if kin is not None else self._kinematics(data, task)
-        key, k_noise = jax.random.split(task.key)
+        himloco = self.config.critic_obs == "himloco"
+        if himloco:
+            key, k_noise, k_heights = jax.random.split(task.key, 3)
+        else:  # the keys of runs before critic_obs existed
+            key, k_noise = jax.random.split(task.key)
         clean = self.layout.build(task.command, kin["ang_vel"], kin["gravity"], kin["q"], kin["qd"], task.last_action)
         scale = jnp.asarray(self.layout.noise()) * self._noise_scale
         noisy = jnp.clip(
@@ -614,13 +623,16 @@ class Go1Env:
 
         feet_h = kin["feet_pos"][:, 2] - terrain_lib.height_at(self.terrain, kin["feet_pos"][:, :2]) - C.FOOT_RADIUS
         contacts = jnp.where(reset, 0.0, (feet_h < 0.01).astype(jnp.float32))
-        heights = jnp.clip(kin["base_pos"][2] - 0.5 - kin["scan"], -1.0, 1.0) * 5.0
+        heights = jnp.clip(kin["base_pos"][2] - 0.5 - kin["scan"], -1.0, 1.0) * HEIGHT_SCALE
+        if himloco:  # HIMLoco's noise_scales.height_measurements (0.1 m) x noise level x the heights' scale
+            h_scale = HEIGHT_NOISE_M * self._noise_scale * HEIGHT_SCALE
+            heights = heights + h_scale * jax.random.uniform(k_heights, heights.shape, minval=-1.0, maxval=1.0)
         d = task.domain
         privileged = jnp.concatenate(
             [
-                clean,
+                noisy if himloco else clean,
                 kin["lin_vel"] * obs_lib.LIN_VEL_SCALE,
-                task.force * 0.1,
+                task.force if himloco else task.force * 0.1,
                 heights,
                 d.friction[None],
                 d.payload[None],
@@ -631,6 +643,14 @@ class Go1Env:
         history = control.push_history(task.history, noisy, reset)
         obs = {"state": noisy, "history": history, "privileged_state": privileged, "velocity": kin["lin_vel"]}
         return obs, task.replace(key=key, history=history)
+
+    def clean_observation(self, state: EnvState) -> jax.Array:
+        """The noise-free o_t of ``state`` (one robot; ``obs["state"]`` without its noise): what deployment
+        judges its constraints on, whatever ``critic_obs`` puts in the critic's input."""
+        data, task = state.pipeline_state, state.task
+        rot = quat_to_mat(data.qpos[3:7] / jnp.linalg.norm(data.qpos[3:7]))
+        gravity = rot.T @ jnp.array([0.0, 0.0, -1.0])
+        return self.layout.build(task.command, data.qvel[3:6], gravity, data.qpos[7:], data.qvel[6:], task.last_action)
 
     def _zero_metrics(self) -> dict[str, jax.Array]:
         names = [f"reward/{n}" for n in self.config.rewards.names() if getattr(self.config.rewards, n) != 0.0]

@@ -8,7 +8,9 @@ regular grid with spacing ``horizontal_scale``; ``heights[iy, ix]`` is the heigh
 the world origin (see `piploco.go1.model.go1_model`).
 
 Look-ups use bilinear interpolation on that grid, the same surface MuJoCo's prisms describe along
-the grid lines, so base height and the 187-point height scan need no ray casts.
+the grid lines, so base height and the 187-point height scan need no ray casts; or, for the scan and
+the base height as HIMLoco reads them, the lowest of three neighbouring samples
+(``TerrainConfig.height_sampling``).
 """
 
 from __future__ import annotations
@@ -156,8 +158,12 @@ def flat_terrain() -> Terrain:
     )
 
 
-def height_at(terrain: Terrain, xy: jax.Array) -> jax.Array:
-    """Terrain height at world points ``xy`` [..., 2], bilinear on the grid; 0 off the map or when flat."""
+def height_at(terrain: Terrain, xy: jax.Array, sampling: str = "bilinear") -> jax.Array:
+    """Terrain height at world points ``xy`` [..., 2]; 0 off the map or when flat. ``sampling``
+    'bilinear' interpolates the grid; 'himloco' takes the lowest of the sample at the point's cell corner
+    (floor index) and its +x and +y neighbours, as HIMLoco's ``_get_heights``."""
+    if sampling not in ("bilinear", "himloco"):
+        raise ValueError(f"height sampling must be 'bilinear' or 'himloco', got {sampling!r}")
     if terrain.flat:
         return jnp.zeros(xy.shape[:-1])
     ny, nx = terrain.heights.shape
@@ -169,12 +175,21 @@ def height_at(terrain: Terrain, xy: jax.Array) -> jax.Array:
     h = terrain.heights
     h00, h01 = h[iy, ix], h[iy, ix + 1]
     h10, h11 = h[iy + 1, ix], h[iy + 1, ix + 1]
+    if sampling == "himloco":
+        return jnp.minimum(jnp.minimum(h00, h01), h10)
     return (1 - fy) * ((1 - fx) * h00 + fx * h01) + fy * ((1 - fx) * h10 + fx * h11)
 
 
-def height_scan(terrain: Terrain, base_pos: jax.Array, yaw: jax.Array, points: np.ndarray = SCAN_POINTS) -> jax.Array:
-    """Heights [P] under ``points`` [P, 2] (base yaw frame; default the 187-point scan) around the base."""
+def height_scan(
+    terrain: Terrain,
+    base_pos: jax.Array,
+    yaw: jax.Array,
+    points: np.ndarray = SCAN_POINTS,
+    sampling: str = "bilinear",
+) -> jax.Array:
+    """Heights [P] under ``points`` [P, 2] (base yaw frame; default the 187-point scan) around the base,
+    read as `height_at` ``sampling`` says."""
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     pts = jnp.asarray(points)
     world = base_pos[:2] + jnp.stack([c * pts[:, 0] - s * pts[:, 1], s * pts[:, 0] + c * pts[:, 1]], -1)
-    return height_at(terrain, world)
+    return height_at(terrain, world, sampling)
