@@ -238,6 +238,29 @@ def test_critic_sees_the_actors_noisy_observation_as_himloco_does_or_the_clean_o
     np.testing.assert_array_equal(him[:, h.stop :], clean[:, h.stop :])  # domain and contacts
 
 
+def test_a_reset_carries_over_what_outlives_an_episode(randomized):
+    """``Go1Env.carry_over``, the one list `_auto_reset` and brax's reset (`KeepFirstTask`) both use: the
+    key stream, the curriculum's statistics and the one clock from the task that ended, the kick just
+    drawn under 'himloco' perturbations only, everything else from the new episode's task."""
+    env = randomized.env
+    old, fresh = randomized.fresh(seed=1).task, randomized.fresh(seed=2).task
+    old = old.replace(
+        clock=jnp.full(NUM, 808),
+        force=jnp.ones((NUM, 3)),
+        curriculum=old.curriculum + 1.0,
+        tracking_score=old.tracking_score + 0.5,
+        check_sample=old.check_sample + 2.0,
+        step=jnp.full(NUM, 77),
+    )
+    kept = {"key", "curriculum", "tracking_score", "check_sample", "clock", "force"}
+    episode = Go1Env(dataclasses.replace(env.config, randomization=RandomizationConfig(perturbation="episode")))
+    for e, keeps in ((env, kept), (episode, kept - {"force"})):
+        out = jax.vmap(e.carry_over)(old, fresh)
+        for f in dataclasses.fields(out):
+            want = getattr(old if f.name in keeps else fresh, f.name)
+            chex.assert_trees_all_equal(getattr(out, f.name), want)
+
+
 def test_perturbations_keep_one_clock_across_episodes_or_follow_each_episode():
     """`_perturb` alone, both ``randomization.perturbation`` settings, robots of different episode ages:
     'himloco' pushes and draws kicks by the one clock (every robot at once, HIMLoco's common_step_counter),

@@ -171,8 +171,9 @@ def test_cli_presets_and_overrides():
 
 
 def test_keep_first_task_restores_the_task_after_a_done():
-    """What brax's AutoResetWrapper cannot restore (the Go1 state's task) comes back from info; the key
-    and the robots' one clock run on."""
+    """What brax's AutoResetWrapper cannot restore (the Go1 state's task) comes back from info, with what
+    the env carries over from the task that ended (here the key and the robots' one clock run on); the
+    Go1 env's own list is the one its auto-reset uses."""
     from flax import struct
 
     from piploco.wrappers import KeepFirstTask
@@ -199,6 +200,9 @@ def test_keep_first_task_restores_the_task_after_a_done():
             steps, clock = state.task.steps + 1, state.task.clock + 1
             done = (steps >= 3).astype(jnp.float32)
             return state.replace(task=state.task.replace(steps=steps, clock=clock), done=done)
+
+        def carry_over(self, task, fresh):
+            return fresh.replace(key=task.key, clock=task.clock)
 
     env = KeepFirstTask(Counter())
     s = env.reset(jax.random.PRNGKey(0))

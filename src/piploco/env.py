@@ -560,19 +560,24 @@ class Go1Env:
             )
             level = jnp.maximum(level, 0)
         new_data, new_task = self._spawn(key, level, task.col, task.vx_range, task.high_vel)
-        # What outlives an episode: the key stream, the group, the curriculum's statistics and the one clock;
-        # under 'himloco' perturbations also the kick just drawn (HIMLoco's reset keeps its force tensor).
+        new_task = self.carry_over(task, new_task)
+        pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
+        return jax.tree.map(pick, new_data, data), jax.tree.map(pick, new_task, task)
+
+    def carry_over(self, task: TaskState, fresh: TaskState) -> TaskState:
+        """``fresh``, a new episode's task, with what outlives an episode taken from ``task``, the one that
+        just ended: the key stream, the curriculum's statistics and the one clock; under 'himloco'
+        perturbations also the kick just drawn (HIMLoco's reset keeps its force tensor). The one list of
+        it, for `_auto_reset` and for brax's reset (`piploco.wrappers.KeepFirstTask`)."""
         keep_force = self.config.randomization.perturbation == "himloco"
-        new_task = new_task.replace(
+        return fresh.replace(
             key=task.key,
             curriculum=task.curriculum,
             tracking_score=task.tracking_score,
             check_sample=task.check_sample,
             clock=task.clock,
-            force=task.force if keep_force else new_task.force,
+            force=task.force if keep_force else fresh.force,
         )
-        pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
-        return jax.tree.map(pick, new_data, data), jax.tree.map(pick, new_task, task)
 
     # ---- measurements ---------------------------------------------------------------------------
     @jax.named_scope("kinematics")

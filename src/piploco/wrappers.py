@@ -44,8 +44,10 @@ class KeepFirstTask:
 
     brax resets a finished env by restoring the ``pipeline_state`` and ``obs`` of its first state; it
     knows nothing of the Go1 state's ``task`` (command, curriculum, domain parameters, history). This
-    keeps the first task in ``info`` and restores it, with the running key and the robots' one clock
-    (which times HIMLoco's kicks and pushes), on the step after a done.
+    keeps the first task in ``info`` and restores it on the step after a done, with what outlives an
+    episode carried over from the task that ended, as the env's own reset does (``env.carry_over``: the
+    running key, the curriculum's statistics, the robots' one clock that times HIMLoco's kicks and
+    pushes, and a kick drawn on the last step).
     """
 
     def __init__(self, env):
@@ -61,7 +63,7 @@ class KeepFirstTask:
         return state.replace(info=dict(state.info, first_task=state.task, needs_reset=jnp.zeros(())))
 
     def step(self, state, action):
-        first = state.info["first_task"].replace(key=state.task.key, clock=state.task.clock)
+        first = self.env.carry_over(state.task, state.info["first_task"])
         task = jax.tree.map(lambda a, b: jnp.where(state.info["needs_reset"] > 0, a, b), first, state.task)
         nxt = self.env.step(state.replace(task=task), action)
         return nxt.replace(info=dict(nxt.info, needs_reset=jnp.asarray(nxt.done, jnp.float32)))
