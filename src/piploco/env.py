@@ -132,6 +132,11 @@ def quat_to_mat(q: jax.Array) -> jax.Array:
     )
 
 
+def trunk_rotation(qpos: jax.Array) -> jax.Array:
+    """Rotation matrix [3, 3] of the free joint's quaternion in ``qpos`` (normalized first)."""
+    return quat_to_mat(qpos[3:7] / jnp.linalg.norm(qpos[3:7]))
+
+
 def yaw_of(rot: jax.Array) -> jax.Array:
     return jnp.arctan2(rot[1, 0], rot[0, 0])
 
@@ -385,7 +390,7 @@ class Go1Env:
         new_force = jax.random.uniform(k_force, (3,), minval=-r.base_force, maxval=r.base_force)
         push_every = max(int(round(r.push_interval_s / self.dt)), 1)
         if r.perturbation == "himloco":
-            rot = quat_to_mat(data.qpos[3:7] / jnp.linalg.norm(data.qpos[3:7]))
+            rot = trunk_rotation(data.qpos)
             kick = rot @ task.force  # drawn on the last step, in the trunk's frame (LOCAL_SPACE)
             force = jnp.where((task.clock + 1) % r.force_interval == 0, new_force, 0.0)
             push = (task.clock > 0) & (task.clock % push_every == 0)
@@ -582,7 +587,7 @@ class Go1Env:
     # ---- measurements ---------------------------------------------------------------------------
     @jax.named_scope("kinematics")
     def _kinematics(self, data: mjx.Data, task: TaskState) -> dict[str, jax.Array]:
-        rot = quat_to_mat(data.qpos[3:7] / jnp.linalg.norm(data.qpos[3:7]))
+        rot = trunk_rotation(data.qpos)
         base_pos = data.qpos[:3]
         yaw = yaw_of(rot)
         sampling = self.config.terrain.height_sampling
@@ -653,9 +658,14 @@ class Go1Env:
         """The noise-free o_t of ``state`` (one robot; ``obs["state"]`` without its noise): what deployment
         judges its constraints on, whatever ``critic_obs`` puts in the critic's input."""
         data, task = state.pipeline_state, state.task
-        rot = quat_to_mat(data.qpos[3:7] / jnp.linalg.norm(data.qpos[3:7]))
+        return self.noise_free_obs(data.qpos, data.qvel, task.command, task.last_action)[0]
+
+    def noise_free_obs(self, qpos, qvel, command, last_action) -> tuple[jax.Array, jax.Array]:
+        """(noise-free o_t, the trunk's rotation matrix) from a free-joint Go1's ``qpos`` / ``qvel``: MJX's
+        or MuJoCo C's (`piploco.evaluate`'s sim-to-sim)."""
+        rot = trunk_rotation(qpos)
         gravity = rot.T @ jnp.array([0.0, 0.0, -1.0])
-        return self.layout.build(task.command, data.qvel[3:6], gravity, data.qpos[7:], data.qvel[6:], task.last_action)
+        return self.layout.build(command, qvel[3:6], gravity, qpos[7:], qvel[6:], last_action), rot
 
     def _zero_metrics(self) -> dict[str, jax.Array]:
         names = [f"reward/{n}" for n in self.config.rewards.names() if getattr(self.config.rewards, n) != 0.0]

@@ -141,9 +141,7 @@ class Sim2Sim:
         self.qpos: list[np.ndarray] = []
 
     def _obs(self, qpos, qvel, command, last_action):
-        rot = quat_to_mat(qpos[3:7] / jnp.linalg.norm(qpos[3:7]))
-        gravity = rot.T @ jnp.array([0.0, 0.0, -1.0])
-        o = self.env.layout.build(command, qvel[3:6], gravity, qpos[7:], qvel[6:], last_action)
+        o, rot = self.env.noise_free_obs(qpos, qvel, command, last_action)
         return o, rot.T @ qvel[:3], yaw_of(rot)
 
     def episode(self, key: jax.Array, steps: int, settle_steps: int, record: bool = False) -> dict:
