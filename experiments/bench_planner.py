@@ -2,7 +2,7 @@
 
     python experiments/bench_planner.py [--batches 1 64 256 1024 4096] [--precision default highest bfloat16]
                                         [--other-batches 1 4096] [--sweep] [--unroll] [--repeats 30]
-                                        [--max-fleet [--fleet-memory-gib G] [--fleet-step 256]]
+                                        [--max-fleet [--fleet-memory-gib G] [--fleet-step 256] [--fleet-headroom 0.03]]
                                         [--fused-batches 1 4096 [--fused-rows 16 64]] [--out FILE]
 
 One call plans for ``batch`` robots (``jax.vmap`` of `Planner.plan`) over the NLM Dreamer with the
@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import json
 import os
 import re
@@ -218,6 +219,24 @@ def largest_fleet(cfg: PlannerConfig, precision: str, free_bytes: float, step: i
     }
 
 
+def time_fleet(cfg: PlannerConfig, fleet: dict, precision: str, repeats: int, peak: float, step: int) -> dict:
+    """`bench` at ``fleet``'s batch; where running it still runs out of device memory (the footprint
+    leaves out the allocator's fragmentation and the inputs made beside it), 5 % fewer robots at a time,
+    each batch that failed listed in the row (``out_of_memory_at``)."""
+    batch, failed = fleet["batch"], []
+    while True:
+        try:
+            row = bench(cfg, batch, precision, repeats, peak)
+            return dict(row, max_fleet=True, out_of_memory_at=failed)
+        except jax.errors.JaxRuntimeError as e:
+            if "RESOURCE_EXHAUSTED" not in str(e) or batch <= step:
+                raise
+            print(f"out of memory at {batch} robots: {str(e).splitlines()[0][:160]}", flush=True)
+        failed.append(batch)
+        batch = max(step, int(0.95 * batch) // step * step)
+        gc.collect()  # the failed call's inputs
+
+
 def first_actions(cfg: PlannerConfig, matmul: str, batch: int = 64) -> jax.Array:
     """The first actions [batch, A] of `make`'s planner (its random model is the same for every cfg) on
     `inputs`, at jax matmul precision ``matmul``."""
@@ -274,6 +293,12 @@ def main() -> None:
         "--fleet-memory-gib", type=float, default=None, help="memory to fit the fleet in (default: the device's free)"
     )
     p.add_argument("--fleet-step", type=int, default=256, help="the largest fleet is a multiple of this")
+    p.add_argument(
+        "--fleet-headroom",
+        type=float,
+        default=0.03,
+        help="fraction of the free memory the fleet leaves unused (the allocator's fragmentation)",
+    )
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--out", default=None)
     args = p.parse_args()
@@ -281,6 +306,8 @@ def main() -> None:
         p.error("--max-fleet on a device without memory_stats (the CPU) needs --fleet-memory-gib")
     if args.fleet_step < 1 or (args.fleet_memory_gib is not None and args.fleet_memory_gib <= 0):
         p.error("--fleet-step and --fleet-memory-gib must be positive")
+    if not 0 <= args.fleet_headroom < 1:
+        p.error(f"--fleet-headroom must be in [0, 1), got {args.fleet_headroom}")
     if not all(map(is_row_tile, args.fused_rows)):
         p.error(f"--fused-rows must be powers of two >= 16, got {args.fused_rows}")
     dev = jax.devices()[0]
@@ -344,10 +371,12 @@ def main() -> None:
         else:  # what this process has not taken yet, under the allocator's limit
             stats = dev.memory_stats()
             free = stats["bytes_limit"] - stats["bytes_in_use"]
-        fleet = largest_fleet(base, prec, free, args.fleet_step)
+        fleet = largest_fleet(base, prec, free * (1 - args.fleet_headroom), args.fleet_step)
         print("largest fleet: " + json.dumps(fleet), flush=True)
         save()
-        add(dict(bench(base, fleet["batch"], prec, min(args.repeats, 5), peaks[prec]), max_fleet=True))
+        row = time_fleet(base, fleet, prec, min(args.repeats, 5), peaks[prec], args.fleet_step)
+        fleet.update(timed_batch=row["batch"], out_of_memory_at=row["out_of_memory_at"])
+        add(row)
     if args.sweep:
         prec = args.precision[0]
         for b in (1, 1024):

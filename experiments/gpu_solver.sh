@@ -17,6 +17,10 @@
 # `python experiments/solver_ab.py FOLDER` tabulates them):
 #   RUNS="ft4=nlm --init-from pretrained;ft1=nlm --init-from pretrained --env.solver-iterations 1" XC=0 \
 #     bash experiments/gpu_train.sh - --num-iterations 100 --time-limit-s 480 --env.barrier-relax 5
+# Session 63 ran it (90 iterations; experiments/results/s63_h200, docs/benchmarks.md "Session 63"): ft1
+# transferred on flat ground, but side by side ft4 ran at a fraction of its speed and was killed before a
+# checkpoint. Run each arm in its own call (RUNS with one entry), and the from-scratch 1-iteration run
+# through the 8-minute command: RUNS="it1=nlm --env.solver-iterations 1" bash experiments/gpu_train.sh - --time-limit-s 470
 # TRAIN_SOLVER: the training benchmark's Newton iterations (default 1); SOLVER_TRAIN_T its limit (s).
 # STRIDE=1 then also times NLM's dynamics stride 1 and 5 at the paper rollout (100 steps).
 # Usage (device machine): bash experiments/gpu_solver.sh

@@ -45,8 +45,12 @@ unset XLA_PYTHON_CLIENT_MEM_FRACTION
 for V in "${NAMES[@]}"; do
   R=runs/$V
   echo "== $V"; grep -v -i warp "$OUT/train_$V.log" | tail -16
-  cp "$R/history.json" "$OUT/${V}_history.json"; cp "$R/summary.json" "$OUT/${V}_summary.json"
-  LAST=$(ls "$R/checkpoints" | sort -n | tail -1)
+  cp "$R/history.json" "$OUT/${V}_history.json" 2>/dev/null
+  LAST=$(ls "$R/checkpoints" 2>/dev/null | sort -n | tail -1)
+  if [ ! -f "$R/summary.json" ] || [ -z "$LAST" ]; then  # killed by TRAIN_T before it stopped itself
+    echo "$V: killed before it ended (no summary or no checkpoint): only its history comes back"; continue
+  fi
+  cp "$R/summary.json" "$OUT/${V}_summary.json"
   (cd runs && tar czf "$FINAL/${V}_policy.tgz" "$V"/config.json "$V"/summary.json "$V"/history.json \
     "$V/checkpoints/$LAST/_CHECKPOINT_METADATA" "$V/checkpoints/$LAST/policy") || true
 done

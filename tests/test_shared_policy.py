@@ -79,6 +79,39 @@ def test_the_bundled_policy_walks_on_the_cpu():
         TrainConfig(run_dir=PRETRAINED).validate()
 
 
+def test_sim2sim_on_the_training_terrain_spawns_on_the_tile_and_judges_falls_there():
+    """--sim2sim-terrain train: the C model carries the run's heightfield; an episode spawns on a tile of the
+    row asked (a random column) at the terrain's height by the env's rule and reports that row; a fall is
+    judged over the terrain (the trunk 5 cm above the ground has fallen, standing has not); the bundled
+    policy walks 2 s on it. A row past the map stops in one line."""
+    from piploco.evaluate import Sim2Sim
+    from piploco.go1 import constants as C
+
+    policy, weights = load_policy(PRETRAINED)
+    terrain = policy.config.env.terrain
+    assert terrain.kind == "mixed"
+    sim = Sim2Sim(policy, weights, terrain=terrain, level=2)
+    assert sim.model.nhfield == 1 and sim.model.opt.iterations == 100  # the heightfield, the full solve
+    row = sim._place(jax.random.PRNGKey(3))
+    q = sim.data.qpos.copy()
+    tiles = np.asarray(sim.env.terrain.origins[2])[:, :2]
+    assert row == 2.0 and np.min(np.max(np.abs(tiles - q[:2]), axis=-1)) <= sim.cfg.reset_xy + 1e-5
+    ground = float(sim.ground(jnp.asarray(q[:2], jnp.float32)))
+    assert abs(ground) > 1e-3  # not the flat origin: the tile's own surface
+    assert q[2] == pytest.approx(ground + C.START_HEIGHT, abs=1e-5)
+    assert not bool(sim.fallen(jnp.asarray(q, jnp.float32)))
+    low = q.copy()
+    low[2] = ground + 0.05
+    assert bool(sim.fallen(jnp.asarray(low, jnp.float32)))
+    ep = sim.episode(jax.random.PRNGKey(0), steps=100, settle_steps=25)
+    assert ep["level"] == 2.0 and ep["falls"] == 0 and ep["count"] == 75, ep
+    with pytest.raises(ConfigError, match="past the terrain's 10 rows"):
+        Sim2Sim(policy, weights, terrain=terrain, level=10)
+    for bad, match in (({"sim2sim_terrain": "rough"}, "sim2sim_terrain"), ({"sim2sim_level": -2}, "sim2sim_level")):
+        with pytest.raises(ConfigError, match=match):
+            EvalConfig(run_dir=".", **bad).validate()
+
+
 def test_extreme_command_script_runs_the_planner_on_one_robot(shared_run, tmp_path):
     small = ["--samples", "16", "--policy-samples", "4", "--elites", "4", "--iterations", "1", "--horizon", "2"]
     cmd = [sys.executable, str(SCRIPT), str(shared_run), "--robots", "1", *small]

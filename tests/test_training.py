@@ -209,6 +209,8 @@ def test_evaluate_mjx_and_json(trained, tmp_path):
     assert json.loads(Path(tmp_path / "eval.json").read_text())["mjx"]["robots"] == 8
     with pytest.raises(Exception, match="must end in"):
         evaluate(EvalConfig(run_dir=str(run_dir), video=str(tmp_path / "x.avi")))
+    with pytest.raises(ConfigError, match="trained on flat ground"):  # before the rollout compiles
+        evaluate(EvalConfig(run_dir=str(run_dir), sim2sim=True, sim2sim_terrain="train"))
     with pytest.raises(CheckpointError, match=f"seed_index 9 out of range: the run trained {SEEDS} seeds"):
         evaluate(EvalConfig(run_dir=str(run_dir), seed_index=9))  # one line, before any compile
 
@@ -361,3 +363,24 @@ def test_max_kl_holds_the_actor_critic_for_the_rest_of_the_iteration(tmp_path):
     adam_count = lambda opt: [int(s.count) for s in jax.tree.leaves(opt, is_leaf=lambda s: hasattr(s, "mu"))]  # noqa: E731
     assert adam_count(ts.opt_ac) == [1]  # one actor-critic step, its optimizer state held with it
     assert adam_count(ts.opt_im) == [4]  # the internal model is stepped on every minibatch
+
+
+def test_the_time_limit_stops_before_a_chunk_that_would_end_past_it(trained, tmp_path, capsys):
+    """A chunk runs uninterrupted, so the limit is judged before it: with chunks of 10 s (a fake clock),
+    a 25 s limit stops at iteration 20 (a third chunk would end at 30 s) and a 30 s limit at 30, each on a
+    checkpoint, its summary's wall clock within the limit."""
+    for limit, stop in ((25.0, 20), (30.0, 30)):
+        run = Run(tiny(tmp_path / f"t{limit:.0f}", num_iterations=50, time_limit_s=limit, checkpoint_every=0))
+        real, clock, first = run._chunk, [0.0], []
+
+        def chunk(ts, n, real=real, clock=clock, first=first):
+            if not first:  # one real chunk (the fixture compiled it), then its result again
+                first.append(real(ts, n))
+            clock[0] += 10.0
+            return first[0]
+
+        run._chunk, run._clock = chunk, lambda clock=clock: clock[0]
+        summary = run()
+        assert summary["iterations"] == stop and run.ckpt.latest_step() == stop
+        assert summary["wall_clock_s"] <= limit
+        assert f"time limit {limit:.0f} s reached at iteration {stop}" in capsys.readouterr().err

@@ -604,7 +604,8 @@ class TrainConfig:
     progress: bool = host_field(True)
     """Show a progress bar."""
     time_limit_s: float = host_field(0.0)
-    """Stop after this many seconds of training (checkpointing first); 0 means no limit."""
+    """Stop (checkpointing first) before a chunk of ``log_every`` iterations that would end past this many
+    seconds of training, judged by the fastest chunk so far; 0 means no limit."""
     num_devices: int = resumable_field(1)
     """Devices to shard the robots over (data parallel on a jax.sharding mesh); 0 uses all of them."""
     distributed: bool = resumable_field(False)
@@ -957,11 +958,23 @@ class EvalConfig:
     whatever the run trained with, so that a policy trained on a cheaper model (``env.solver_iterations``,
     ``joint_frictionloss``, ``joint_limits``) is judged on the full one; 'run': the MJX rollout's (the run's, or
     ``solver_iterations``)."""
+    sim2sim_terrain: Literal["flat", "train"] = "flat"
+    """The C model's ground: 'flat', or the heightfield the run trained on (its ``env.terrain``), every
+    episode on one tile: row ``sim2sim_level``, a random column (terrain type), spawned by the env's rule
+    (``reset_xy``, ``reset_yaw``), a fall judged on that terrain."""
+    sim2sim_level: int = -1
+    """With ``sim2sim_terrain='train'``: the terrain row (difficulty level) of every episode; -1 draws one
+    per episode from all rows."""
     json: str = ""
     """Write the figures to this JSON file too."""
 
     def validate(self) -> None:
         require(self.num_envs >= 1, f"num_envs must be >= 1, got {self.num_envs}")
+        require(
+            self.sim2sim_terrain in ("flat", "train"),
+            f"sim2sim_terrain must be 'flat' or 'train', got {self.sim2sim_terrain!r}",
+        )
+        require(self.sim2sim_level >= -1, f"sim2sim_level must be a terrain row or -1, got {self.sim2sim_level}")
         require(self.seconds > 0 and self.video_seconds > 0, "seconds and video_seconds must be > 0")
         require(self.settle_s >= 0, f"settle_s must be >= 0, got {self.settle_s}")
         require(self.sim2sim_episodes >= 1, "sim2sim_episodes must be >= 1")

@@ -602,10 +602,23 @@ class Go1Env:
             "qd": data.qvel[6:],
             "feet_pos": data.geom_xpos[self._feet],
             "scan": scan,
-            # HIMLoco's _get_base_heights: the mean over its 7 x 9 region under the trunk, read as the scan.
-            "base_height": base_pos[2]
-            - jnp.mean(terrain_lib.height_scan(self.terrain, base_pos, yaw, terrain_lib.BASE_HEIGHT_POINTS, sampling)),
+            "base_height": self.base_height(base_pos, yaw),
         }
+
+    def base_height(self, base_pos: jax.Array, yaw: jax.Array) -> jax.Array:
+        """The trunk's height over the terrain, as HIMLoco's ``_get_base_heights``: over the mean of its 7 x 9
+        region under the trunk, read as the scan (``terrain.height_sampling``)."""
+        region = terrain_lib.height_scan(
+            self.terrain, base_pos, yaw, terrain_lib.BASE_HEIGHT_POINTS, self.config.terrain.height_sampling
+        )
+        return base_pos[2] - jnp.mean(region)
+
+    def fallen(self, qpos: jax.Array) -> jax.Array:
+        """``env.termination``'s test of a robot at ``qpos`` on this terrain, from its pose alone (what the
+        step tests but its contacts: for a C model's robot, `piploco.evaluate.Sim2Sim`)."""
+        rot = trunk_rotation(qpos)
+        height = lambda xy: terrain_lib.height_at(self.terrain, xy)  # noqa: E731
+        return control.ended(self.config, qpos[:3], rot, self.base_height(qpos[:3], yaw_of(rot)), height)
 
     def _count_contacts(self, data: mjx.Data, geoms: np.ndarray) -> jax.Array:
         if geoms.size == 0:

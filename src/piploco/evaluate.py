@@ -14,7 +14,9 @@ tracking errors, and so are steps that end an episode):
   terrain curriculum, ``training_terrain_level``, the curriculum's mean level in the checkpoint.
 
 ``--sim2sim`` runs the same policy on the same MJCF in MuJoCo's C engine (``mujoco.mj_step``, one
-robot on flat ground, CPU, nominal dynamics) and reports the same tracking and fall figures. By default
+robot on flat ground, CPU, nominal dynamics) and reports the same tracking and fall figures;
+``--sim2sim-terrain train`` puts it on the run's training heightfield instead, each episode on one tile
+(row ``--sim2sim-level``, or a random row; a random column), its falls judged over that terrain. By default
 (``--sim2sim-physics full``) the C model has the full physics whatever the run trained with: the joints'
 dry friction and hard limits and MuJoCo's own converged solve (``FULL_SOLVER``), so that a policy trained
 on a cheaper MJX model is judged on the full one; ``--sim2sim-physics run`` keeps the run's settings.
@@ -32,9 +34,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from piploco import terrain as terrain_lib
 from piploco.checkpoint import Checkpointer, CheckpointError, load_policy, read_config, restore_abstract
 from piploco.config import ConfigError, EvalConfig, RandomizationConfig, TerrainConfig, TrainConfig, cli
-from piploco.env import Go1Env, quat_to_mat, yaw_of
+from piploco.env import Go1Env, yaw_of
 from piploco.go1 import constants as C
 from piploco.go1 import control
 from piploco.policy import Policy
@@ -45,10 +48,11 @@ from piploco.trainer import Trainer
 FULL_SOLVER = {"solver_iterations": 100, "ls_iterations": 50}
 
 
-def sim2sim_env_config(cfg, physics: str):
-    """The env config of the sim2sim's C model: flat ground, and under ``physics='full'`` the full
-    physics (joint dry friction, joint limits, ``FULL_SOLVER``) whatever ``cfg`` trained with."""
-    cfg = dataclasses.replace(cfg, terrain=TerrainConfig(kind="flat"))
+def sim2sim_env_config(cfg, physics: str, terrain: TerrainConfig | None = None):
+    """The env config of the sim2sim's C model: flat ground (or ``terrain``, the run's own), and under
+    ``physics='full'`` the full physics (joint dry friction, joint limits, ``FULL_SOLVER``) whatever ``cfg``
+    trained with."""
+    cfg = dataclasses.replace(cfg, terrain=terrain or TerrainConfig(kind="flat"))
     if physics == "full":
         cfg = dataclasses.replace(cfg, joint_frictionloss=True, joint_limits=True, **FULL_SOLVER)
     return cfg
@@ -126,19 +130,54 @@ def figures(sums: dict, num_envs: int) -> dict:
 
 
 class Sim2Sim:
-    """The policy on the same MJCF in MuJoCo's C engine: one robot, flat ground, nominal dynamics."""
+    """The policy on the same MJCF in MuJoCo's C engine: one robot, nominal dynamics, on flat ground or
+    (``terrain``: the run's ``env.terrain``) its training heightfield, each episode on one tile of row
+    ``level`` (-1: a random row per episode) and a random column."""
 
-    def __init__(self, policy: Policy, weights: dict, physics: str = "full"):
+    def __init__(
+        self,
+        policy: Policy,
+        weights: dict,
+        physics: str = "full",
+        terrain: TerrainConfig | None = None,
+        level: int = -1,
+    ):
         cfg = policy.config.env
-        self.cfg = cfg
-        self.env = Go1Env(sim2sim_env_config(cfg, physics))
+        self.env = Go1Env(sim2sim_env_config(cfg, physics, terrain))
+        self.cfg = cfg = self.env.config
+        rows = cfg.terrain.num_rows if cfg.terrain.kind == "mixed" else 1
+        if level >= rows:
+            raise ConfigError(f"sim2sim_level {level} is past the terrain's {rows} rows (0..{rows - 1}, or -1)")
+        self.level, self.rows = level, rows
+        self.cols = cfg.terrain.num_cols if cfg.terrain.kind == "mixed" else 1
         self.model = self.env.mj_model
         self.data = mujoco.MjData(self.model)
         self.act = jax.jit(policy.make_act(**weights))
         self.obs = jax.jit(self._obs)
         self.command = jax.jit(self.env.sample_command)
+        self.fallen = jax.jit(self.env.fallen)
+        self.ground = jax.jit(lambda xy: terrain_lib.height_at(self.env.terrain, xy))
         self.priv_size = policy.priv_size
         self.qpos: list[np.ndarray] = []
+
+    def _place(self, key: jax.Array) -> float:
+        """Put the robot on its episode's tile by the env's spawn rule (on flat ground: at the origin, facing
+        +x, as always); returns the tile's row."""
+        d = self.data
+        d.qpos[2], d.qpos[3], d.qpos[7:] = C.START_HEIGHT, 1.0, C.NOMINAL_Q
+        if self.cfg.terrain.kind == "flat":
+            return 0.0
+        k_row, k_col, k_xy, k_yaw = jax.random.split(key, 4)
+        row = self.level if self.level >= 0 else int(jax.random.randint(k_row, (), 0, self.rows))
+        col = int(jax.random.randint(k_col, (), 0, self.cols))
+        r = self.cfg.reset_xy
+        xy = np.asarray(self.env.terrain.origins[row, col][:2]) + np.asarray(
+            jax.random.uniform(k_xy, (2,), minval=-r, maxval=r)
+        )
+        yaw = float(jax.random.uniform(k_yaw, minval=-self.cfg.reset_yaw, maxval=self.cfg.reset_yaw))
+        d.qpos[:2], d.qpos[2] = xy, float(self.ground(jnp.asarray(xy, jnp.float32))) + C.START_HEIGHT
+        d.qpos[3:7] = np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)
+        return float(row)
 
     def _obs(self, qpos, qvel, command, last_action):
         o, rot = self.env.noise_free_obs(qpos, qvel, command, last_action)
@@ -147,7 +186,9 @@ class Sim2Sim:
     def episode(self, key: jax.Array, steps: int, settle_steps: int, record: bool = False) -> dict:
         cfg, m, d = self.cfg, self.model, self.data
         mujoco.mj_resetData(m, d)
-        d.qpos[2], d.qpos[3], d.qpos[7:] = C.START_HEIGHT, 1.0, C.NOMINAL_Q
+        if cfg.terrain.kind != "flat":  # a flat episode keeps its key (and so its commands) as before
+            key, k_place = jax.random.split(key)
+        row = self._place(k_place if cfg.terrain.kind != "flat" else key)
         mujoco.mj_forward(m, d)
         vx_range = jnp.asarray(cfg.commands.vx_range, jnp.float32)
         resample = max(int(round(cfg.commands.resample_time / cfg.dt)), 1)
@@ -181,9 +222,7 @@ class Sim2Sim:
             if record:
                 self.qpos.append(d.qpos.copy())
             _, vel, _ = (np.asarray(x) for x in self.obs(d.qpos, d.qvel, command, last_action))
-            rot = np.asarray(quat_to_mat(d.qpos[3:7] / np.linalg.norm(d.qpos[3:7])))
-            fallen = control.ended(cfg, d.qpos[:3], rot, d.qpos[2], lambda xy: np.zeros(xy.shape[:-1]))  # flat
-            if fallen or not np.all(np.isfinite(d.qpos)):
+            if not np.all(np.isfinite(d.qpos)) or bool(self.fallen(jnp.asarray(d.qpos, jnp.float32))):
                 fell = True
                 break
             if since >= settle_steps:
@@ -198,7 +237,7 @@ class Sim2Sim:
             "rate_sq": rate_sq,
             "count": count,
             "falls": int(fell),
-            "level": 0.0,
+            "level": row,
             "nan": 0,
         }
 
@@ -226,6 +265,12 @@ def evaluate(ev: EvalConfig) -> dict:
     ev.validate()
     saved = read_config(ev.run_dir)
     policy, weights = load_policy(ev.run_dir, lambda c: eval_train_config(c, ev), ev.seed_index)
+    sim = None
+    if ev.sim2sim:  # built first: a bad terrain or row stops in one line before anything compiles
+        if ev.sim2sim_terrain == "train" and saved.env.terrain.kind == "flat":
+            raise ConfigError(f"sim2sim_terrain 'train': {ev.run_dir} trained on flat ground")
+        terrain = saved.env.terrain if ev.sim2sim_terrain == "train" else None
+        sim = Sim2Sim(policy, weights, ev.sim2sim_physics, terrain, ev.sim2sim_level)
     env = Go1Env(policy.config.env)
     dt = env.dt
     steps = max(int(round(ev.seconds / dt)), 1)
@@ -244,21 +289,24 @@ def evaluate(ev: EvalConfig) -> dict:
         keep = min(int(round(ev.video_seconds / dt)), steps)
         render_rollout(env.mj_model, np.asarray(qpos)[:keep], ev.video, dt, every=2)
         out["video"] = ev.video
-    if ev.sim2sim:
-        sim = Sim2Sim(policy, weights, ev.sim2sim_physics)
+    if sim is not None:
         keys = jax.random.split(jax.random.PRNGKey(ev.seed + 1), ev.sim2sim_episodes)
         eps = [sim.episode(k, steps, settle) for k in keys]
         total = {k: sum(e[k] for e in eps) for k in eps[0]}
-        total["level"] = 0.0
+        total["level"] = total["level"] / len(eps)  # the mean row
         out["sim2sim"] = figures(total, ev.sim2sim_episodes)
         out["sim2sim"]["episodes"] = ev.sim2sim_episodes
         out["sim2sim"]["physics"] = ev.sim2sim_physics
+        out["sim2sim"]["terrain"] = ev.sim2sim_terrain
         opt = sim.model.opt
         out["sim2sim"]["solver_iterations"], out["sim2sim"]["ls_iterations"] = (
             int(opt.iterations),
             int(opt.ls_iterations),
         )
-        del out["sim2sim"]["terrain_level"]
+        if ev.sim2sim_terrain == "flat":
+            del out["sim2sim"]["terrain_level"]
+        else:
+            out["sim2sim"]["level"] = ev.sim2sim_level
     out["config"] = dataclasses.asdict(ev)
     out["config"]["run_num_seeds"] = saved.num_seeds
     if ev.json:

@@ -208,6 +208,7 @@ class Run:
         if config.num_devices > len(jax.devices()):
             raise ConfigError(f"num_devices {config.num_devices} > the {len(jax.devices())} devices jax sees")
         self.config = config
+        self._clock = time.time  # the time limit's clock (a test runs the loop on a fake one)
         # init_from is read and checked before anything is written or compiled (a resumed run has its own
         # weights).
         self._weights = initial_weights(config) if config.init_from and not config.resume else None
@@ -274,14 +275,16 @@ class Run:
         steps_per_it = cfg.ppo.num_envs * cfg.ppo.num_steps * cfg.num_seeds
         it, history, last = self.start, self._prior_history(), {}
         history_path = Path(cfg.run_dir, "history.json")
-        t_start = time.time()
+        t_start = self._clock()
+        s_per_it = float("inf")  # the fastest chunk so far, per iteration (the first one also compiles)
         while it < cfg.num_iterations:
             # Chunks stay aligned to multiples of log_every, so a resumed run replays the same programs.
             n = min(cfg.log_every - it % cfg.log_every, cfg.num_iterations - it)
-            t0 = time.time()
+            t0 = self._clock()
             ts_new, metrics = self._chunk(ts, n)
             metrics = jax.device_get(metrics)
-            dt = time.time() - t0
+            dt = self._clock() - t0
+            s_per_it = min(s_per_it, dt / n)
             bad = [k for k in FINITE_CHECK if k in metrics and not np.all(np.isfinite(metrics[k]))]
             if bad:
                 print(
@@ -306,8 +309,16 @@ class Run:
                 )
             if cfg.checkpoint_every and (it % max(cfg.checkpoint_every, 1) < n or it == cfg.num_iterations):
                 self.ckpt.save(it, ts)
-            if cfg.time_limit_s and time.time() - t_start > cfg.time_limit_s:
-                print(f"time limit {cfg.time_limit_s:.0f} s reached at iteration {it}", file=sys.stderr)
+            # Stop before a chunk that would end past the limit (a chunk runs uninterrupted: one started
+            # near the limit would overrun it by its whole length, past a caller's hard timeout).
+            n_next = min(cfg.log_every - it % cfg.log_every, cfg.num_iterations - it)
+            next_end = self._clock() - t_start + s_per_it * n_next
+            if cfg.time_limit_s and it < cfg.num_iterations and next_end > cfg.time_limit_s:
+                print(
+                    f"time limit {cfg.time_limit_s:.0f} s reached at iteration {it} "
+                    f"(the next {n_next} iterations would end past it)",
+                    file=sys.stderr,
+                )
                 break
         if self.ckpt.latest_step() != it:
             self.ckpt.save(it, ts)
@@ -316,7 +327,7 @@ class Run:
         if writer is not None:
             writer.close()
         # A run resumed where it ended counts its earlier wall clock too (this run's own: wall_clock_s_this_run).
-        this_run = time.time() - t_start
+        this_run = self._clock() - t_start
         summary = {"wall_clock_s": self._prior_wall_clock() + this_run, "iterations": it, "final": last}
         summary["wall_clock_s_this_run"] = this_run
         if history:
