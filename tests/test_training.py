@@ -369,12 +369,13 @@ def test_the_time_limit_stops_before_a_chunk_that_would_end_past_it(trained, tmp
     """A chunk runs uninterrupted, so the limit is judged before it: with chunks of 10 s (a fake clock),
     a 25 s limit stops at iteration 20 (a third chunk would end at 30 s) and a 30 s limit at 30, each on a
     checkpoint, its summary's wall clock within the limit."""
+    first: list = []  # one real chunk for both runs (the fixture compiled it), then its result again
     for limit, stop in ((25.0, 20), (30.0, 30)):
         run = Run(tiny(tmp_path / f"t{limit:.0f}", num_iterations=50, time_limit_s=limit, checkpoint_every=0))
-        real, clock, first = run._chunk, [0.0], []
+        real, clock = run._chunk, [0.0]
 
-        def chunk(ts, n, real=real, clock=clock, first=first):
-            if not first:  # one real chunk (the fixture compiled it), then its result again
+        def chunk(ts, n, real=real, clock=clock):
+            if not first:
                 first.append(real(ts, n))
             clock[0] += 10.0
             return first[0]
