@@ -160,7 +160,7 @@ class Sim2Sim:
         self.priv_size = policy.priv_size
         self.qpos: list[np.ndarray] = []
 
-    def _place(self, key: jax.Array) -> float:
+    def _place(self, key: jax.Array | None) -> float:
         """Put the robot on its episode's tile by the env's spawn rule (on flat ground: at the origin, facing
         +x, as always); returns the tile's row."""
         d = self.data
@@ -186,9 +186,11 @@ class Sim2Sim:
     def episode(self, key: jax.Array, steps: int, settle_steps: int, record: bool = False) -> dict:
         cfg, m, d = self.cfg, self.model, self.data
         mujoco.mj_resetData(m, d)
-        if cfg.terrain.kind != "flat":  # a flat episode keeps its key (and so its commands) as before
+        if cfg.terrain.kind == "flat":  # at the origin, facing +x: the key (so the commands) as always
+            row = self._place(None)
+        else:
             key, k_place = jax.random.split(key)
-        row = self._place(k_place if cfg.terrain.kind != "flat" else key)
+            row = self._place(k_place)
         mujoco.mj_forward(m, d)
         vx_range = jnp.asarray(cfg.commands.vx_range, jnp.float32)
         resample = max(int(round(cfg.commands.resample_time / cfg.dt)), 1)
@@ -306,7 +308,7 @@ def evaluate(ev: EvalConfig) -> dict:
         if ev.sim2sim_terrain == "flat":
             del out["sim2sim"]["terrain_level"]
         else:
-            out["sim2sim"]["level"] = ev.sim2sim_level
+            out["sim2sim"]["level"] = ev.sim2sim_level  # the row asked (-1: a random row per episode)
     out["config"] = dataclasses.asdict(ev)
     out["config"]["run_num_seeds"] = saved.num_seeds
     if ev.json:
