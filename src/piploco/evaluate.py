@@ -144,12 +144,13 @@ class Sim2Sim:
     ):
         cfg = policy.config.env
         self.env = Go1Env(sim2sim_env_config(cfg, physics, terrain))
-        self.cfg = cfg = self.env.config
-        rows = cfg.terrain.num_rows if cfg.terrain.kind == "mixed" else 1
-        if level >= rows:
-            raise ConfigError(f"sim2sim_level {level} is past the terrain's {rows} rows (0..{rows - 1}, or -1)")
-        self.level, self.rows = level, rows
-        self.cols = cfg.terrain.num_cols if cfg.terrain.kind == "mixed" else 1
+        self.cfg = self.env.config
+        self.rows, self.cols = self.env.terrain.origins.shape[:2]  # the tiles (one on flat ground)
+        if level >= self.rows:
+            raise ConfigError(
+                f"sim2sim_level {level} is past the terrain's {self.rows} rows (0..{self.rows - 1}, or -1)"
+            )
+        self.level = level
         self.model = self.env.mj_model
         self.data = mujoco.MjData(self.model)
         self.act = jax.jit(policy.make_act(**weights))
