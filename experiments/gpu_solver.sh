@@ -19,8 +19,12 @@
 #     bash experiments/gpu_train.sh - --num-iterations 100 --time-limit-s 480 --env.barrier-relax 5
 # Session 63 ran it (90 iterations; experiments/results/s63_h200, docs/benchmarks.md "Session 63"): ft1
 # transferred on flat ground, but side by side ft4 ran at a fraction of its speed and was killed before a
-# checkpoint. Run each arm in its own call (RUNS with one entry), and the from-scratch 1-iteration run
-# through the 8-minute command: RUNS="it1=nlm --env.solver-iterations 1" bash experiments/gpu_train.sh - --time-limit-s 470
+# checkpoint. Run each arm in its own call (RUNS with one entry). Session 64 ran the from-scratch
+# 1-iteration run through the 8-minute command with the paper's unrelaxed barrier, alone: it diverged at
+# iteration 60 (the barrier term -4.7e11 per step; experiments/results/s64_h200), as did its twin with
+# --ppo.normalize-dreams --ppo.max-kl 0.05 (at 20), so training now refuses 1 iteration unrelaxed. The next:
+#   RUNS="it1r=nlm --env.solver-iterations 1 --env.barrier-relax 5" bash experiments/gpu_train.sh - --time-limit-s 480
+# beside a 4-iteration twin with the same relaxation in another call (RUNS="r4=nlm --env.barrier-relax 5").
 # TRAIN_SOLVER: the training benchmark's Newton iterations (default 1); SOLVER_TRAIN_T its limit (s).
 # STRIDE=1 then also times NLM's dynamics stride 1 and 5 at the paper rollout (100 steps).
 # Usage (device machine): bash experiments/gpu_solver.sh

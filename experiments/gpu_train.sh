@@ -4,7 +4,8 @@
 # among them, run the extreme-command experiment (the planner needs the GPU). Each run's latest
 # policy (params + normalizers, config, summary, history) comes back as NAME_policy.tgz for
 # `piploco.evaluate` anywhere. EVAL=1 also runs piploco.evaluate (flat, MJX + sim2sim; SIM2SIM=0: MJX
-# only) here; XC=0
+# only) here, EVAL_FLAGS adding piploco.evaluate flags (e.g. "--solver-iterations 4": MJX under the
+# default physics for a run trained with another solve); XC=0
 # skips the extreme-command run (gpu_planner.sh runs the closed-loop experiments). TRAIN_T: the hard
 # limit per training process (s, default 540; pass --time-limit-s below it so the run ends on a saved
 # checkpoint). RESUME=1: a variant whose runs/VARIANT already holds a checkpoint continues it
@@ -59,7 +60,7 @@ for i in "${!NAMES[@]}"; do
   V=${NAMES[$i]}
   if [ "${EVAL:-0}" = 1 ]; then
     timeout 150 python3 -m piploco.evaluate "runs/$V" --num-envs ${EVAL_ENVS:-1024} --seconds ${EVAL_S:-20} \
-      $([ "${SIM2SIM:-1}" = 1 ] && echo --sim2sim --sim2sim-episodes 2) --json "$OUT/eval_${V}_flat.json" 2>&1 | grep -v -i warp | tail -4
+      $([ "${SIM2SIM:-1}" = 1 ] && echo --sim2sim --sim2sim-episodes 2) ${EVAL_FLAGS:-} --json "$OUT/eval_${V}_flat.json" 2>&1 | grep -v -i warp | tail -4
     pack
   fi
   if [ "${KINDS[$i]}" = nlm ] && [ "${XC:-1}" = 1 ]; then

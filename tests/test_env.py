@@ -603,6 +603,22 @@ def test_trunk_termination_ends_only_a_trunk_in_the_ground():
         TrainConfig(env=env).check_trainable()
 
 
+def test_training_refuses_one_newton_iteration_under_the_unrelaxed_barrier():
+    """Two 1-iteration paper runs from scratch diverged unrelaxed (session 64): the run refuses it before
+    any compile, unless the barrier is relaxed or off; such a config still validates (it loads and
+    evaluates), and 2 iterations train."""
+    one = TrainConfig(env=EnvConfig(solver_iterations=1))
+    one.validate()
+    with pytest.raises(ConfigError, match="solver_iterations=1 needs a finite env.barrier_relax"):
+        one.check_trainable()
+    TrainConfig(env=EnvConfig(solver_iterations=2)).check_trainable()
+    for env in (
+        dataclasses.replace(one.env, barrier_relax=5.0),
+        dataclasses.replace(one.env, rewards=dataclasses.replace(one.env.rewards, barrier=0.0)),
+    ):
+        TrainConfig(env=env).check_trainable()
+
+
 @pytest.mark.parametrize("suffix", [".mp4", ".gif"])
 def test_render_two_robots_headless(tmp_path, suffix):
     from piploco.go1.model import go1_model

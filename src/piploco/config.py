@@ -377,7 +377,9 @@ class EnvConfig:
     (default) is the paper's pure exponential, under which a thigh 3 rad past its data bound (inside its
     URDF range) gives e^33 ~ 2e14: that wrecked a CPU run with ``solver_iterations=1`` (docs/env.md,
     "Barrier reward"); 5 is advised with cheaper solves and required with ``termination='trunk'``
-    (a trunk-terminated GPU run diverged unrelaxed, session 58). The metric ``barrier_far`` counts the robot-steps
+    (a trunk-terminated GPU run diverged unrelaxed, session 58) and with ``solver_iterations=1`` (two
+    1-iteration paper runs from scratch diverged unrelaxed, session 64); training refuses ``inf`` with either
+    (``TrainConfig.check_trainable``). The metric ``barrier_far`` counts the robot-steps
     past B d = 5 either way."""
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
     commands: CommandConfig = field(default_factory=CommandConfig)
@@ -619,6 +621,12 @@ class TrainConfig:
             "env.termination='trunk' needs a finite env.barrier_relax (e.g. --env.barrier-relax 5): with the "
             "unrelaxed barrier a trunk-terminated paper run reached -2.7e12 reward per step; relaxed, one still "
             "diverged (docs/env.md, 'Termination')",
+        )
+        require(
+            env.solver_iterations > 1 or env.barrier_relax < float("inf") or env.rewards.barrier == 0,
+            "env.solver_iterations=1 needs a finite env.barrier_relax (e.g. --env.barrier-relax 5): with the "
+            "unrelaxed barrier both 1-iteration paper runs from scratch diverged, the barrier term below -1e11 per "
+            "step by iteration 60 (docs/env.md, 'Barrier reward')",
         )
 
     def validate(self) -> None:
