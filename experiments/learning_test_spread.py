@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import itertools
 import json
+import os
 import platform
 import sys
 import time
@@ -90,6 +91,7 @@ def main() -> None:
     out = {"cpu": cpu_name(), "jax": jax.__version__, "seeds": args.seeds, "iterations": args.iterations}
     out["window"], out["group"], out["critic_obs"] = args.window, args.group, cfg.env.critic_obs
     out["command"] = " ".join(["python", *sys.argv])
+    out["xla_flags"] = os.environ.get("XLA_FLAGS", "")  # the test's compile level: tests/conftest.TRAIN_COMPILE
     for name, frozen in (("learning", False), ("frozen_lr0", True)):
         t0 = time.perf_counter()
         per_metric = gains(trainer, keys, args.iterations, args.window, frozen)

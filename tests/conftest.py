@@ -9,12 +9,22 @@ import tarfile
 import tempfile
 from pathlib import Path
 
-import jax
-import pytest
+# The programs this process compiles with jax.jit's defaults (the training runs: the learning test's
+# fixture and the other `Run`s) at XLA's backend optimization level 1, set before JAX starts its backend:
+# the fixture's 60 iterations took 157 s against 200 s at the default on a 2-core AMD EPYC, most of it
+# compile time, and its gain stayed inside the spread measured at that level (tests/test_training.py,
+# MIN_GAIN). The tests' own short programs compile at level 0 (`fast_jit`); a level in the caller's
+# XLA_FLAGS is kept.
+TRAIN_COMPILE = "--xla_backend_optimization_level=1"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):  # workers find it set
+    os.environ["XLA_FLAGS"] = " ".join(f for f in (TRAIN_COMPILE, os.environ.get("XLA_FLAGS", "")) if f)
 
-from piploco.config import EnvConfig, RandomizationConfig, TerrainConfig
-from piploco.env import Go1Env
-from piploco.train import PRESETS
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+from piploco.config import EnvConfig, RandomizationConfig, TerrainConfig  # noqa: E402
+from piploco.env import Go1Env  # noqa: E402
+from piploco.train import PRESETS  # noqa: E402
 
 NUM = 4
 
@@ -31,8 +41,8 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPIL
 
 FAST_OPTIONS = {"xla_backend_optimization_level": 0}
 """Compiler options for the tests' own jitted functions in this process (env steps, plans), which run a
-few calls each: see `fast_jit`. The training programs (the learning test) keep XLA's default
-optimization."""
+few calls each: see `fast_jit`. The training programs (the learning test) compile at `TRAIN_COMPILE`'s
+level 1."""
 
 FAST_COMPILE = " ".join(f"--{k}={v}" for k, v in FAST_OPTIONS.items())
 """The same as XLA_FLAGS, for the child processes (scripts, notebook kernels) whose programs run a handful of steps:
@@ -47,7 +57,8 @@ def fast_jit(fn, **kw):
 
 
 def fast_compile_env(**extra: str) -> dict[str, str]:
-    """os.environ for a child process with `FAST_COMPILE` added to its XLA_FLAGS, plus ``extra``."""
+    """os.environ for a child process with `FAST_COMPILE` added to its XLA_FLAGS (after this process's
+    `TRAIN_COMPILE`: XLA takes the last of a repeated flag), plus ``extra``."""
     flags = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), FAST_COMPILE, extra.pop("XLA_FLAGS", "")) if f)
     cache = {
         "JAX_COMPILATION_CACHE_DIR": JAX_CACHE,

@@ -321,10 +321,13 @@ def test_gpu_train_script_runs_named_runs_side_by_side(tmp_path):
     from piploco.train import parse_args
 
     runs = "nlm=nlm;nlm_s5=nlm --model.dynamics-stride 5;trunk=himloco --env.termination trunk --env.barrier-relax 5"
-    done, _ = stubbed_gpu_script(tmp_path, "gpu_train.sh", {"XC": "0", "RUNS": runs}, "-", "--time-limit-s", "450")
+    env = {"XC": "0", "RUNS": runs, "EVAL": "1", "EVAL_FLAGS": "--solver-iterations 4"}
+    done, _ = stubbed_gpu_script(tmp_path, "gpu_train.sh", env, "-", "--time-limit-s", "450")
     lines = (tmp_path / "calls.txt").read_text().splitlines()
     calls = [shlex.split(ln)[2:] for ln in lines if "piploco.train" in ln]  # without "-m piploco.train"
     assert done.returncode == 0 and len(calls) == 3, done.stdout + done.stderr
+    evals = [shlex.split(ln) for ln in lines if "piploco.evaluate" in ln]  # EVAL_FLAGS reach each evaluation
+    assert len(evals) == 3 and all(e[e.index("--solver-iterations") + 1] == "4" for e in evals), lines
     cfgs = sorted((parse_args(a) for a in calls), key=lambda c: c.run_dir)  # launched side by side: any order
     assert [c.run_dir for c in cfgs] == ["runs/nlm", "runs/nlm_s5", "runs/trunk"]
     assert [c.model.dynamics_stride for c in cfgs] == [1, 5, 1] and cfgs[2].model.variant == "himloco"

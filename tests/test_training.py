@@ -29,14 +29,15 @@ ITERS = 60
 SEEDS = 4  # the learning test averages vmapped seeds: one seed's gain spans the frozen policy's
 # The gain of the per-step reward, mean of iterations 51-60 minus mean of 1-10, averaged over SEEDS
 # seeds must exceed this. `python experiments/learning_test_spread.py --seeds 12 --group 4 --iterations 60`
-# measured, over 12 seeds on a 2-core AMD EPYC (experiments/results/learning_test_spread_s62/, the
-# critic's input as HIMLoco's), single-seed gains of 0.0056..0.0125 learning and -0.0025..0.0026 with
-# the learning rate frozen at 0; averaged over 4 seeds (every choice of 4 of the 12), 0.0073..0.0117
-# learning and -0.0011..0.0019 frozen. A different CPU's floating point moves the trajectory as a
+# measured, over 12 seeds on a 2-core AMD EPYC at the suite's compile level (tests/conftest.py,
+# TRAIN_COMPILE; experiments/results/learning_test_spread_s64/), single-seed gains of 0.0031..0.0139
+# learning and -0.0025..0.0026 with the learning rate frozen at 0; averaged over 4 seeds (every choice
+# of 4 of the 12), 0.0063..0.0104 learning and -0.0011..0.0019 frozen (at XLA's default level, session
+# 62: 0.0073..0.0117 and -0.0011..0.0019). A different CPU's floating point moves the trajectory as a
 # different seed does. The threshold sits mid-gap. (At 40 iterations the same measurement overlapped:
 # 4-seed means 0.0023..0.0068 learning against 0.0003..0.0033 frozen, and 0.0019..0.0096 learning with
 # the clean critic input: too short a run to tell learning from the frozen policy's drift on any CPU.)
-MIN_GAIN = 0.0045
+MIN_GAIN = 0.0040
 
 
 def tiny(run_dir, **kw):
