@@ -179,24 +179,41 @@ def test_policy_loader_and_checkpoint_errors(trained, tmp_path):
     assert not trunk.exists()
 
 
-def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(trained, tmp_path, capsys):
-    run_b = tmp_path / "nan"
-    run = Run(tiny(run_b, num_iterations=20, checkpoint_every=10))
-    chunk, first = run._chunk, {}
+def test_non_finite_loss_or_a_blown_up_reward_stops_and_keeps_the_last_checkpoint(trained, tmp_path, capsys):
+    """Iterations 1-10 train and are checkpointed; 11-20 come back with a non-finite loss, or with a
+    finite mean reward per step of -1e9 (session 64's blow-up reached -4.7e11): the trainer stops on the
+    metrics alone, before checkpointing them, the blown-up chunk still in history.json. With the check
+    off (max_reward_per_step 0) the same chunks train through."""
+    first: list = []  # one real chunk for every run below (the fixture compiled it), then its result again
+    bad_loss = lambda m: dict(m, **{"train/policy_loss": m["train/policy_loss"] * np.nan})  # noqa: E731
+    blown_up = lambda m: dict(m, **{"reward/total": m["reward/total"] * 0 - 1e9})  # noqa: E731
+    for name, poison, limit, stops in (
+        ("nan", bad_loss, 1e3, "non-finite"),
+        ("blown", blown_up, 1e3, "the mean reward per step reached -1e+09 in iterations 10..20"),
+        ("unchecked", blown_up, 0.0, None),
+    ):
+        run = Run(tiny(tmp_path / name, num_iterations=20, checkpoint_every=10, max_reward_per_step=limit))
+        real, calls = run._chunk, []
 
-    def poisoned(ts, n):
-        if not first:  # iterations 1-10 train and are checkpointed
-            ts, metrics = chunk(ts, n)
-            first.update(metrics)
-            return ts, metrics
-        # 11-20 come back with a non-finite loss (not computed: the trainer must stop on the metrics alone)
-        return ts, dict(first, **{"train/policy_loss": first["train/policy_loss"] * np.nan})
+        def chunk(ts, n, real=real, poison=poison, calls=calls):
+            if not first:
+                first.append(real(ts, n))
+            calls.append(n)
+            ts, metrics = first[0]
+            return ts, poison(metrics) if len(calls) > 1 else metrics
 
-    run._chunk = poisoned
-    with pytest.raises(SystemExit):
-        run()
-    assert "non-finite" in capsys.readouterr().err
-    assert run.ckpt.latest_step() == 10
+        run._chunk = chunk
+        if stops is None:
+            assert run()["iterations"] == 20 and run.ckpt.latest_step() == 20
+            continue
+        with pytest.raises(SystemExit):
+            run()
+        assert stops in capsys.readouterr().err
+        assert run.ckpt.latest_step() == 10
+        history = json.loads((tmp_path / name / "history.json").read_text())
+        assert [h["iteration"] for h in history] == ([10] if name == "nan" else [10, 20])
+    with pytest.raises(ConfigError, match="max_reward_per_step must be >= 0"):
+        tiny(tmp_path / "x", max_reward_per_step=-1.0).validate()
 
 
 def test_evaluate_mjx_and_json(trained, tmp_path):

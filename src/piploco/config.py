@@ -608,6 +608,12 @@ class TrainConfig:
     time_limit_s: float = host_field(0.0)
     """Stop (checkpointing first) before a chunk of ``log_every`` iterations that would end past this many
     seconds of training, judged by the fastest chunk so far; 0 means no limit."""
+    max_reward_per_step: float = host_field(1e3)
+    """Stop, keeping the last checkpoint, after a chunk whose mean reward per step (``reward/total``, over
+    robots, steps and seeds) exceeds this in magnitude: the run has blown up. Every healthy run on
+    record stayed within 0.05 (1.4 with ``--env.rewards.barrier 50``) and session 60's relaxed diverged
+    runs within 4; the unrelaxed blow-ups (sessions 54, 58, 64) reached -7.6e11 to -1.7e14, and session
+    64's trained on 290 iterations past it. 0 turns the check off."""
     num_devices: int = resumable_field(1)
     """Devices to shard the robots over (data parallel on a jax.sharding mesh); 0 uses all of them."""
     distributed: bool = resumable_field(False)
@@ -640,6 +646,10 @@ class TrainConfig:
             f"(model.{'horizon' if self.model.variant == 'flm' else 'history'}): pass --env.history-len {window}",
         )
         require(self.num_iterations >= 1, f"num_iterations must be >= 1, got {self.num_iterations}")
+        require(
+            self.max_reward_per_step >= 0,
+            f"max_reward_per_step must be >= 0 (0: no check), got {self.max_reward_per_step}",
+        )
         require(self.num_seeds >= 1, f"num_seeds must be >= 1, got {self.num_seeds}")
         require(self.log_every >= 1, f"log_every must be >= 1, got {self.log_every}")
         require(self.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {self.checkpoint_every}")

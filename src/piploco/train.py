@@ -300,6 +300,15 @@ class Run:
             last["iteration"] = it
             history.append(last)
             history_path.write_text(json.dumps(history))  # each chunk: a killed run keeps its curve
+            reward = last.get("reward/total", 0.0)
+            if cfg.max_reward_per_step and not abs(reward) <= cfg.max_reward_per_step:
+                print(
+                    f"error: the mean reward per step reached {reward:.3g} in iterations {it - n}..{it} "
+                    f"(beyond max_reward_per_step {cfg.max_reward_per_step:g}): the run has diverged; stopped. "
+                    f"Its curve is in history.json; the last good checkpoint ({self.ckpt.latest_step()}) is kept.",
+                    file=sys.stderr,
+                )
+                raise SystemExit(1)
             self._log(writer, metrics, it - n, last)
             if bar is not None:
                 bar.update(n)
