@@ -622,14 +622,15 @@ class TrainConfig:
     def check_trainable(self) -> None:
         """What only training refuses (a run directory trained so still loads and evaluates)."""
         env = self.env
+        bounded = env.barrier_relax < float("inf") or env.rewards.barrier == 0  # the barrier relaxed, or off
         require(
-            env.termination != "trunk" or env.barrier_relax < float("inf") or env.rewards.barrier == 0,
+            env.termination != "trunk" or bounded,
             "env.termination='trunk' needs a finite env.barrier_relax (e.g. --env.barrier-relax 5): with the "
             "unrelaxed barrier a trunk-terminated paper run reached -2.7e12 reward per step; relaxed, one still "
             "diverged (docs/env.md, 'Termination')",
         )
         require(
-            env.solver_iterations > 1 or env.barrier_relax < float("inf") or env.rewards.barrier == 0,
+            env.solver_iterations > 1 or bounded,
             "env.solver_iterations=1 needs a finite env.barrier_relax (e.g. --env.barrier-relax 5): with the "
             "unrelaxed barrier both 1-iteration paper runs from scratch diverged, the barrier term below -1e11 per "
             "step by iteration 60 (docs/env.md, 'Barrier reward')",

@@ -17,6 +17,7 @@ import socket
 import sys
 import time
 from pathlib import Path
+from typing import NoReturn
 
 import jax
 import jax.numpy as jnp
@@ -267,6 +268,14 @@ class Run:
         prior = json.loads(path.read_text())
         return float(prior.get("wall_clock_s", 0.0)) if prior.get("iterations") == self.start else 0.0
 
+    def _stop(self, reason: str) -> NoReturn:
+        """End a run that went wrong in its last chunk, which is not checkpointed: one line, exit status 1."""
+        print(
+            f"error: {reason}; stopped. The last good checkpoint ({self.ckpt.latest_step()}) is kept.",
+            file=sys.stderr,
+        )
+        raise SystemExit(1)
+
     def _train(self) -> dict:
         cfg = self.config
         ts = self.initial_state()
@@ -287,12 +296,7 @@ class Run:
             s_per_it = min(s_per_it, dt / n)
             bad = [k for k in FINITE_CHECK if k in metrics and not np.all(np.isfinite(metrics[k]))]
             if bad:
-                print(
-                    f"error: non-finite {bad} in iterations {it}..{it + n}; stopped. "
-                    f"The last good checkpoint ({self.ckpt.latest_step()}) is kept.",
-                    file=sys.stderr,
-                )
-                raise SystemExit(1)
+                self._stop(f"non-finite {bad} in iterations {it}..{it + n}")
             ts, it = ts_new, it + n
             last = chunk_summary(metrics, cfg.num_seeds)
             metrics = _per_iteration(metrics, cfg.num_seeds)
@@ -302,13 +306,11 @@ class Run:
             history_path.write_text(json.dumps(history))  # each chunk: a killed run keeps its curve
             reward = last.get("reward/total", 0.0)
             if cfg.max_reward_per_step and not abs(reward) <= cfg.max_reward_per_step:
-                print(
-                    f"error: the mean reward per step reached {reward:.3g} in iterations {it - n}..{it} "
-                    f"(beyond max_reward_per_step {cfg.max_reward_per_step:g}): the run has diverged; stopped. "
-                    f"Its curve is in history.json; the last good checkpoint ({self.ckpt.latest_step()}) is kept.",
-                    file=sys.stderr,
+                self._stop(
+                    f"the mean reward per step reached {reward:.3g} in iterations {it - n}..{it} (beyond "
+                    f"max_reward_per_step {cfg.max_reward_per_step:g}): the run has diverged "
+                    "(its curve is in history.json)"
                 )
-                raise SystemExit(1)
             self._log(writer, metrics, it - n, last)
             if bar is not None:
                 bar.update(n)
