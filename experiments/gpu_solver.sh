@@ -22,9 +22,15 @@
 # checkpoint. Run each arm in its own call (RUNS with one entry). Session 64 ran the from-scratch
 # 1-iteration run through the 8-minute command with the paper's unrelaxed barrier, alone: it diverged at
 # iteration 60 (the barrier term -4.7e11 per step; experiments/results/s64_h200), as did its twin with
-# --ppo.normalize-dreams --ppo.max-kl 0.05 (at 20), so training now refuses 1 iteration unrelaxed. The next:
-#   RUNS="it1r=nlm --env.solver-iterations 1 --env.barrier-relax 5" bash experiments/gpu_train.sh - --time-limit-s 480
-# beside a 4-iteration twin with the same relaxation in another call (RUNS="r4=nlm --env.barrier-relax 5").
+# --ppo.normalize-dreams --ppo.max-kl 0.05 (at 20), so training now refuses 1 iteration unrelaxed. Session
+# 65 ran it relaxed, alone (experiments/results/s65_h200, docs/benchmarks.md "Session 65"):
+#   TRAIN_T=540 XC=0 EVAL=1 SIM2SIM=0 EVAL_ENVS=1024 EVAL_S=10 EVAL_FLAGS="--solver-iterations 4" \
+#     RUNS="it1r=nlm --env.solver-iterations 1 --env.barrier-relax 5" bash experiments/gpu_train.sh - --time-limit-s 465
+# It stayed finite (340 iterations) and transferred on flat ground, but on the training terrain its lin RMSE
+# on the full C model was 0.12 behind the bundled policy's. The next calls, each alone: the equal-time
+# control, whose policy item must come back for the same CPU evaluations (RUNS="d4=nlm", the same
+# command without EVAL_FLAGS), and a second seed (RUNS="it1r_s1=nlm --seed 1 --env.solver-iterations 1
+# --env.barrier-relax 5").
 # TRAIN_SOLVER: the training benchmark's Newton iterations (default 1); SOLVER_TRAIN_T its limit (s).
 # STRIDE=1 then also times NLM's dynamics stride 1 and 5 at the paper rollout (100 steps).
 # Usage (device machine): bash experiments/gpu_solver.sh
