@@ -4,11 +4,15 @@
                                     [--randomization on off] [--steps 20] [--repeats 5] [--out FILE]
                                     [--solver-iterations 4] [--ls-iterations 5] [--physics-only]
                                     [--no-frictionloss] [--no-joint-limits] [--collision feet full]
+                                    [--cholesky auto xla unrolled]
 
 Random actions in U(-1, 1); each timed call is one jitted ``lax.scan`` of ``--steps`` policy steps
 (4 physics substeps each) of every robot. Warm-up runs twice before timing; medians are reported.
 ``--collision feet full`` also times the full-collision model (trunk, hips, thighs and calves against
 the ground and the heightfield; legs then cannot pass through stair risers) against the feet-only one.
+``--cholesky xla unrolled`` times MJX's small factorizations by jax.scipy's routines (cuSOLVER on a
+GPU) against `piploco.small_linalg`'s unrolled ones (``EnvConfig.cholesky``; 'auto', the default,
+is 'unrolled' on a GPU), in one run.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ def bench(
     frictionloss: bool = True,
     joint_limits: bool = True,
     collision: str = "feet",
+    cholesky: str = "auto",
 ) -> dict:
     cfg = EnvConfig(
         terrain=TerrainConfig(kind=terrain),
@@ -48,6 +53,7 @@ def bench(
         joint_frictionloss=frictionloss,
         joint_limits=joint_limits,
         collision=collision,
+        cholesky=cholesky,
     )
     env = Go1Env(cfg)
     reset = jax.jit(jax.vmap(env.reset))
@@ -94,6 +100,7 @@ def bench(
         "joint_frictionloss": frictionloss,
         "joint_limits": joint_limits,
         "collision": collision,
+        "cholesky": cholesky,
         "constraint_rows": int(env._data0._impl.efc_J.shape[0]) if hasattr(env._data0, "_impl") else None,
         "randomization": randomization,
         "steps_per_s": num_envs * steps / med,
@@ -118,14 +125,16 @@ def main() -> None:
     p.add_argument("--no-frictionloss", action="store_true", help="drop the joints' dry friction rows")
     p.add_argument("--no-joint-limits", action="store_true", help="drop the joints' hard limit rows")
     p.add_argument("--collision", nargs="+", default=["feet"], choices=["feet", "full"])
+    p.add_argument("--cholesky", nargs="+", default=["auto"], choices=["auto", "xla", "unrolled"])
     p.add_argument("--out", default=None)
     args = p.parse_args()
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")
     rows = []
-    for collision, terrain, rand, n in itertools.product(args.collision, args.terrain, args.randomization, args.envs):
+    grid = itertools.product(args.collision, args.terrain, args.randomization, args.envs, args.cholesky)
+    for collision, terrain, rand, n, cholesky in grid:
         r = bench(
             n, terrain, rand == "on", args.steps, args.repeats, args.solver_iterations, args.ls_iterations,
-            args.physics_only, not args.no_frictionloss, not args.no_joint_limits, collision,
+            args.physics_only, not args.no_frictionloss, not args.no_joint_limits, collision, cholesky,
         )  # fmt: skip
         rows.append(r)
         print(json.dumps(r), flush=True)
@@ -137,12 +146,12 @@ def main() -> None:
         f"joint limits {not args.no_joint_limits}"
     )
     print(
-        f"{'collision':>9} {'envs':>7} {'terrain':>7} {'rand':>5} {'steps/s':>12} {'ms/physics step':>16} "
-        f"{'peak GiB':>9} {'warmup s':>9}"
+        f"{'collision':>9} {'cholesky':>9} {'envs':>7} {'terrain':>7} {'rand':>5} {'steps/s':>12} "
+        f"{'ms/physics step':>16} {'peak GiB':>9} {'warmup s':>9}"
     )
     for r in rows:
         print(
-            f"{r['collision']:>9} {r['num_envs']:>7} {r['terrain']:>7} {str(r['randomization']):>5} "
+            f"{r['collision']:>9} {r['cholesky']:>9} {r['num_envs']:>7} {r['terrain']:>7} {str(r['randomization']):>5} "
             f"{r['steps_per_s']:>12,.0f} {r['ms_per_physics_step']:>16.3f} {r['peak_mem_gib']:>9.2f} "
             f"{r['warmup_s']:>9.1f}"
         )

@@ -2,7 +2,7 @@
 
     python experiments/bench_train.py [--envs 4096] [--steps 24] [--iterations 10]
                                       [--variants none nlm] [--dynamics-stride 1 5] [--solver-iterations N]
-                                      [--model-dtype float32 bfloat16]
+                                      [--model-dtype float32 bfloat16] [--cholesky auto xla unrolled]
                                       [--no-brax] [--out FILE]
 
 Both train the same piploco `Go1Env` (paper preset: mixed terrain, randomization on) with the
@@ -15,7 +15,10 @@ peak is its own; a later row's includes the earlier ones'). brax's is its own ``
 the last of three training epochs (the first includes compilation, the second may retrace), with
 evaluation off. Env steps per second = robots x steps x iterations / s. ``--dynamics-stride``: one
 row per ``model.dynamics_stride`` for each Dreamer variant (NLM / PLM / FLM), the same run;
-``--model-dtype``: likewise one row per ``model.compute_dtype`` (the internal model's loss in bfloat16).
+``--model-dtype``: likewise one row per ``model.compute_dtype`` (the internal model's loss in bfloat16);
+``--cholesky``: one row of each piploco trainer per ``env.cholesky`` (MJX's small factorizations by
+cuSOLVER, 'xla', or `piploco.small_linalg`'s kernels, 'unrolled'; 'auto' is 'unrolled' on a GPU), brax's
+row on the first.
 brax runs the env under its own wrappers (EpisodeWrapper + AutoResetWrapper, which restores a
 cached first state), as a brax user would; piploco's trainer uses the env's own fresh-draw reset.
 
@@ -28,6 +31,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import itertools
 import json
 import math
 import sys
@@ -95,11 +99,13 @@ def config(
     dynamics_stride: int = 1,
     solver_iterations: int | None = None,
     model_dtype: str = "float32",
+    cholesky: str = "auto",
 ):
     cfg = PRESETS["paper"]
     ppo = dataclasses.replace(cfg.ppo, num_envs=envs, num_steps=steps)
     model = dataclasses.replace(cfg.model, variant=variant, dynamics_stride=dynamics_stride, compute_dtype=model_dtype)
-    env = cfg.env if solver_iterations is None else dataclasses.replace(cfg.env, solver_iterations=solver_iterations)
+    env = dataclasses.replace(cfg.env, cholesky=cholesky)
+    env = env if solver_iterations is None else dataclasses.replace(env, solver_iterations=solver_iterations)
     cfg = dataclasses.replace(cfg, ppo=ppo, model=model, env=env)
     cfg.validate()
     return cfg
@@ -130,6 +136,7 @@ def bench_piploco(cfg, iterations: int, repeats: int):
         "dynamics_stride": cfg.model.dynamics_stride,
         "model_dtype": cfg.model.compute_dtype,
         "solver_iterations": cfg.env.solver_iterations,
+        "cholesky": cfg.env.cholesky,
         "steps_per_s": cfg.ppo.num_envs * cfg.ppo.num_steps * iterations / med,
         "median_chunk_s": med,
         "warmup_s": warm,
@@ -146,12 +153,14 @@ def peak_memory() -> dict:
     return {"process_peak_gib": None if peak is None else peak / 2**30}
 
 
-def bench_brax(envs: int, steps: int, iterations: int, solver_iterations: int | None = None) -> dict:
+def bench_brax(
+    envs: int, steps: int, iterations: int, solver_iterations: int | None = None, cholesky: str = "auto"
+) -> dict:
     _shim_device_put()
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo
 
-    cfg = config(envs, steps, "none", 1, solver_iterations)
+    cfg = config(envs, steps, "none", 1, solver_iterations, cholesky=cholesky)
     p = cfg.ppo
     from piploco.env import Go1Env
 
@@ -201,6 +210,7 @@ def bench_brax(envs: int, steps: int, iterations: int, solver_iterations: int | 
         "trainer": "brax ppo.train",
         "variant": "none",
         "solver_iterations": cfg.env.solver_iterations,
+        "cholesky": cfg.env.cholesky,
         "steps_per_s": float(sps[-1]) if sps else float("nan"),
         "all_sps": sps,
         "total_s": total,
@@ -223,6 +233,7 @@ def main() -> None:
         default=None,
         help="env.solver_iterations for every row (default: the preset's)",
     )
+    ap.add_argument("--cholesky", nargs="+", default=["auto"], help="env.cholesky per row (brax: the first)")
     ap.add_argument("--no-brax", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -230,7 +241,8 @@ def main() -> None:
         for v in args.variants:
             for stride in args.dynamics_stride:
                 for dtype in args.model_dtype:
-                    config(args.envs, args.steps, v, stride, args.solver_iterations, dtype)
+                    for ch in args.cholesky:
+                        config(args.envs, args.steps, v, stride, args.solver_iterations, dtype, ch)
     except ConfigError as e:
         sys.exit(f"bench_train.py: {e}")
     dev = jax.devices()[0]
@@ -254,7 +266,7 @@ def main() -> None:
 
     if not args.no_brax:  # brax first: a run cut short still has the baseline every ratio needs
         try:
-            rows.append(bench_brax(args.envs, args.steps, args.iterations, args.solver_iterations))
+            rows.append(bench_brax(args.envs, args.steps, args.iterations, args.solver_iterations, args.cholesky[0]))
         except Exception as e:  # report, keep piploco's figures
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             rows.append({"trainer": "brax ppo.train", "variant": "none", "steps_per_s": float("nan"), "error": msg})
@@ -262,22 +274,23 @@ def main() -> None:
         save()
     for v in args.variants:
         for stride in args.dynamics_stride if v in DREAMERS else [1]:
-            for dtype in args.model_dtype if v != "none" else ["float32"]:
-                cfg = config(args.envs, args.steps, v, stride, args.solver_iterations, dtype)
+            for dtype, ch in itertools.product(args.model_dtype if v != "none" else ["float32"], args.cholesky):
+                cfg = config(args.envs, args.steps, v, stride, args.solver_iterations, dtype, ch)
                 rows.append(bench_piploco(cfg, args.iterations, args.repeats))
                 print(json.dumps(rows[-1]), flush=True)
                 save()
     brax_sps = next((r["steps_per_s"] for r in rows if r["trainer"].startswith("brax")), float("nan"))
     gib = lambda x: "" if x is None else f"{x:.2f}"  # noqa: E731
     print(
-        f"\n{'trainer':>15} {'variant':>8} {'steps/s':>12} {'vs brax':>8} {'program GiB':>12} {'process peak GiB':>17}"
+        f"\n{'trainer':>15} {'variant':>16} {'steps/s':>12} {'vs brax':>8} {'program GiB':>12} {'process peak GiB':>17}"
     )
     for r in rows:
         ratio = f"{r['steps_per_s'] / brax_sps:>7.2f}x" if math.isfinite(brax_sps) else f"{'-':>8}"  # --no-brax
         name = r["variant"] + (f"/s{r['dynamics_stride']}" if r.get("dynamics_stride", 1) != 1 else "")
         name += "/bf16" if r.get("model_dtype") == "bfloat16" else ""
+        name += f"/{r.get('cholesky', args.cholesky[0])}" if len(args.cholesky) > 1 else ""
         print(
-            f"{r['trainer']:>15} {name:>8} {r['steps_per_s']:>12,.0f} {ratio} "
+            f"{r['trainer']:>15} {name:>16} {r['steps_per_s']:>12,.0f} {ratio} "
             f"{gib(r.get('footprint_gib')):>12} {gib(r.get('process_peak_gib')):>17}"
         )
 

@@ -32,6 +32,7 @@ import mujoco
 import numpy as np
 from flax import struct
 
+from piploco import small_linalg
 from piploco import terrain as terrain_lib
 from piploco.config import NOISE_LEVELS, EnvConfig
 from piploco.go1 import constants as C
@@ -363,7 +364,8 @@ class Go1Env:
                 tgt, data.qpos[7:], data.qvel[6:], cfg.kp, cfg.kd, d.kp_factor, d.kd_factor, d.motor_strength
             )
             xfrc = data.xfrc_applied.at[self._trunk, :3].set(jnp.where(i == 0, kick, 0.0))
-            data = mjx.step(model, data.replace(ctrl=tau, xfrc_applied=xfrc))
+            with small_linalg.patched(small_linalg.use_unrolled(cfg.cholesky)):
+                data = mjx.step(model, data.replace(ctrl=tau, xfrc_applied=xfrc))
             return data, tau
 
         data, taus = jax.lax.scan(substep, data, jnp.arange(cfg.substeps))

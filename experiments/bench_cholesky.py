@@ -1,0 +1,163 @@
+"""MJX's small factorizations: `piploco.small_linalg`'s unrolled kernels against jax.scipy's routines.
+
+    python experiments/bench_cholesky.py [--batches 8192 32768] [--kernels tile:4:4 lanes:64:2]
+                                         [--repeats 20] [--env-envs 8192] [--env-steps 5] [--out FILE]
+
+1. **Agreement:** the Go1's 18 x 18 matrices as MJX factorizes them (the mass matrix M and the Newton
+   solver's Hessian-like M + J^T D J, here M + a random positive semidefinite term of the same scale)
+   for ``--batches`` robots: the largest difference of the kernels' factor and solve from jax.scipy's,
+   relative to the largest entry.
+2. **Time per call:** one jitted vmapped ``cho_factor`` / ``cho_solve`` (and both, as the Newton loop
+   calls them) per implementation, medians of ``--repeats`` after two warm-ups, and each kernel's
+   compile time; ``--kernels`` LAYOUT:MATRICES:WARPS (`small_linalg.LAYOUTS`: 'tile' or 'lanes', the
+   matrices per program and the warps per program).
+3. **In the physics:** ``--env-envs`` robots of the training env (flat, randomization on) stepped
+   ``--env-steps`` policy steps with the same keys and actions under ``EnvConfig.cholesky`` 'xla' and
+   'unrolled': the largest joint-position difference.
+
+Off a GPU the kernels run in Pallas' interpreter: this is a GPU script (it runs anywhere, slowly).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+
+from piploco import small_linalg as sl
+from piploco.config import EnvConfig, TerrainConfig
+from piploco.env import Go1Env
+
+
+def _median_s(fn, *args, repeats):
+    for _ in range(2):
+        jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def go1_matrices(env: Go1Env, batch: int, key) -> tuple[jax.Array, jax.Array]:
+    """[batch, 18, 18] matrices like those MJX factorizes (mass matrices of reset poses plus a random
+    PSD term of their scale) and right-hand sides."""
+    from mujoco import mjx
+    from mujoco.mjx._src import support
+
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(key, batch))
+    m = jax.jit(jax.vmap(lambda d: support.full_m(env.mjx_model, mjx.forward(env.mjx_model, d))))(s.pipeline_state)
+    k1, k2 = jax.random.split(key)
+    j = jax.random.normal(k1, (batch, 40, m.shape[-1])) * jnp.sqrt(jnp.abs(m).max(axis=(1, 2)))[:, None, None] / 8
+    h = m + jnp.swapaxes(j, 1, 2) @ j
+    return 0.5 * (h + jnp.swapaxes(h, 1, 2)), jax.random.normal(k2, (batch, m.shape[-1]))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batches", type=int, nargs="+", default=[8192, 32768])
+    p.add_argument("--kernels", nargs="+", default=["tile:2:4", "tile:4:4", "tile:8:4", "lanes:64:2"])
+    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--env-envs", type=int, default=8192)
+    p.add_argument("--env-steps", type=int, default=5)
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    kernels = []
+    for spec in args.kernels:
+        layout, per, warps = (spec.split(":") + ["", ""])[:3]
+        if layout not in sl.LAYOUTS or not per.isdigit() or not warps.isdigit():
+            sys.exit(
+                f"bench_cholesky.py: --kernels takes LAYOUT:MATRICES:WARPS, LAYOUT in {tuple(sl.LAYOUTS)}: {spec!r}"
+            )
+        kernels.append((layout, int(per), int(warps)))
+    dev = jax.devices()[0]
+    print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
+    out = {"device": dev.device_kind, "jax": jax.__version__, "command": " ".join(["python", *sys.argv])}
+    out["agreement"], out["timing"] = [], []
+
+    def save():
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(out, f, indent=2)
+
+    env = Go1Env(EnvConfig(terrain=TerrainConfig(kind="flat")))
+    impl = "triton" if jax.default_backend() == "gpu" else "interpret"
+    default = sl.LAYOUT, dict(sl.LAYOUTS)
+    xla_f = jax.jit(jax.vmap(lambda a: jsl.cho_factor(a)[0]))
+    xla_s = jax.jit(jax.vmap(lambda u, b: jsl.cho_solve((u, False), b)))
+    xla_both = jax.jit(jax.vmap(lambda a, b: jsl.cho_solve(jsl.cho_factor(a), b)))
+    for batch in args.batches:
+        a, b = go1_matrices(env, batch, jax.random.PRNGKey(batch))
+        u_ref, x_ref = xla_f(a), xla_s(xla_f(a), b)
+        t = {"batch": batch, "impl": "xla (jax.scipy)"}
+        t["factor_us"] = 1e6 * _median_s(xla_f, a, repeats=args.repeats)
+        t["solve_us"] = 1e6 * _median_s(xla_s, u_ref, b, repeats=args.repeats)
+        t["factor_solve_us"] = 1e6 * _median_s(xla_both, a, b, repeats=args.repeats)
+        out["timing"].append(t)
+        print(json.dumps(t), flush=True)
+        for layout, per, warps in kernels:
+            sl.LAYOUT, sl.LAYOUTS[layout] = layout, (per, warps)
+            sl._batched.cache_clear()
+            f = jax.jit(jax.vmap(lambda a: sl.cho_factor(a, impl=impl)[0]))
+            s = jax.jit(jax.vmap(lambda u, b: sl.cho_solve((u, False), b, impl=impl)))
+            both = jax.jit(jax.vmap(lambda a, b: sl.cho_solve(sl.cho_factor(a, impl=impl), b, impl=impl)))
+            t0 = time.perf_counter()
+            u, x = jax.block_until_ready((f(a), s(u_ref, b)))
+            compile_s = time.perf_counter() - t0
+            scale_u, scale_x = float(jnp.abs(u_ref).max()), float(jnp.abs(x_ref).max())
+            agree = {
+                "batch": batch,
+                "kernel": f"{layout}:{per}:{warps}",
+                "factor_rel_diff": float(jnp.abs(u - u_ref).max()) / scale_u,
+                "solve_rel_diff": float(jnp.abs(x - x_ref).max()) / scale_x,
+                "factor_solve_rel_diff": float(jnp.abs(both(a, b) - x_ref).max()) / scale_x,
+                "finite": bool(jnp.isfinite(u).all() & jnp.isfinite(x).all()),
+            }
+            out["agreement"].append(agree)
+            t = {"batch": batch, "impl": f"{impl} {layout}:{per}:{warps}", "compile_s": compile_s}
+            t["factor_us"] = 1e6 * _median_s(f, a, repeats=args.repeats)
+            t["solve_us"] = 1e6 * _median_s(s, u_ref, b, repeats=args.repeats)
+            t["factor_solve_us"] = 1e6 * _median_s(both, a, b, repeats=args.repeats)
+            out["timing"].append(t)
+            print(json.dumps(agree), json.dumps(t), flush=True)
+            save()
+    sl.LAYOUT, sl.LAYOUTS = default
+    sl._batched.cache_clear()
+    if args.env_envs:
+        qpos = {}
+        for mode in ("xla", "unrolled"):
+            e = Go1Env(EnvConfig(terrain=TerrainConfig(kind="flat"), cholesky=mode))
+            step = jax.jit(jax.vmap(e.step))
+            s = jax.jit(jax.vmap(e.reset))(jax.random.split(jax.random.PRNGKey(0), args.env_envs))
+            key, traj = jax.random.PRNGKey(1), []
+            for _ in range(args.env_steps):
+                key, k = jax.random.split(key)
+                s = step(s, jax.random.uniform(k, (args.env_envs, 12), minval=-1.0, maxval=1.0))
+                traj.append(s.pipeline_state.qpos)
+            qpos[mode] = jnp.stack(traj)
+        diff = jnp.abs(qpos["unrolled"] - qpos["xla"]).max(axis=(1, 2))
+        out["env"] = {
+            "envs": args.env_envs,
+            "policy_steps": args.env_steps,
+            "max_qpos_diff_per_step": [float(d) for d in diff],
+            "finite": bool(jnp.isfinite(qpos["unrolled"]).all()),
+        }
+        print(json.dumps(out["env"]), flush=True)
+    save()
+    print(f"\n{'batch':>6} {'impl':>32} {'factor us':>10} {'solve us':>9} {'both us':>8} {'compile s':>10}")
+    for t in out["timing"]:
+        print(
+            f"{t['batch']:>6} {t['impl']:>32} {t['factor_us']:>10.1f} {t['solve_us']:>9.1f} "
+            f"{t['factor_solve_us']:>8.1f} {t.get('compile_s', float('nan')):>10.1f}"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Issue 14: MJX's small factorizations by `piploco.small_linalg`'s unrolled Triton kernels against
+# cuSOLVER's batched routines (EnvConfig.cholesky 'unrolled' / 'xla'), each pair in one run on one card:
+#   1. bench_cholesky.py: the kernels' agreement with cuSOLVER on the Go1's 18 x 18 matrices, their time
+#      per call at 8192 and 32768 matrices (32 / 64 / 128 per program), and 8192 robots stepped both ways;
+#   2. bench_env.py at 8192 robots (flat, mixed) and 32768 (flat), randomization on, both ways;
+#   3. TRAIN=1: bench_train.py (brax ppo.train on the new default, piploco none and NLM both ways).
+# Usage (device machine): bash experiments/gpu_cholesky.sh [TRAIN=1 ENV=0 CHOL=0 in the environment]
+TAG=cholesky; source experiments/gpu_common.sh
+if [ "${CHOL:-1}" = 1 ]; then
+  timeout ${CHOL_T:-200} python3 experiments/bench_cholesky.py --out "$OUT/bench_cholesky.json" 2>&1 \
+    | grep -v -i warp > "$OUT/bench_cholesky.log"
+  tail -12 "$OUT/bench_cholesky.log"; pack
+fi
+if [ "${ENV:-1}" = 1 ]; then
+  B="python3 experiments/bench_env.py --steps 20 --repeats 3 --randomization on --cholesky xla unrolled"
+  timeout ${ENV_T:-200} $B --envs 8192 --terrain flat mixed --out "$OUT/bench_env_8k.json" 2>&1 \
+    | grep -v -i warp > "$OUT/bench_env.log"; pack
+  timeout ${ENV32_T:-110} $B --envs 32768 --terrain flat --out "$OUT/bench_env_32k.json" 2>&1 \
+    | grep -v -i warp >> "$OUT/bench_env.log"; pack
+  grep -E "^ +feet " "$OUT/bench_env.log"
+fi
+if [ "${TRAIN:-0}" = 1 ]; then
+  timeout ${TRAIN_T:-330} python3 experiments/bench_train.py --envs 4096 --steps 24 --iterations 10 \
+    --variants none nlm --cholesky unrolled xla --out "$OUT/bench_train.json" 2>&1 \
+    | grep -v -i warp > "$OUT/bench_train.log"
+  tail -8 "$OUT/bench_train.log"; pack
+fi

@@ -1,0 +1,326 @@
+"""Batched Cholesky factorization and solve for MJX's small dense matrices: the textbook algorithm
+unrolled, on a GPU one Pallas (Triton) kernel per call.
+
+MJX factorizes the Go1's 18 x 18 mass matrix once per physics step and the Newton solver's Hessian
+once more per step and once per Newton iteration, through ``jax.scipy.linalg.cho_factor`` and
+``cho_solve``. On a GPU those lower to cuSOLVER's batched routines, which take about 118 us per call
+for 8192 robots' 18 x 18 matrices (one H100, session 49's profile: 68 of the env step's 287 ms of
+device time at 8192 robots x 24 steps, 82 ms with the triangular solves). The matrices are tiny:
+one robot's factorization is about a thousand multiply-adds, so a kernel that holds a block of
+robots' matrices as vectors (one robot per lane, one value per matrix entry) and runs the algorithm
+unrolled does the whole batch in one memory-bound pass.
+
+`cho_factor` / `cho_solve` have jax.scipy's signatures and results (the upper factor U with zeros
+below the diagonal, A = U^T U, for ``lower=False``, the only form MJX uses). The kernels are batched
+through `jax.custom_batching.custom_vmap`: however many vmaps wrap the physics (robots, seeds), a
+kernel sees one flat batch of matrices. `patched` swaps them in for ``jax.scipy.linalg``'s while
+MJX's step is traced (`piploco.env.Go1Env.physics`, ``EnvConfig.cholesky``); the physics is the same
+arithmetic in another order, so results agree with cuSOLVER's and LAPACK's to float32 rounding.
+
+Off a GPU the same algorithm runs as plain XLA ops ('ops', a column's updates as one matrix-vector
+product), which the CPU tests check against jax.scipy and inside MJX's step (tests/test_small_linalg.py);
+the kernels' arithmetic, loads, stores and batching are checked in Pallas' interpreter at small sizes,
+their lowering to Triton at the Go1's, and their results against cuSOLVER's on a GPU
+(experiments/bench_cholesky.py). The kernels are not differentiable (nothing differentiates through
+the physics here).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+from jax.experimental import pallas as pl
+
+MAX_N = 32
+"""The largest matrix side the kernels take (their code is unrolled: ~n^3 / 6 operations)."""
+
+MODES = ("auto", "xla", "unrolled")
+"""``EnvConfig.cholesky``'s values: see `use_unrolled`."""
+
+
+def use_unrolled(mode: str) -> bool:
+    """Whether ``EnvConfig.cholesky`` = ``mode`` swaps this module's routines in for MJX's step:
+    'unrolled' always, 'auto' on a GPU only, 'xla' never."""
+    if mode not in MODES:
+        raise ValueError(f"cholesky must be one of {MODES}, got {mode!r}")
+    return mode == "unrolled" or (mode == "auto" and jax.default_backend() == "gpu")
+
+
+def _factor(entry, n):
+    """L = U^T, A = L L^T, column by column from A's upper triangle (as jax.scipy's
+    ``cho_factor(lower=False)`` reads it): ``entry(i, j)`` gives A[i, j] (one value per matrix of the
+    batch); returns {(i, j): L[i, j]} for i >= j."""
+    low = {}
+    for j in range(n):
+        s = entry(j, j)
+        for k in range(j):
+            s = s - low[j, k] * low[j, k]
+        d = jnp.sqrt(s)  # NaN for a matrix that is not positive definite, as cuSOLVER's
+        inv = 1.0 / d
+        low[j, j] = d
+        for i in range(j + 1, n):
+            s = entry(j, i)
+            for k in range(j):
+                s = s - low[i, k] * low[j, k]
+            low[i, j] = s * inv
+    return low
+
+
+def _solve(u, b, n):
+    """x with U^T U x = b: ``u(i, j)`` gives U[i, j] (i <= j), ``b(i)`` b[i]; returns [x_0 .. x_n-1]."""
+    inv = [1.0 / u(i, i) for i in range(n)]
+    y = []
+    for i in range(n):
+        s = b(i)
+        for k in range(i):
+            s = s - u(k, i) * y[k]
+        y.append(s * inv[i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = y[i]
+        for k in range(i + 1, n):
+            s = s - u(i, k) * x[k]
+        x[i] = s * inv[i]
+    return x
+
+
+def _factor_kernel(a_ref, u_ref, *, n):
+    # a_ref, u_ref: [R, n, n]; every entry an [R] vector, one matrix per lane.
+    low = _factor(lambda i, j: a_ref[:, i, j], n)
+    zero = jnp.zeros_like(low[0, 0])
+    for j in range(n):
+        for i in range(n):
+            u_ref[:, j, i] = low[i, j] if i >= j else zero
+
+
+def _solve_kernel(u_ref, b_ref, x_ref, *, n):
+    # u_ref [R, n, n], b_ref / x_ref [R, n].
+    for i, xi in enumerate(_solve(lambda i, j: u_ref[:, i, j], lambda i: b_ref[:, i], n)):
+        x_ref[:, i] = xi
+
+
+def _tile_iota(shape, axis):
+    return jax.lax.broadcasted_iota(jnp.int32, shape, axis)
+
+
+def _pick(x, axis, k):
+    """x's index ``k`` along ``axis`` (a masked sum: a tile has no dynamic indexing), keeping the axis."""
+    return jnp.sum(jnp.where(_tile_iota(x.shape, axis) == k, x, 0.0), axis=axis, keepdims=True)
+
+
+def _factor_tile_kernel(a_ref, u_ref, *, n):
+    # a_ref, u_ref: [R, p, p], p >= n a power of two, zero-padded. Right-looking: step k takes row k of
+    # the trailing matrix (A's upper triangle, as jax.scipy reads it) as row k of U, then subtracts its
+    # outer product; every step is a few whole-tile operations, so the kernel stays small.
+    a = a_ref[...]
+    rows = _tile_iota(a.shape, 1)
+    cols = _tile_iota(a.shape[:1] + a.shape[2:], 1)  # [R, p]
+    u = jnp.zeros_like(a)
+    for k in range(n):
+        row = _pick(a, 1, k)[:, 0, :]  # [R, p]: the trailing matrix's row k
+        d = jnp.sqrt(_pick(row, 1, k))  # [R, 1]
+        urow = jnp.where(cols >= k, row / d, 0.0)
+        u = jnp.where(rows == k, urow[:, None, :], u)
+        a = a - urow[:, :, None] * urow[:, None, :]
+    u_ref[...] = u
+
+
+def _solve_tile_kernel(u_ref, b_ref, x_ref, *, n):
+    # U^T y = b (forward, by U's rows), then U x = y (backward, by its columns); [R, p, p] / [R, p].
+    u, b = u_ref[...], b_ref[...]
+    cols = _tile_iota(b.shape, 1)
+    y = jnp.zeros_like(b)
+    for k in range(n):
+        row = _pick(u, 1, k)[:, 0, :]
+        yk = _pick(b, 1, k) / _pick(row, 1, k)
+        y = jnp.where(cols == k, yk, y)
+        b = b - jnp.where(cols > k, row * yk, 0.0)
+    x = jnp.zeros_like(b)
+    for k in reversed(range(n)):
+        col = _pick(u, 2, k)[:, :, 0]
+        xk = _pick(y, 1, k) / _pick(col, 1, k)
+        x = jnp.where(cols == k, xk, x)
+        y = y - jnp.where(cols < k, col * xk, 0.0)
+    x_ref[...] = x
+
+
+LAYOUTS = {"lanes": (64, 2), "tile": (4, 4)}
+"""The kernels' two forms, each with its (matrices per program, warps per program). 'lanes': one matrix
+per lane, every entry of it a value of its own (the scalar algorithm unrolled: ~n^3 / 6 operations of
+straight-line code, few programs). 'tile': one matrix per [p, p] slice of a program's tile, p the
+power of two >= n (right-looking, n whole-tile steps: small code, many programs)."""
+
+LAYOUT = "tile"
+"""The form `cho_factor` / `cho_solve` use ('triton' and 'interpret')."""
+
+
+def _call(kernel, out_shape, *args, interpret, per_program, warps):
+    """``kernel`` over a flat batch: every arg [B, ...] is padded to a multiple of ``per_program`` rows
+    (with identity matrices / zeros, so padded lanes stay finite) and split into programs of that many."""
+    b = args[0].shape[0]
+    bp = -(-b // per_program) * per_program
+    if bp != b:
+        eye = jnp.broadcast_to(jnp.eye(args[0].shape[-1], dtype=args[0].dtype), (bp - b, *args[0].shape[1:]))
+        args = (jnp.concatenate([args[0], eye]),) + tuple(
+            jnp.concatenate([a, jnp.zeros((bp - b, *a.shape[1:]), a.dtype)]) for a in args[1:]
+        )
+    spec = lambda a: pl.BlockSpec((per_program, *a.shape[1:]), lambda i: (i,) + (0,) * (a.ndim - 1))  # noqa: E731
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plt
+
+        kw["compiler_params"] = plt.CompilerParams(num_warps=warps, num_stages=1)
+    out = jax.ShapeDtypeStruct((bp, *out_shape), args[0].dtype)
+    res = pl.pallas_call(
+        kernel,
+        out_shape=out,
+        grid=(bp // per_program,),
+        in_specs=[spec(a) for a in args],
+        out_specs=spec(out),
+        interpret=interpret,
+        **kw,
+    )(*args)
+    return res[:b]
+
+
+def _run(kind, args, n, interpret):
+    """The factor ('factor': a [B, n, n] -> U) or solve ('solve': U, b [B, n] -> x) kernel of `LAYOUT`."""
+    per_program, warps = LAYOUTS[LAYOUT]
+    kw = dict(interpret=interpret, per_program=per_program, warps=warps)
+    if LAYOUT == "lanes":
+        kernel = {"factor": _factor_kernel, "solve": _solve_kernel}[kind]
+        out = (n, n) if kind == "factor" else (n,)
+        return _call(functools.partial(kernel, n=n), out, *args, **kw)
+    p = max(2, 1 << (n - 1).bit_length())
+    padded = [jnp.pad(x, [(0, 0)] + [(0, p - n)] * (x.ndim - 1)) for x in args]
+    if kind == "factor":
+        return _call(functools.partial(_factor_tile_kernel, n=n), (p, p), *padded, **kw)[:, :n, :n]
+    return _call(functools.partial(_solve_tile_kernel, n=n), (p,), *padded, **kw)[:, :n]
+
+
+def _flat(x, tail):
+    lead = x.shape[: x.ndim - tail]
+    return x.reshape((-1, *x.shape[x.ndim - tail :])), lead
+
+
+def _moved(axis_size, batched, args):
+    """custom_vmap's inputs with every one batched along axis 0 (unbatched ones broadcast)."""
+    return [a if bt else jnp.broadcast_to(a, (axis_size, *a.shape)) for a, bt in zip(args, batched)]
+
+
+def _factor_ops(a):
+    """The upper factor of one matrix in XLA ops (vmapped like any jnp code): `_factor`'s columns, each
+    column's updates as one matrix-vector product, so that it compiles in seconds on a CPU (the fully
+    unrolled scalar form, the kernels', took 40 s there)."""
+    n = a.shape[-1]
+    low = jnp.zeros_like(a)
+    for j in range(n):
+        s = a[j, j:] - low[j:, :j] @ low[j, :j]
+        d = jnp.sqrt(s[0])
+        low = low.at[j:, j].set((s / d).at[0].set(d))
+    return low.T
+
+
+def _solve_ops(u, b):
+    """`_solve` in XLA ops on one factor and right-hand side, a row's updates as one dot."""
+    n = u.shape[-1]
+    y = jnp.zeros_like(b)
+    for i in range(n):
+        y = y.at[i].set((b[i] - u[:i, i] @ y[:i]) / u[i, i])
+    x = jnp.zeros_like(b)
+    for i in reversed(range(n)):
+        x = x.at[i].set((y[i] - u[i, i + 1 :] @ x[i + 1 :]) / u[i, i])
+    return x
+
+
+@functools.cache
+def _batched(kind: str, interpret: bool, layout: str):
+    """`_factor_kernel` ('factor': a -> U) or `_solve_kernel` ('solve': U, b -> x) as a function of one
+    matrix that every vmap around it turns into one flat batch for the kernel."""
+    tails = {"factor": (2,), "solve": (2, 1)}[kind]
+
+    @jax.custom_batching.custom_vmap
+    def fn(*args):
+        n = args[0].shape[-1]
+        flat = [_flat(x, t)[0].astype(jnp.float32) for x, t in zip(args, tails)]
+        lead = args[0].shape[: args[0].ndim - 2]
+        res = _run(kind, flat, n, interpret)
+        return res.astype(args[-1].dtype).reshape((*lead, *res.shape[1:]))
+
+    @fn.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        return fn(*_moved(axis_size, in_batched, args)), True
+
+    return fn
+
+
+IMPLS = ("triton", "interpret", "ops")
+"""How `cho_factor` / `cho_solve` run the unrolled algorithm: 'triton' (the Pallas kernels, compiled
+for a GPU), 'interpret' (the same kernels in Pallas' interpreter: slow, for tests of the kernels'
+loads, stores and batching), 'ops' (the same algorithm as plain XLA ops on one matrix, vmapped: what
+a CPU runs)."""
+
+
+def default_impl() -> str:
+    """'triton' on a GPU, 'ops' elsewhere."""
+    return "triton" if jax.default_backend() == "gpu" else "ops"
+
+
+def _supported(a: jax.Array) -> bool:
+    return a.ndim >= 2 and a.shape[-1] == a.shape[-2] and 1 <= a.shape[-1] <= MAX_N and a.dtype == jnp.float32
+
+
+def cho_factor(a, lower=False, overwrite_a=False, check_finite=True, *, impl=None, _xla=jsl.cho_factor):
+    """``jax.scipy.linalg.cho_factor`` for float32 matrices up to `MAX_N` on a side, upper factor (MJX's
+    use), by the unrolled algorithm (``impl``: one of `IMPLS`, default `default_impl`); anything else
+    goes to jax.scipy's own."""
+    a = jnp.asarray(a)
+    if lower or not _supported(a):
+        return _xla(a, lower=lower, overwrite_a=overwrite_a, check_finite=check_finite)
+    impl = impl or default_impl()
+    return (_factor_ops(a) if impl == "ops" else _batched("factor", impl == "interpret", LAYOUT)(a)), False
+
+
+def cho_solve(c_and_lower, b, overwrite_b=False, check_finite=True, *, impl=None, _xla=jsl.cho_solve):
+    """``jax.scipy.linalg.cho_solve`` for `cho_factor`'s upper factor and one right-hand-side vector
+    per matrix, by the unrolled algorithm; anything else goes to jax.scipy's own."""
+    c, lower = c_and_lower
+    c, b = jnp.asarray(c), jnp.asarray(b)
+    if lower or not _supported(c) or b.shape != c.shape[:-1] or b.dtype != jnp.float32:
+        return _xla(c_and_lower, b, overwrite_b=overwrite_b, check_finite=check_finite)
+    impl = impl or default_impl()
+    return _solve_ops(c, b) if impl == "ops" else _batched("solve", impl == "interpret", LAYOUT)(c, b)
+
+
+_OPEN: list[str | None] = []
+"""The ``impl`` of each `patched` now open, outermost first."""
+
+
+@contextlib.contextmanager
+def patched(enabled: bool = True, impl: str | None = None):
+    """While active (and ``enabled``), ``jax.scipy.linalg.cho_factor`` / ``cho_solve`` are this module's:
+    wrap the tracing of MJX's step in it. ``impl``: one of `IMPLS` (default `default_impl`); an inner
+    `patched` that leaves it None keeps the outer one's, so that ``with patched(impl='triton')`` around
+    an env's step (whose physics opens its own) lowers the GPU kernels from any machine. Restores
+    jax.scipy's on exit, also after an error."""
+    if impl is not None and impl not in IMPLS:
+        raise ValueError(f"small_linalg impl must be one of {IMPLS}, got {impl!r}")
+    if not enabled:
+        yield
+        return
+    if impl is None and _OPEN:
+        impl = _OPEN[-1]
+    orig = jsl.cho_factor, jsl.cho_solve
+    # (their fallbacks, the ``_xla`` defaults, are jax.scipy's own, bound when this module was imported)
+    jsl.cho_factor = functools.partial(cho_factor, impl=impl)
+    jsl.cho_solve = functools.partial(cho_solve, impl=impl)
+    _OPEN.append(impl)
+    try:
+        yield
+    finally:
+        _OPEN.pop()
+        jsl.cho_factor, jsl.cho_solve = orig
