@@ -1,6 +1,6 @@
 """MJX's small factorizations: `piploco.small_linalg`'s unrolled kernels against jax.scipy's routines.
 
-    python experiments/bench_cholesky.py [--batches 8192 32768] [--kernels tile:4:4 lanes:64:2]
+    python experiments/bench_cholesky.py [--batches 8192 32768] [--kernels 64:2 32:1]
                                          [--repeats 20] [--env-envs 8192] [--env-steps 5] [--out FILE]
 
 1. **Agreement:** the Go1's 18 x 18 matrices as MJX factorizes them (the mass matrix M and the Newton
@@ -9,8 +9,8 @@
    relative to the largest entry.
 2. **Time per call:** one jitted vmapped ``cho_factor`` / ``cho_solve`` (and both, as the Newton loop
    calls them) per implementation, medians of ``--repeats`` after two warm-ups, and each kernel's
-   compile time; ``--kernels`` LAYOUT:MATRICES:WARPS (`small_linalg.LAYOUTS`: 'tile' or 'lanes', the
-   matrices per program and the warps per program).
+   compile time; ``--kernels`` MATRICES:WARPS (`small_linalg.PER_PROGRAM`, `WARPS`: the matrices per
+   program, one per lane, and the warps per program).
 3. **In the physics:** ``--env-envs`` robots of the training env (flat, randomization on) stepped
    ``--env-steps`` policy steps with the same keys and actions under ``EnvConfig.cholesky`` 'xla' and
    'unrolled': the largest joint-position difference.
@@ -63,7 +63,7 @@ def go1_matrices(env: Go1Env, batch: int, key) -> tuple[jax.Array, jax.Array]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batches", type=int, nargs="+", default=[8192, 32768])
-    p.add_argument("--kernels", nargs="+", default=["tile:2:4", "tile:4:4", "tile:8:4", "lanes:64:2"])
+    p.add_argument("--kernels", nargs="+", default=["64:2", "32:1"])
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--env-envs", type=int, default=8192)
     p.add_argument("--env-steps", type=int, default=5)
@@ -71,12 +71,10 @@ def main() -> None:
     args = p.parse_args()
     kernels = []
     for spec in args.kernels:
-        layout, per, warps = (spec.split(":") + ["", ""])[:3]
-        if layout not in sl.LAYOUTS or not per.isdigit() or not warps.isdigit():
-            sys.exit(
-                f"bench_cholesky.py: --kernels takes LAYOUT:MATRICES:WARPS, LAYOUT in {tuple(sl.LAYOUTS)}: {spec!r}"
-            )
-        kernels.append((layout, int(per), int(warps)))
+        per, warps = (spec.split(":") + [""])[:2]
+        if not per.isdigit() or not warps.isdigit() or int(per) != 32 * int(warps):
+            sys.exit(f"bench_cholesky.py: --kernels takes MATRICES:WARPS, 32 matrices a warp (64:2): {spec!r}")
+        kernels.append((int(per), int(warps)))
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     out = {"device": dev.device_kind, "jax": jax.__version__, "command": " ".join(["python", *sys.argv])}
@@ -89,7 +87,7 @@ def main() -> None:
 
     env = Go1Env(EnvConfig(terrain=TerrainConfig(kind="flat")))
     impl = "triton" if jax.default_backend() == "gpu" else "interpret"
-    default = sl.LAYOUT, dict(sl.LAYOUTS)
+    default = sl.PER_PROGRAM, sl.WARPS
     xla_f = jax.jit(jax.vmap(lambda a: jsl.cho_factor(a)[0]))
     xla_s = jax.jit(jax.vmap(lambda u, b: jsl.cho_solve((u, False), b)))
     xla_both = jax.jit(jax.vmap(lambda a, b: jsl.cho_solve(jsl.cho_factor(a), b)))
@@ -102,9 +100,8 @@ def main() -> None:
         t["factor_solve_us"] = 1e6 * _median_s(xla_both, a, b, repeats=args.repeats)
         out["timing"].append(t)
         print(json.dumps(t), flush=True)
-        for layout, per, warps in kernels:
-            sl.LAYOUT, sl.LAYOUTS[layout] = layout, (per, warps)
-            sl._batched.cache_clear()
+        for per, warps in kernels:
+            sl.PER_PROGRAM, sl.WARPS = per, warps
             f = jax.jit(jax.vmap(lambda a: sl.cho_factor(a, impl=impl)[0]))
             s = jax.jit(jax.vmap(lambda u, b: sl.cho_solve((u, False), b, impl=impl)))
             both = jax.jit(jax.vmap(lambda a, b: sl.cho_solve(sl.cho_factor(a, impl=impl), b, impl=impl)))
@@ -114,22 +111,21 @@ def main() -> None:
             scale_u, scale_x = float(jnp.abs(u_ref).max()), float(jnp.abs(x_ref).max())
             agree = {
                 "batch": batch,
-                "kernel": f"{layout}:{per}:{warps}",
+                "kernel": f"{per}:{warps}",
                 "factor_rel_diff": float(jnp.abs(u - u_ref).max()) / scale_u,
                 "solve_rel_diff": float(jnp.abs(x - x_ref).max()) / scale_x,
                 "factor_solve_rel_diff": float(jnp.abs(both(a, b) - x_ref).max()) / scale_x,
                 "finite": bool(jnp.isfinite(u).all() & jnp.isfinite(x).all()),
             }
             out["agreement"].append(agree)
-            t = {"batch": batch, "impl": f"{impl} {layout}:{per}:{warps}", "compile_s": compile_s}
+            t = {"batch": batch, "impl": f"{impl} {per}:{warps}", "compile_s": compile_s}
             t["factor_us"] = 1e6 * _median_s(f, a, repeats=args.repeats)
             t["solve_us"] = 1e6 * _median_s(s, u_ref, b, repeats=args.repeats)
             t["factor_solve_us"] = 1e6 * _median_s(both, a, b, repeats=args.repeats)
             out["timing"].append(t)
             print(json.dumps(agree), json.dumps(t), flush=True)
             save()
-    sl.LAYOUT, sl.LAYOUTS = default
-    sl._batched.cache_clear()
+    sl.PER_PROGRAM, sl.WARPS = default
     if args.env_envs:
         qpos = {}
         for mode in ("xla", "unrolled"):

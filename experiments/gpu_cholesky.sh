@@ -14,15 +14,17 @@ if [ "${CHOL:-1}" = 1 ]; then
 fi
 if [ "${ENV:-1}" = 1 ]; then
   B="python3 experiments/bench_env.py --steps 20 --repeats 3 --randomization on --cholesky xla unrolled"
-  timeout ${ENV_T:-200} $B --envs 8192 --terrain flat mixed --out "$OUT/bench_env_8k.json" 2>&1 \
+  timeout ${ENV_T:-200} $B --envs 8192 --terrain ${ENV_TERRAIN:-flat mixed} --out "$OUT/bench_env_8k.json" 2>&1 \
     | grep -v -i warp > "$OUT/bench_env.log"; pack
-  timeout ${ENV32_T:-110} $B --envs 32768 --terrain flat --out "$OUT/bench_env_32k.json" 2>&1 \
-    | grep -v -i warp >> "$OUT/bench_env.log"; pack
+  if [ "${ENV32:-1}" = 1 ]; then
+    timeout ${ENV32_T:-110} $B --envs 32768 --terrain flat --out "$OUT/bench_env_32k.json" 2>&1 \
+      | grep -v -i warp >> "$OUT/bench_env.log"; pack
+  fi
   grep -E "^ +feet " "$OUT/bench_env.log"
 fi
 if [ "${TRAIN:-0}" = 1 ]; then
   timeout ${TRAIN_T:-330} python3 experiments/bench_train.py --envs 4096 --steps 24 --iterations 10 \
-    --variants none nlm --cholesky unrolled xla --out "$OUT/bench_train.json" 2>&1 \
+    --variants ${TRAIN_VARIANTS:-none nlm} --cholesky unrolled xla --out "$OUT/bench_train.json" 2>&1 \
     | grep -v -i warp > "$OUT/bench_train.log"
   tail -8 "$OUT/bench_train.log"; pack
 fi

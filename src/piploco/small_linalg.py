@@ -103,59 +103,8 @@ def _solve_kernel(u_ref, b_ref, x_ref, *, n):
         x_ref[:, i] = xi
 
 
-def _tile_iota(shape, axis):
-    return jax.lax.broadcasted_iota(jnp.int32, shape, axis)
-
-
-def _pick(x, axis, k):
-    """x's index ``k`` along ``axis`` (a masked sum: a tile has no dynamic indexing), keeping the axis."""
-    return jnp.sum(jnp.where(_tile_iota(x.shape, axis) == k, x, 0.0), axis=axis, keepdims=True)
-
-
-def _factor_tile_kernel(a_ref, u_ref, *, n):
-    # a_ref, u_ref: [R, p, p], p >= n a power of two, zero-padded. Right-looking: step k takes row k of
-    # the trailing matrix (A's upper triangle, as jax.scipy reads it) as row k of U, then subtracts its
-    # outer product; every step is a few whole-tile operations, so the kernel stays small.
-    a = a_ref[...]
-    rows = _tile_iota(a.shape, 1)
-    cols = _tile_iota(a.shape[:1] + a.shape[2:], 1)  # [R, p]
-    u = jnp.zeros_like(a)
-    for k in range(n):
-        row = _pick(a, 1, k)[:, 0, :]  # [R, p]: the trailing matrix's row k
-        d = jnp.sqrt(_pick(row, 1, k))  # [R, 1]
-        urow = jnp.where(cols >= k, row / d, 0.0)
-        u = jnp.where(rows == k, urow[:, None, :], u)
-        a = a - urow[:, :, None] * urow[:, None, :]
-    u_ref[...] = u
-
-
-def _solve_tile_kernel(u_ref, b_ref, x_ref, *, n):
-    # U^T y = b (forward, by U's rows), then U x = y (backward, by its columns); [R, p, p] / [R, p].
-    u, b = u_ref[...], b_ref[...]
-    cols = _tile_iota(b.shape, 1)
-    y = jnp.zeros_like(b)
-    for k in range(n):
-        row = _pick(u, 1, k)[:, 0, :]
-        yk = _pick(b, 1, k) / _pick(row, 1, k)
-        y = jnp.where(cols == k, yk, y)
-        b = b - jnp.where(cols > k, row * yk, 0.0)
-    x = jnp.zeros_like(b)
-    for k in reversed(range(n)):
-        col = _pick(u, 2, k)[:, :, 0]
-        xk = _pick(y, 1, k) / _pick(col, 1, k)
-        x = jnp.where(cols == k, xk, x)
-        y = y - jnp.where(cols < k, col * xk, 0.0)
-    x_ref[...] = x
-
-
-LAYOUTS = {"lanes": (64, 2), "tile": (4, 4)}
-"""The kernels' two forms, each with its (matrices per program, warps per program). 'lanes': one matrix
-per lane, every entry of it a value of its own (the scalar algorithm unrolled: ~n^3 / 6 operations of
-straight-line code, few programs). 'tile': one matrix per [p, p] slice of a program's tile, p the
-power of two >= n (right-looking, n whole-tile steps: small code, many programs)."""
-
-LAYOUT = "tile"
-"""The form `cho_factor` / `cho_solve` use ('triton' and 'interpret')."""
+PER_PROGRAM, WARPS = 64, 2
+"""Matrices per kernel program (one per lane) and warps per program."""
 
 
 def _call(kernel, out_shape, *args, interpret, per_program, warps):
@@ -188,18 +137,10 @@ def _call(kernel, out_shape, *args, interpret, per_program, warps):
 
 
 def _run(kind, args, n, interpret):
-    """The factor ('factor': a [B, n, n] -> U) or solve ('solve': U, b [B, n] -> x) kernel of `LAYOUT`."""
-    per_program, warps = LAYOUTS[LAYOUT]
-    kw = dict(interpret=interpret, per_program=per_program, warps=warps)
-    if LAYOUT == "lanes":
-        kernel = {"factor": _factor_kernel, "solve": _solve_kernel}[kind]
-        out = (n, n) if kind == "factor" else (n,)
-        return _call(functools.partial(kernel, n=n), out, *args, **kw)
-    p = max(2, 1 << (n - 1).bit_length())
-    padded = [jnp.pad(x, [(0, 0)] + [(0, p - n)] * (x.ndim - 1)) for x in args]
-    if kind == "factor":
-        return _call(functools.partial(_factor_tile_kernel, n=n), (p, p), *padded, **kw)[:, :n, :n]
-    return _call(functools.partial(_solve_tile_kernel, n=n), (p,), *padded, **kw)[:, :n]
+    """The factor ('factor': a [B, n, n] -> U) or solve ('solve': U, b [B, n] -> x) kernel."""
+    kernel = {"factor": _factor_kernel, "solve": _solve_kernel}[kind]
+    out = (n, n) if kind == "factor" else (n,)
+    return _call(functools.partial(kernel, n=n), out, *args, interpret=interpret, per_program=PER_PROGRAM, warps=WARPS)
 
 
 def _flat(x, tail):
@@ -238,7 +179,7 @@ def _solve_ops(u, b):
 
 
 @functools.cache
-def _batched(kind: str, interpret: bool, layout: str):
+def _batched(kind: str, interpret: bool, per_program: int, warps: int):
     """`_factor_kernel` ('factor': a -> U) or `_solve_kernel` ('solve': U, b -> x) as a function of one
     matrix that every vmap around it turns into one flat batch for the kernel."""
     tails = {"factor": (2,), "solve": (2, 1)}[kind]
@@ -282,7 +223,7 @@ def cho_factor(a, lower=False, overwrite_a=False, check_finite=True, *, impl=Non
     if lower or not _supported(a):
         return _xla(a, lower=lower, overwrite_a=overwrite_a, check_finite=check_finite)
     impl = impl or default_impl()
-    return (_factor_ops(a) if impl == "ops" else _batched("factor", impl == "interpret", LAYOUT)(a)), False
+    return (_factor_ops(a) if impl == "ops" else _batched("factor", impl == "interpret", PER_PROGRAM, WARPS)(a)), False
 
 
 def cho_solve(c_and_lower, b, overwrite_b=False, check_finite=True, *, impl=None, _xla=jsl.cho_solve):
@@ -293,7 +234,7 @@ def cho_solve(c_and_lower, b, overwrite_b=False, check_finite=True, *, impl=None
     if lower or not _supported(c) or b.shape != c.shape[:-1] or b.dtype != jnp.float32:
         return _xla(c_and_lower, b, overwrite_b=overwrite_b, check_finite=check_finite)
     impl = impl or default_impl()
-    return _solve_ops(c, b) if impl == "ops" else _batched("solve", impl == "interpret", LAYOUT)(c, b)
+    return _solve_ops(c, b) if impl == "ops" else _batched("solve", impl == "interpret", PER_PROGRAM, WARPS)(c, b)
 
 
 _OPEN: list[str | None] = []
