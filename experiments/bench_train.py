@@ -2,7 +2,7 @@
 
     python experiments/bench_train.py [--envs 4096] [--steps 24] [--iterations 10]
                                       [--variants none nlm] [--dynamics-stride 1 5] [--solver-iterations N]
-                                      [--model-dtype float32 bfloat16] [--cholesky auto xla unrolled]
+                                      [--model-dtype float32 bfloat16] [--cholesky xla unrolled]
                                       [--no-brax] [--out FILE]
 
 Both train the same piploco `Go1Env` (paper preset: mixed terrain, randomization on) with the
@@ -17,8 +17,7 @@ evaluation off. Env steps per second = robots x steps x iterations / s. ``--dyna
 row per ``model.dynamics_stride`` for each Dreamer variant (NLM / PLM / FLM), the same run;
 ``--model-dtype``: likewise one row per ``model.compute_dtype`` (the internal model's loss in bfloat16);
 ``--cholesky``: one row of each piploco trainer per ``env.cholesky`` (MJX's small factorizations by
-cuSOLVER, 'xla', or `piploco.small_linalg`'s kernels, 'unrolled'; 'auto' is 'unrolled' on a GPU), brax's
-row on the first.
+cuSOLVER, 'xla', the default, or `piploco.small_linalg`'s kernels, 'unrolled'), brax's row on the first.
 brax runs the env under its own wrappers (EpisodeWrapper + AutoResetWrapper, which restores a
 cached first state), as a brax user would; piploco's trainer uses the env's own fresh-draw reset.
 
@@ -99,7 +98,7 @@ def config(
     dynamics_stride: int = 1,
     solver_iterations: int | None = None,
     model_dtype: str = "float32",
-    cholesky: str = "auto",
+    cholesky: str = "xla",
 ):
     cfg = PRESETS["paper"]
     ppo = dataclasses.replace(cfg.ppo, num_envs=envs, num_steps=steps)
@@ -154,7 +153,7 @@ def peak_memory() -> dict:
 
 
 def bench_brax(
-    envs: int, steps: int, iterations: int, solver_iterations: int | None = None, cholesky: str = "auto"
+    envs: int, steps: int, iterations: int, solver_iterations: int | None = None, cholesky: str = "xla"
 ) -> dict:
     _shim_device_put()
     from brax.training.agents.ppo import networks as ppo_networks
@@ -233,7 +232,13 @@ def main() -> None:
         default=None,
         help="env.solver_iterations for every row (default: the preset's)",
     )
-    ap.add_argument("--cholesky", nargs="+", default=["auto"], help="env.cholesky per row (brax: the first)")
+    ap.add_argument(
+        "--cholesky",
+        nargs="+",
+        default=["xla"],
+        choices=["xla", "unrolled"],
+        help="env.cholesky per row (brax: the first)",
+    )
     ap.add_argument("--no-brax", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()

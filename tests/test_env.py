@@ -467,6 +467,7 @@ def test_terrain_curriculum_promote_demote_and_wrap(small_mixed_env):
         (EnvConfig(randomization=RandomizationConfig(max_delay_substeps=7)), "max_delay"),
         (EnvConfig(randomization=RandomizationConfig(perturbation="isaac")), "perturbation"),
         (EnvConfig(critic_obs="noisy"), "critic_obs"),
+        (EnvConfig(cholesky="cusolver"), "cholesky"),
         (EnvConfig(terrain=TerrainConfig(height_sampling="nearest")), "height_sampling"),
         (EnvConfig(commands=CommandConfig(curriculum_sample="all")), "curriculum_sample"),
     ],

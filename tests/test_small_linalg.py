@@ -71,7 +71,6 @@ def test_what_the_kernels_do_not_take_goes_to_jax_scipy():
     with pytest.raises(ValueError, match="cholesky must be one of"):
         sl.use_unrolled("cusolver")
     assert sl.use_unrolled("unrolled") and not sl.use_unrolled("xla")
-    assert sl.use_unrolled("auto") == (jax.default_backend() == "gpu")
     with pytest.raises(ValueError, match="impl must be one of"):
         with sl.patched(impl="cuda"):
             pass

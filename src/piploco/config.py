@@ -338,12 +338,15 @@ class EnvConfig:
     """Newton iterations."""
     ls_iterations: int = 5
     """Line-search iterations."""
-    cholesky: str = "auto"
+    cholesky: str = "xla"
     """Who factorizes MJX's small dense matrices (the mass matrix and the Newton solver's Hessian) and
-    solves with them: 'unrolled' (`piploco.small_linalg`: the textbook algorithm unrolled, on a GPU one
-    Triton kernel per call over every robot's 18 x 18 matrix, elsewhere the same arithmetic in XLA ops),
-    'xla' (jax.scipy's: cuSOLVER's batched routines on a GPU, LAPACK on a CPU), or 'auto' (default:
-    'unrolled' on a GPU, 'xla' elsewhere). The same physics either way, up to float32 rounding."""
+    solves with them: 'xla' (default: jax.scipy's routines, cuSOLVER's batched ones on a GPU, LAPACK on a
+    CPU) or 'unrolled' (`piploco.small_linalg`: the textbook algorithm unrolled, on a GPU one Triton
+    kernel per call over every robot's 18 x 18 matrix; off a GPU the same algorithm in XLA ops, slower
+    than LAPACK there). The same physics either way, up to float32 rounding. On one H100 at 8192 robots
+    'unrolled' steps the env 26 % faster once compiled, but each program holding the env step then
+    compiles about 70-105 s longer (docs/benchmarks.md, "Session 66"); a persistent compilation cache
+    pays that once per program."""
     joint_frictionloss: bool = True
     """Model the joints' dry friction (go1_facts); each joint adds a constraint row to every solve."""
     joint_limits: bool = True
@@ -407,8 +410,8 @@ class EnvConfig:
     def validate(self) -> None:
         require(self.collision in ("feet", "full"), f"env.collision must be 'feet' or 'full', got {self.collision!r}")
         require(
-            self.cholesky in ("auto", "xla", "unrolled"),
-            f"env.cholesky must be 'auto', 'xla' or 'unrolled', got {self.cholesky!r}",
+            self.cholesky in ("xla", "unrolled"),
+            f"env.cholesky must be 'xla' or 'unrolled', got {self.cholesky!r}",
         )
         require(
             self.barrier_bounds in ("urdf", "data"),

@@ -6,9 +6,14 @@ once more per step and once per Newton iteration, through ``jax.scipy.linalg.cho
 ``cho_solve``. On a GPU those lower to cuSOLVER's batched routines, which take about 118 us per call
 for 8192 robots' 18 x 18 matrices (one H100, session 49's profile: 68 of the env step's 287 ms of
 device time at 8192 robots x 24 steps, 82 ms with the triangular solves). The matrices are tiny:
-one robot's factorization is about a thousand multiply-adds, so a kernel that holds a block of
-robots' matrices as vectors (one robot per lane, one value per matrix entry) and runs the algorithm
-unrolled does the whole batch in one memory-bound pass.
+one robot's factorization is about a thousand multiply-adds. These kernels hold a block of 64
+robots' matrices as vectors (one robot per lane, one value per matrix entry) and run the algorithm
+unrolled as straight-line code. On one H100 at 8192 robots (flat, randomization on) the env step
+then takes 2.46-2.49 ms per physics step against 3.11-3.13 with cuSOLVER's (two leases, each pair in
+one run), but each program holding the step compiles about 70-105 s longer: ``EnvConfig.cholesky``
+leaves them off by default. A tile form (one matrix per [32, 32] slice of a program's tile, a
+right-looking step per column: small code, fast to compile) was slower than cuSOLVER's (one H200).
+docs/benchmarks.md, "Session 66".
 
 `cho_factor` / `cho_solve` have jax.scipy's signatures and results (the upper factor U with zeros
 below the diagonal, A = U^T U, for ``lower=False``, the only form MJX uses). The kernels are batched
@@ -38,16 +43,16 @@ from jax.experimental import pallas as pl
 MAX_N = 32
 """The largest matrix side the kernels take (their code is unrolled: ~n^3 / 6 operations)."""
 
-MODES = ("auto", "xla", "unrolled")
+MODES = ("xla", "unrolled")
 """``EnvConfig.cholesky``'s values: see `use_unrolled`."""
 
 
 def use_unrolled(mode: str) -> bool:
     """Whether ``EnvConfig.cholesky`` = ``mode`` swaps this module's routines in for MJX's step:
-    'unrolled' always, 'auto' on a GPU only, 'xla' never."""
+    'unrolled' does, 'xla' does not."""
     if mode not in MODES:
         raise ValueError(f"cholesky must be one of {MODES}, got {mode!r}")
-    return mode == "unrolled" or (mode == "auto" and jax.default_backend() == "gpu")
+    return mode == "unrolled"
 
 
 def _factor(entry, n):
