@@ -21,6 +21,7 @@ LAYERS = {
         "piploco.terrain",
         "piploco.networks",
         "piploco.fused_mlp",
+        "piploco.small_linalg",
         "piploco.rewards",
         "piploco.render",
         "piploco.parallel",
