@@ -94,7 +94,7 @@ def test_mjx_steps_on_the_kernels_as_on_xlas_routines(nominal):
     without the swap (the unrolled ops here against LAPACK), in one program: the same states to float32
     rounding, which the contacts amplify a little."""
     env = nominal.env
-    data = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(3), NUM)).pipeline_state
+    data = nominal.fresh(3).pipeline_state  # the fixture's compiled reset (an eager one takes 12 s here)
     qvel = data.qvel.at[:, 6:].add(2.0 * jax.random.normal(jax.random.PRNGKey(4), (NUM, 12)))
     data = data.replace(qvel=qvel, qpos=data.qpos.at[:, 2].add(0.05))
 
@@ -118,7 +118,7 @@ def test_an_env_on_the_kernels_lowers_for_a_gpu_to_triton_kernels_and_no_cusolve
     ``patched(impl='triton')``), lowered for CUDA: the mass matrix's factor and solve and the Newton
     solver's are Triton calls, and nothing calls cuSOLVER's potrf (XLA's routines would)."""
     env = Go1Env(EnvConfig(terrain=TerrainConfig(kind="flat"), cholesky="unrolled"))
-    s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), NUM))
+    s = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), NUM))  # shapes suffice
     with sl.patched(impl="triton"):
         text = jax.jit(jax.vmap(env.step)).trace(s, jnp.zeros((NUM, 12))).lower(lowering_platforms=("cuda",)).as_text()
     assert text.count("xla.gpu.triton") >= 4
