@@ -29,21 +29,11 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
+from bench_planner import timed
 
 from piploco import small_linalg as sl
 from piploco.config import EnvConfig, TerrainConfig
 from piploco.env import Go1Env
-
-
-def _median_s(fn, *args, repeats):
-    for _ in range(2):
-        jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def go1_matrices(env: Go1Env, batch: int, key) -> tuple[jax.Array, jax.Array]:
@@ -95,9 +85,9 @@ def main() -> None:
         a, b = go1_matrices(env, batch, jax.random.PRNGKey(batch))
         u_ref, x_ref = xla_f(a), xla_s(xla_f(a), b)
         t = {"batch": batch, "impl": "xla (jax.scipy)"}
-        t["factor_us"] = 1e6 * _median_s(xla_f, a, repeats=args.repeats)
-        t["solve_us"] = 1e6 * _median_s(xla_s, u_ref, b, repeats=args.repeats)
-        t["factor_solve_us"] = 1e6 * _median_s(xla_both, a, b, repeats=args.repeats)
+        t["factor_us"] = 1e6 * float(np.median(timed(xla_f, a, repeats=args.repeats)))
+        t["solve_us"] = 1e6 * float(np.median(timed(xla_s, u_ref, b, repeats=args.repeats)))
+        t["factor_solve_us"] = 1e6 * float(np.median(timed(xla_both, a, b, repeats=args.repeats)))
         out["timing"].append(t)
         print(json.dumps(t), flush=True)
         for per, warps in kernels:
@@ -119,9 +109,9 @@ def main() -> None:
             }
             out["agreement"].append(agree)
             t = {"batch": batch, "impl": f"{impl} {per}:{warps}", "compile_s": compile_s}
-            t["factor_us"] = 1e6 * _median_s(f, a, repeats=args.repeats)
-            t["solve_us"] = 1e6 * _median_s(s, u_ref, b, repeats=args.repeats)
-            t["factor_solve_us"] = 1e6 * _median_s(both, a, b, repeats=args.repeats)
+            t["factor_us"] = 1e6 * float(np.median(timed(f, a, repeats=args.repeats)))
+            t["solve_us"] = 1e6 * float(np.median(timed(s, u_ref, b, repeats=args.repeats)))
+            t["factor_solve_us"] = 1e6 * float(np.median(timed(both, a, b, repeats=args.repeats)))
             out["timing"].append(t)
             print(json.dumps(agree), json.dumps(t), flush=True)
             save()

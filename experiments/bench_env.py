@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from piploco.config import EnvConfig, RandomizationConfig, TerrainConfig
+from piploco.config import CHOLESKY, EnvConfig, RandomizationConfig, TerrainConfig
 from piploco.env import Go1Env
 
 
@@ -124,7 +124,7 @@ def main() -> None:
     p.add_argument("--no-frictionloss", action="store_true", help="drop the joints' dry friction rows")
     p.add_argument("--no-joint-limits", action="store_true", help="drop the joints' hard limit rows")
     p.add_argument("--collision", nargs="+", default=["feet"], choices=["feet", "full"])
-    p.add_argument("--cholesky", nargs="+", default=["xla"], choices=["xla", "unrolled"])
+    p.add_argument("--cholesky", nargs="+", default=["xla"], choices=CHOLESKY)
     p.add_argument("--out", default=None)
     args = p.parse_args()
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")

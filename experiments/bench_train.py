@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from piploco.config import VARIANTS, ConfigError
+from piploco.config import CHOLESKY, VARIANTS, ConfigError
 from piploco.profiling import compiled_footprint_bytes
 from piploco.train import PRESETS
 from piploco.trainer import Trainer
@@ -236,7 +236,7 @@ def main() -> None:
         "--cholesky",
         nargs="+",
         default=["xla"],
-        choices=["xla", "unrolled"],
+        choices=CHOLESKY,
         help="env.cholesky per row (brax: the first)",
     )
     ap.add_argument("--no-brax", action="store_true")

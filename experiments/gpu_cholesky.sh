@@ -2,9 +2,9 @@
 # Issue 14: MJX's small factorizations by `piploco.small_linalg`'s unrolled Triton kernels against
 # cuSOLVER's batched routines (EnvConfig.cholesky 'unrolled' / 'xla'), each pair in one run on one card:
 #   1. bench_cholesky.py: the kernels' agreement with cuSOLVER on the Go1's 18 x 18 matrices, their time
-#      per call at 8192 and 32768 matrices (32 / 64 / 128 per program), and 8192 robots stepped both ways;
+#      per call at 8192 and 32768 matrices (64 and 32 per program), and 8192 robots stepped both ways;
 #   2. bench_env.py at 8192 robots (flat, mixed) and 32768 (flat), randomization on, both ways;
-#   3. TRAIN=1: bench_train.py (brax ppo.train on the new default, piploco none and NLM both ways).
+#   3. TRAIN=1: bench_train.py (brax ppo.train on the unrolled env, piploco none and NLM both ways).
 # Usage (device machine): bash experiments/gpu_cholesky.sh [TRAIN=1 ENV=0 CHOL=0 in the environment]
 TAG=cholesky; source experiments/gpu_common.sh
 if [ "${CHOL:-1}" = 1 ]; then

@@ -30,7 +30,7 @@ def _spd(key, shape, n):
 
 @pytest.mark.parametrize("impl, n", [("ops", 18), ("interpret", 1), ("interpret", 5)])
 def test_factor_and_solve_match_jax_scipy_under_nested_vmaps(impl, n):
-    """3 x 5 matrices (for the kernels, not a whole program of `ROBOTS`: padded) through two vmaps, as
+    """3 x 5 matrices (for the kernels, not a whole program of `PER_PROGRAM`: padded) through two vmaps, as
     robots x seeds; then an unbatched right-hand side beside batched factors, and an unbatched factor
     beside batched right-hand sides. One program."""
     ka, kb = jax.random.split(jax.random.PRNGKey(n))
@@ -59,7 +59,8 @@ def test_factor_and_solve_match_jax_scipy_under_nested_vmaps(impl, n):
 
 
 def test_what_the_kernels_do_not_take_goes_to_jax_scipy():
-    """The lower factor, float64-free fallbacks: a side past `MAX_N`, a matrix right-hand side."""
+    """The fallbacks to jax.scipy: the lower factor, a side past `MAX_N`, a matrix right-hand side; and
+    the one-line errors for a bad mode or implementation."""
     a = _spd(jax.random.PRNGKey(0), (), 6)
     low, lower = sl.cho_factor(a, lower=True)
     assert lower and np.allclose(low @ low.T, a, atol=1e-5)

@@ -19,6 +19,8 @@ from piploco.go1.obs import ObsLayout
 
 NOISE_LEVELS = {"none": 0.0, "low": 0.5, "medium": 1.0, "high": 2.0}
 """Observation-noise levels as multiples of HIMLoco's noise (its config's noise scales); the paper gives none."""
+CHOLESKY = ("xla", "unrolled")
+"""``EnvConfig.cholesky``'s values."""
 
 
 class ConfigError(ValueError):
@@ -410,8 +412,8 @@ class EnvConfig:
     def validate(self) -> None:
         require(self.collision in ("feet", "full"), f"env.collision must be 'feet' or 'full', got {self.collision!r}")
         require(
-            self.cholesky in ("xla", "unrolled"),
-            f"env.cholesky must be 'xla' or 'unrolled', got {self.cholesky!r}",
+            self.cholesky in CHOLESKY,
+            f"env.cholesky must be {' or '.join(map(repr, CHOLESKY))}, got {self.cholesky!r}",
         )
         require(
             self.barrier_bounds in ("urdf", "data"),

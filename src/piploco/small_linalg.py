@@ -40,11 +40,13 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jax.experimental import pallas as pl
 
+from piploco.config import CHOLESKY
+
 MAX_N = 32
 """The largest matrix side the kernels take (their code is unrolled: ~n^3 / 6 operations)."""
 
-MODES = ("xla", "unrolled")
-"""``EnvConfig.cholesky``'s values: see `use_unrolled`."""
+MODES = CHOLESKY
+"""``EnvConfig.cholesky``'s values (`piploco.config.CHOLESKY`): see `use_unrolled`."""
 
 
 def use_unrolled(mode: str) -> bool:
@@ -141,11 +143,11 @@ def _call(kernel, out_shape, *args, interpret, per_program, warps):
     return res[:b]
 
 
-def _run(kind, args, n, interpret):
-    """The factor ('factor': a [B, n, n] -> U) or solve ('solve': U, b [B, n] -> x) kernel."""
+def _run(kind, args, n, **kw):
+    """The factor ('factor': a [B, n, n] -> U) or solve ('solve': U, b [B, n] -> x) kernel; ``kw``: `_call`'s."""
     kernel = {"factor": _factor_kernel, "solve": _solve_kernel}[kind]
     out = (n, n) if kind == "factor" else (n,)
-    return _call(functools.partial(kernel, n=n), out, *args, interpret=interpret, per_program=PER_PROGRAM, warps=WARPS)
+    return _call(functools.partial(kernel, n=n), out, *args, **kw)
 
 
 def _flat(x, tail):
@@ -194,7 +196,7 @@ def _batched(kind: str, interpret: bool, per_program: int, warps: int):
         n = args[0].shape[-1]
         flat = [_flat(x, t)[0].astype(jnp.float32) for x, t in zip(args, tails)]
         lead = args[0].shape[: args[0].ndim - 2]
-        res = _run(kind, flat, n, interpret)
+        res = _run(kind, flat, n, interpret=interpret, per_program=per_program, warps=warps)
         return res.astype(args[-1].dtype).reshape((*lead, *res.shape[1:]))
 
     @fn.def_vmap
