@@ -1,14 +1,14 @@
 """MJX's small factorizations: `piploco.small_linalg`'s unrolled kernels against jax.scipy's routines.
 
-    python experiments/bench_cholesky.py [--batches 8192 32768] [--kernels 64:2 32:1]
+    python experiments/bench_cholesky.py [--batches 8192 32768] [--kernels unrolled:64:2 rows:16:4]
                                          [--repeats 20] [--env-envs 8192] [--env-steps 5]
                                          [--sizes 6 12 18] [--size-batch 8192] [--out FILE]
 
 0. **Compile time by size** (``--sizes``, first, so that a short timeout still gets it): for each side
-   n, ``--size-batch`` random symmetric positive definite matrices (default 8192): the lowering and
-   compile time of the factor's and of the solve's program with the kernels (`small_linalg.PER_PROGRAM`,
-   `WARPS`), their agreement with jax.scipy, and their time per call. The kernels' code grows as
-   n^3 / 6; how their compile time grows with it says where it goes.
+   n, ``--size-batch`` random symmetric positive definite matrices (default 8192): for each form of
+   ``--kernels``, the lowering and compile time of the factor's and of the solve's program, their
+   agreement with jax.scipy, and their time per call. The 'unrolled' kernels' code grows as n^3 / 6,
+   the 'rows' kernels' as n^2 / 2; how their compile time grows with it says where it goes.
 
 1. **Agreement:** the Go1's 18 x 18 matrices as MJX factorizes them (the mass matrix M and the Newton
    solver's Hessian-like M + J^T D J, here M + a random positive semidefinite term of the same scale)
@@ -16,12 +16,12 @@
    relative to the largest entry.
 2. **Time per call:** one jitted vmapped ``cho_factor`` / ``cho_solve`` (and both, as the Newton loop
    calls them) per implementation, medians of ``--repeats`` after two warm-ups, and the compile time of
-   the factor's and the solve's program (each printed as it ends); ``--kernels`` MATRICES:WARPS
-   (`small_linalg.PER_PROGRAM`, `WARPS`: the matrices per program, one per lane, and the warps per
-   program).
+   the factor's and the solve's program (each printed as it ends); ``--kernels`` FORM:MATRICES:WARPS
+   (`small_linalg.FORMS`, and `small_linalg.PROGRAM`'s matrices per program and warps per program:
+   'unrolled' takes one matrix per lane, 32 a warp; 'rows' a power of two).
 3. **In the physics:** ``--env-envs`` robots of the training env (flat, randomization on) stepped
-   ``--env-steps`` policy steps with the same keys and actions under ``EnvConfig.cholesky`` 'xla' and
-   'unrolled': the largest joint-position difference.
+   ``--env-steps`` policy steps with the same keys and actions under every ``EnvConfig.cholesky``: each
+   kernel form's largest joint-position difference from 'xla'.
 
 Off a GPU the kernels run in Pallas' interpreter: this is a GPU script (it runs anywhere, slowly).
 """
@@ -40,7 +40,7 @@ import numpy as np
 from bench_planner import timed
 
 from piploco import small_linalg as sl
-from piploco.config import EnvConfig, TerrainConfig
+from piploco.config import CHOLESKY, EnvConfig, TerrainConfig
 from piploco.env import Go1Env
 
 
@@ -63,11 +63,13 @@ XLA_SOLVE = jax.jit(jax.vmap(lambda u, b: jsl.cho_solve((u, False), b)))
 """jax.scipy's routines, vmapped: the references and the 'xla' rows."""
 
 
-def kernel_fns(impl: str):
-    """The kernels' factor and solve, vmapped and jitted (at `small_linalg.PER_PROGRAM`, `WARPS` now)."""
-    f = jax.jit(jax.vmap(lambda a: sl.cho_factor(a, impl=impl)[0]))
-    s = jax.jit(jax.vmap(lambda u, b: sl.cho_solve((u, False), b, impl=impl)))
-    return f, s
+def kernel_fns(impl: str, form: str):
+    """``form``'s factor, solve and both in a row (as the Newton loop calls them), vmapped and jitted
+    (at `small_linalg.PROGRAM`'s setting now)."""
+    f = jax.jit(jax.vmap(lambda a: sl.cho_factor(a, impl=impl, form=form)[0]))
+    s = jax.jit(jax.vmap(lambda u, b: sl.cho_solve((u, False), b, impl=impl, form=form)))
+    both = jax.jit(jax.vmap(lambda a, b: sl.cho_solve(sl.cho_factor(a, impl=impl, form=form), b, impl=impl, form=form)))
+    return f, s, both
 
 
 def compiled_timed(fn, *args):
@@ -83,7 +85,7 @@ def median_us(fn, *args, repeats: int) -> float:
     return 1e6 * float(np.median(timed(fn, *args, repeats=repeats)))
 
 
-def size_row(n: int, batch: int, impl: str, repeats: int) -> dict:
+def size_row(n: int, batch: int, impl: str, form: str, repeats: int) -> dict:
     """One ``--sizes`` row: the kernels' compile times, agreement and time per call at side ``n``."""
     k1, k2 = jax.random.split(jax.random.PRNGKey(n))
     j = jax.random.normal(k1, (batch, 2 * n, n))
@@ -91,8 +93,8 @@ def size_row(n: int, batch: int, impl: str, repeats: int) -> dict:
     b = jax.random.normal(k2, (batch, n))
     u_ref = XLA_FACTOR(a)
     x_ref = XLA_SOLVE(u_ref, b)
-    row = {"n": n, "batch": batch, "kernel": f"{sl.PER_PROGRAM}:{sl.WARPS}"}
-    f, s = kernel_fns(impl)
+    row = {"n": n, "batch": batch, "kernel": ":".join(map(str, (form, *sl.PROGRAM[form])))}
+    f, s, _ = kernel_fns(impl, form)
     f, row["factor_compile_s"] = compiled_timed(f, a)
     s, row["solve_compile_s"] = compiled_timed(s, u_ref, b)
     row["factor_rel_diff"] = float(jnp.abs(f(a) - u_ref).max() / jnp.abs(u_ref).max())
@@ -105,7 +107,7 @@ def size_row(n: int, batch: int, impl: str, repeats: int) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batches", type=int, nargs="*", default=[8192, 32768], help="none: only --sizes")
-    p.add_argument("--kernels", nargs="+", default=["64:2", "32:1"])
+    p.add_argument("--kernels", nargs="+", default=["unrolled:64:2", "rows:16:4", "rows:32:4"])
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--env-envs", type=int, default=8192)
     p.add_argument("--env-steps", type=int, default=5)
@@ -117,10 +119,14 @@ def main() -> None:
         sys.exit(f"bench_cholesky.py: --sizes take 1..{sl.MAX_N}, --batches and --size-batch counts >= 1")
     kernels = []
     for spec in args.kernels:
-        per, warps = (spec.split(":") + [""])[:2]
-        if not per.isdigit() or not warps.isdigit() or int(per) != 32 * int(warps):
-            sys.exit(f"bench_cholesky.py: --kernels takes MATRICES:WARPS, 32 matrices a warp (64:2): {spec!r}")
-        kernels.append((int(per), int(warps)))
+        form, per, warps = (spec.split(":") + ["", ""])[:3]
+        ok = form in sl.FORMS and per.isdigit() and warps.isdigit() and int(per) > 0 and int(warps) > 0
+        if not ok or int(per) != (32 * int(warps) if form == "unrolled" else 1 << (int(per) - 1).bit_length()):
+            sys.exit(
+                f"bench_cholesky.py: --kernels takes FORM:MATRICES:WARPS with FORM one of {sl.FORMS}, 32 "
+                f"matrices a warp for 'unrolled' (unrolled:64:2), a power of two for 'rows' (rows:16:4): {spec!r}"
+            )
+        kernels.append((form, int(per), int(warps)))
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     out = {"device": dev.device_kind, "jax": jax.__version__, "command": " ".join(["python", *sys.argv])}
@@ -132,12 +138,14 @@ def main() -> None:
                 json.dump(out, f, indent=2)
 
     impl = "triton" if jax.default_backend() == "gpu" else "interpret"
+    default = dict(sl.PROGRAM)
     for n in args.sizes:
-        out["sizes"].append(size_row(n, args.size_batch, impl, args.repeats))
-        print(json.dumps(out["sizes"][-1]), flush=True)
-        save()
+        for form in dict.fromkeys(k[0] for k in kernels):  # each form once, at its first setting listed
+            sl.PROGRAM[form] = next(k[1:] for k in kernels if k[0] == form)
+            out["sizes"].append(size_row(n, args.size_batch, impl, form, args.repeats))
+            print(json.dumps(out["sizes"][-1]), flush=True)
+            save()
     env = Go1Env(EnvConfig(terrain=TerrainConfig(kind="flat")))
-    default = sl.PER_PROGRAM, sl.WARPS
     xla_both = jax.jit(jax.vmap(lambda a, b: jsl.cho_solve(jsl.cho_factor(a), b)))
     for batch in args.batches:
         a, b = go1_matrices(env, batch, jax.random.PRNGKey(batch))
@@ -149,28 +157,28 @@ def main() -> None:
         t["factor_solve_us"] = median_us(xla_both, a, b, repeats=args.repeats)
         out["timing"].append(t)
         print(json.dumps(t), flush=True)
-        for per, warps in kernels:
-            sl.PER_PROGRAM, sl.WARPS = per, warps
-            f, s = kernel_fns(impl)
-            both = jax.jit(jax.vmap(lambda a, b: sl.cho_solve(sl.cho_factor(a, impl=impl), b, impl=impl)))
+        for form, per, warps in kernels:
+            sl.PROGRAM[form] = per, warps
+            spec_name = f"{form}:{per}:{warps}"
+            f, s, both = kernel_fns(impl, form)
             compile_s, compiled = {}, {}
             for name, fn, fargs in (("factor", f, (a,)), ("solve", s, (u_ref, b))):
                 compiled[name], compile_s[name] = compiled_timed(fn, *fargs)  # called below in fn's place
-                line = {"batch": batch, "kernel": f"{per}:{warps}", f"{name}_compile_s": compile_s[name]}
+                line = {"batch": batch, "kernel": spec_name, f"{name}_compile_s": compile_s[name]}
                 print(json.dumps(line), flush=True)
             f, s = compiled["factor"], compiled["solve"]
             u, x = jax.block_until_ready((f(a), s(u_ref, b)))
             scale_u, scale_x = float(jnp.abs(u_ref).max()), float(jnp.abs(x_ref).max())
             agree = {
                 "batch": batch,
-                "kernel": f"{per}:{warps}",
+                "kernel": spec_name,
                 "factor_rel_diff": float(jnp.abs(u - u_ref).max()) / scale_u,
                 "solve_rel_diff": float(jnp.abs(x - x_ref).max()) / scale_x,
                 "factor_solve_rel_diff": float(jnp.abs(both(a, b) - x_ref).max()) / scale_x,
                 "finite": bool(jnp.isfinite(u).all() & jnp.isfinite(x).all()),
             }
             out["agreement"].append(agree)
-            t = {"batch": batch, "impl": f"{impl} {per}:{warps}", "compile_s": sum(compile_s.values())}
+            t = {"batch": batch, "impl": f"{impl} {spec_name}", "compile_s": sum(compile_s.values())}
             t |= {f"{k}_compile_s": v for k, v in compile_s.items()}
             t["factor_us"] = median_us(f, a, repeats=args.repeats)
             t["solve_us"] = median_us(s, u_ref, b, repeats=args.repeats)
@@ -178,10 +186,10 @@ def main() -> None:
             out["timing"].append(t)
             print(json.dumps(agree), json.dumps(t), flush=True)
             save()
-    sl.PER_PROGRAM, sl.WARPS = default
+    sl.PROGRAM.update(default)
     if args.env_envs:
         qpos = {}
-        for mode in ("xla", "unrolled"):
+        for mode in CHOLESKY:
             e = Go1Env(EnvConfig(terrain=TerrainConfig(kind="flat"), cholesky=mode))
             step = jax.jit(jax.vmap(e.step))
             s = jax.jit(jax.vmap(e.reset))(jax.random.split(jax.random.PRNGKey(0), args.env_envs))
@@ -191,13 +199,13 @@ def main() -> None:
                 s = step(s, jax.random.uniform(k, (args.env_envs, 12), minval=-1.0, maxval=1.0))
                 traj.append(s.pipeline_state.qpos)
             qpos[mode] = jnp.stack(traj)
-        diff = jnp.abs(qpos["unrolled"] - qpos["xla"]).max(axis=(1, 2))
-        out["env"] = {
-            "envs": args.env_envs,
-            "policy_steps": args.env_steps,
-            "max_qpos_diff_per_step": [float(d) for d in diff],
-            "finite": bool(jnp.isfinite(qpos["unrolled"]).all()),
-        }
+        out["env"] = {"envs": args.env_envs, "policy_steps": args.env_steps}
+        for form in sl.FORMS:
+            diff = jnp.abs(qpos[form] - qpos["xla"]).max(axis=(1, 2))
+            out["env"][form] = {
+                "max_qpos_diff_per_step": [float(d) for d in diff],
+                "finite": bool(jnp.isfinite(qpos[form]).all()),
+            }
         print(json.dumps(out["env"]), flush=True)
     save()
     print(f"\n{'batch':>6} {'impl':>32} {'factor us':>10} {'solve us':>9} {'both us':>8} {'compile s':>10}")

@@ -4,14 +4,15 @@
                                     [--randomization on off] [--steps 20] [--repeats 5] [--out FILE]
                                     [--solver-iterations 4] [--ls-iterations 5] [--physics-only]
                                     [--no-frictionloss] [--no-joint-limits] [--collision feet full]
-                                    [--cholesky xla unrolled]
+                                    [--cholesky xla unrolled rows]
 
 Random actions in U(-1, 1); each timed call is one jitted ``lax.scan`` of ``--steps`` policy steps
 (4 physics substeps each) of every robot. Warm-up runs twice before timing; medians are reported.
 ``--collision feet full`` also times the full-collision model (trunk, hips, thighs and calves against
 the ground and the heightfield; legs then cannot pass through stair risers) against the feet-only one.
-``--cholesky xla unrolled`` times MJX's small factorizations by jax.scipy's routines (cuSOLVER on a
-GPU; ``EnvConfig.cholesky``'s default) against `piploco.small_linalg`'s unrolled kernels, in one run.
+``--cholesky xla unrolled rows`` times MJX's small factorizations by jax.scipy's routines (cuSOLVER on a
+GPU) against `piploco.small_linalg`'s two kernel forms ('rows', ``EnvConfig.cholesky``'s default), in
+one run.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ def bench(
     frictionloss: bool = True,
     joint_limits: bool = True,
     collision: str = "feet",
-    cholesky: str = "xla",
+    cholesky: str = EnvConfig.cholesky,
 ) -> dict:
     cfg = EnvConfig(
         terrain=TerrainConfig(kind=terrain),
@@ -124,7 +125,7 @@ def main() -> None:
     p.add_argument("--no-frictionloss", action="store_true", help="drop the joints' dry friction rows")
     p.add_argument("--no-joint-limits", action="store_true", help="drop the joints' hard limit rows")
     p.add_argument("--collision", nargs="+", default=["feet"], choices=["feet", "full"])
-    p.add_argument("--cholesky", nargs="+", default=["xla"], choices=CHOLESKY)
+    p.add_argument("--cholesky", nargs="+", default=[EnvConfig.cholesky], choices=CHOLESKY)
     p.add_argument("--out", default=None)
     args = p.parse_args()
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")

@@ -2,7 +2,7 @@
 
     python experiments/bench_train.py [--envs 4096] [--steps 24] [--iterations 10]
                                       [--variants none nlm] [--dynamics-stride 1 5] [--solver-iterations N]
-                                      [--model-dtype float32 bfloat16] [--cholesky xla unrolled]
+                                      [--model-dtype float32 bfloat16] [--cholesky rows xla]
                                       [--no-brax] [--out FILE]
 
 Both train the same piploco `Go1Env` (paper preset: mixed terrain, randomization on) with the
@@ -17,7 +17,8 @@ evaluation off. Env steps per second = robots x steps x iterations / s. ``--dyna
 row per ``model.dynamics_stride`` for each Dreamer variant (NLM / PLM / FLM), the same run;
 ``--model-dtype``: likewise one row per ``model.compute_dtype`` (the internal model's loss in bfloat16);
 ``--cholesky``: one row of each piploco trainer per ``env.cholesky`` (MJX's small factorizations by
-cuSOLVER, 'xla', the default, or `piploco.small_linalg`'s kernels, 'unrolled'), brax's row on the first.
+`piploco.small_linalg`'s kernels, 'rows' (the default) or 'unrolled', or by cuSOLVER, 'xla'), brax's row
+on the first.
 brax runs the env under its own wrappers (EpisodeWrapper + AutoResetWrapper, which restores a
 cached first state), as a brax user would; piploco's trainer uses the env's own fresh-draw reset.
 
@@ -40,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from piploco.config import CHOLESKY, VARIANTS, ConfigError
+from piploco.config import CHOLESKY, VARIANTS, ConfigError, EnvConfig
 from piploco.profiling import compiled_footprint_bytes
 from piploco.train import PRESETS
 from piploco.trainer import Trainer
@@ -98,7 +99,7 @@ def config(
     dynamics_stride: int = 1,
     solver_iterations: int | None = None,
     model_dtype: str = "float32",
-    cholesky: str = "xla",
+    cholesky: str = EnvConfig.cholesky,
 ):
     cfg = PRESETS["paper"]
     ppo = dataclasses.replace(cfg.ppo, num_envs=envs, num_steps=steps)
@@ -153,7 +154,7 @@ def peak_memory() -> dict:
 
 
 def bench_brax(
-    envs: int, steps: int, iterations: int, solver_iterations: int | None = None, cholesky: str = "xla"
+    envs: int, steps: int, iterations: int, solver_iterations: int | None = None, cholesky: str = EnvConfig.cholesky
 ) -> dict:
     _shim_device_put()
     from brax.training.agents.ppo import networks as ppo_networks
@@ -235,9 +236,9 @@ def main() -> None:
     ap.add_argument(
         "--cholesky",
         nargs="+",
-        default=["xla"],
+        default=[EnvConfig.cholesky],
         choices=CHOLESKY,
-        help="env.cholesky per row (brax: the first)",
+        help="env.cholesky per row (brax: the first; default EnvConfig's)",
     )
     ap.add_argument("--no-brax", action="store_true")
     ap.add_argument("--out", default=None)

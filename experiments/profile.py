@@ -2,7 +2,7 @@
 
     python experiments/profile.py [--targets env train planner] [--envs 8192] [--terrain flat]
         [--train-envs 4096] [--variant nlm] [--steps 24] [--planner-batch 1] [--repeats 3]
-        [--cholesky xla] [--out FILE]
+        [--cholesky rows] [--out FILE]
 
 * ``env``: ``--steps`` policy steps of every robot (random actions, randomization on), split by the
   env's named scopes: perturb, physics (PD + 4 mjx.step), kinematics, rewards, auto_reset, observe;
@@ -12,8 +12,9 @@
 * ``planner``: one plan per robot of ``--planner-batch`` robots at Table I settings over an NLM
   Dreamer of the paper's sizes, split into dynamics, reward, value, policy, constraints, elites.
 
-``--cholesky`` is ``EnvConfig.cholesky`` for the env and train targets ('unrolled': MJX's small
-factorizations and solves as `piploco.small_linalg`'s kernels; their ops then show as Triton calls).
+``--cholesky`` is ``EnvConfig.cholesky`` for the env and train targets (its default 'rows' and
+'unrolled': MJX's small factorizations and solves as `piploco.small_linalg`'s kernels, whose ops show as
+Triton calls; 'xla': cuSOLVER's).
 
 Prints each target's top ops (fusions and library calls, with their JAX scope) and the split by scope,
 and writes them all to ``--out`` as JSON. See `piploco.profiling` for how the trace is read.
@@ -39,7 +40,7 @@ TRAIN_SCOPES = ("env_step", "act", "gae", "internal_model", "ppo", "optimizer")
 PLAN_SCOPES = ("dynamics", "reward", "value", "policy", "constraints", "elites")
 
 
-def env_target(envs: int, terrain: str, steps: int, cholesky: str = "xla"):
+def env_target(envs: int, terrain: str, steps: int, cholesky: str = EnvConfig.cholesky):
     rand = RandomizationConfig(enabled=True)
     env = Go1Env(EnvConfig(terrain=TerrainConfig(kind=terrain), randomization=rand, cholesky=cholesky))
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), envs))
@@ -54,7 +55,7 @@ def env_target(envs: int, terrain: str, steps: int, cholesky: str = "xla"):
     return run, (state, jax.random.PRNGKey(1)), ENV_SCOPES
 
 
-def train_target(envs: int, steps: int, variant: str, cholesky: str = "xla"):
+def train_target(envs: int, steps: int, variant: str, cholesky: str = EnvConfig.cholesky):
     from bench_train import config  # the paper preset at these sizes, as the training benchmark builds it
 
     from piploco.trainer import Trainer
@@ -83,7 +84,7 @@ def main() -> None:
     ap.add_argument("--planner-batch", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--top", type=int, default=25)
-    ap.add_argument("--cholesky", default="xla", choices=CHOLESKY, help="EnvConfig.cholesky (env and train)")
+    ap.add_argument("--cholesky", default=EnvConfig.cholesky, choices=CHOLESKY, help="EnvConfig.cholesky (env, train)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     if min(args.envs, args.train_envs, args.steps, args.planner_batch, args.repeats) < 1:

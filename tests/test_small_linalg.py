@@ -28,15 +28,20 @@ def _spd(key, shape, n):
     return g @ jnp.swapaxes(g, -1, -2) / n + 0.1 * jnp.eye(n)
 
 
-@pytest.mark.parametrize("impl, n", [("ops", 18), ("interpret", 1), ("interpret", 5)])
-def test_factor_and_solve_match_jax_scipy_under_nested_vmaps(impl, n):
-    """3 x 5 matrices (for the kernels, not a whole program of `PER_PROGRAM`: padded) through two vmaps, as
-    robots x seeds; then an unbatched right-hand side beside batched factors, and an unbatched factor
-    beside batched right-hand sides. One program."""
+@pytest.mark.parametrize(
+    "impl, form, n",
+    [("ops", "unrolled", 18), ("interpret", "unrolled", 1), ("interpret", "unrolled", 5)]
+    + [("interpret", "rows", n) for n in (1, 5, 18)],
+)
+def test_factor_and_solve_match_jax_scipy_under_nested_vmaps(impl, form, n):
+    """3 x 5 matrices (for the kernels, not a whole program of `PROGRAM`'s: padded; for 'rows' at 5 and
+    18 also padded to the tile's power-of-two width) through two vmaps, as robots x seeds; then an
+    unbatched right-hand side beside batched factors, and an unbatched factor beside batched right-hand
+    sides. One program."""
     ka, kb = jax.random.split(jax.random.PRNGKey(n))
     a, b = _spd(ka, (3, 5), n), jax.random.normal(kb, (3, 5, n))
-    factor = lambda a: sl.cho_factor(a, impl=impl)  # noqa: E731
-    solve = lambda c, b: sl.cho_solve(c, b, impl=impl)  # noqa: E731
+    factor = lambda a: sl.cho_factor(a, impl=impl, form=form)  # noqa: E731
+    solve = lambda c, b: sl.cho_solve(c, b, impl=impl, form=form)  # noqa: E731
 
     def run(a, b):
         u, x = jax.vmap(jax.vmap(lambda a, b: (factor(a)[0], solve(factor(a), b))))(a, b)
@@ -70,19 +75,27 @@ def test_what_the_kernels_do_not_take_goes_to_jax_scipy():
     rhs = jnp.ones((6, 2))
     np.testing.assert_allclose(sl.cho_solve(sl.cho_factor(a), rhs), jnp.linalg.solve(a, rhs), atol=1e-4)
     with pytest.raises(ValueError, match="cholesky must be one of"):
-        sl.use_unrolled("cusolver")
-    assert sl.use_unrolled("unrolled") and not sl.use_unrolled("xla")
+        sl.kernel_form("cusolver")
+    assert (
+        sl.kernel_form("unrolled") == "unrolled" and sl.kernel_form("rows") == "rows" and sl.kernel_form("xla") is None
+    )
     with pytest.raises(ValueError, match="impl must be one of"):
         with sl.patched(impl="cuda"):
+            pass
+    with pytest.raises(ValueError, match="form must be one of"):
+        with sl.patched("xla"):
             pass
 
 
 def test_the_swap_lasts_only_while_patched_also_after_an_error():
+    """No form, or off a GPU without an ``impl`` (LAPACK is faster there), leaves jax.scipy's routines in
+    place; a swap ends with its block, also after an error."""
     orig = jsl.cho_factor, jsl.cho_solve
-    with sl.patched(False):
-        assert (jsl.cho_factor, jsl.cho_solve) == orig
+    for form in (None, "rows", "unrolled"):
+        with sl.patched(form):
+            assert (jsl.cho_factor, jsl.cho_solve) == orig, "the CPU keeps LAPACK's"
     with pytest.raises(RuntimeError):
-        with sl.patched():
+        with sl.patched(impl="ops"):
             assert jsl.cho_factor is not orig[0] and jsl.cho_solve is not orig[1]
             a = _spd(jax.random.PRNGKey(2), (), 4)
             np.testing.assert_allclose(jsl.cho_factor(a)[0], orig[0](a)[0], atol=1e-6)
@@ -103,7 +116,7 @@ def test_mjx_steps_on_the_kernels_as_on_xlas_routines(nominal):
         return jax.lax.scan(lambda d, _: (mjx.step(env.mjx_model, d), d.qpos), d, None, length=12)[1]
 
     def both(d):
-        with sl.patched():
+        with sl.patched(impl="ops"):
             kernels = jax.vmap(steps)(d)
         return kernels, jax.vmap(steps)(d)
 
@@ -114,11 +127,12 @@ def test_mjx_steps_on_the_kernels_as_on_xlas_routines(nominal):
     np.testing.assert_allclose(kernels, xla, atol=1e-4)
 
 
-def test_an_env_on_the_kernels_lowers_for_a_gpu_to_triton_kernels_and_no_cusolver_call():
-    """``EnvConfig(cholesky='unrolled')``'s step, with the GPU's kernels (an outer
-    ``patched(impl='triton')``), lowered for CUDA: the mass matrix's factor and solve and the Newton
-    solver's are Triton calls, and nothing calls cuSOLVER's potrf (XLA's routines would)."""
-    env = Go1Env(EnvConfig(terrain=TerrainConfig(kind="flat"), cholesky="unrolled"))
+@pytest.mark.parametrize("form", sl.FORMS)
+def test_an_env_on_the_kernels_lowers_for_a_gpu_to_triton_kernels_and_no_cusolver_call(form):
+    """``EnvConfig(cholesky=form)``'s step, with the GPU's kernels (an outer ``patched(impl='triton')``),
+    lowered for CUDA: the mass matrix's factor and solve and the Newton solver's are Triton calls of
+    that form's kernels, and nothing calls cuSOLVER's potrf (XLA's routines would)."""
+    env = Go1Env(EnvConfig(terrain=TerrainConfig(kind="flat"), cholesky=form))
     s = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), NUM))  # shapes suffice
     with sl.patched(impl="triton"):
         text = jax.jit(jax.vmap(env.step)).trace(s, jnp.zeros((NUM, 12))).lower(lowering_platforms=("cuda",)).as_text()
@@ -127,4 +141,6 @@ def test_an_env_on_the_kernels_lowers_for_a_gpu_to_triton_kernels_and_no_cusolve
     # mass matrix's, the Newton solver's before and inside its loop): XLA then compiles one Triton kernel
     # of each kind, where a kernel traced per site carried that site's source locations in its IR
     assert text.count("xla.gpu.triton") == 2
-    assert text.count("call @small_linalg_factor(") == 3 and text.count("call @small_linalg_solve(") == 3
+    assert (
+        text.count(f"call @small_linalg_{form}_factor(") == 3 and text.count(f"call @small_linalg_{form}_solve(") == 3
+    )

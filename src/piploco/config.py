@@ -19,7 +19,7 @@ from piploco.go1.obs import ObsLayout
 
 NOISE_LEVELS = {"none": 0.0, "low": 0.5, "medium": 1.0, "high": 2.0}
 """Observation-noise levels as multiples of HIMLoco's noise (its config's noise scales); the paper gives none."""
-CHOLESKY = ("xla", "unrolled")
+CHOLESKY = ("xla", "unrolled", "rows")
 """``EnvConfig.cholesky``'s values."""
 
 
@@ -340,15 +340,15 @@ class EnvConfig:
     """Newton iterations."""
     ls_iterations: int = 5
     """Line-search iterations."""
-    cholesky: str = "xla"
-    """Who factorizes MJX's small dense matrices (the mass matrix and the Newton solver's Hessian) and
-    solves with them: 'xla' (default: jax.scipy's routines, cuSOLVER's batched ones on a GPU, LAPACK on a
-    CPU) or 'unrolled' (`piploco.small_linalg`: the textbook algorithm unrolled, on a GPU one Triton
-    kernel per call over every robot's 18 x 18 matrix; off a GPU the same algorithm in XLA ops, slower
-    than LAPACK there). The same physics either way, up to float32 rounding. On one H100 at 8192 robots
-    'unrolled' steps the env 26 % faster once compiled, but each program holding the env step then
-    compiles about 70-105 s longer (docs/benchmarks.md, "Session 66"); a persistent compilation cache
-    pays that once per program."""
+    cholesky: str = "rows"
+    """Who factorizes MJX's small dense matrices on a GPU (the mass matrix and the Newton solver's
+    Hessian) and solves with them: 'rows' (default) or 'unrolled', `piploco.small_linalg`'s Triton
+    kernels over every robot's 18 x 18 matrix in one call, or 'xla' (jax.scipy's routines: cuSOLVER's
+    batched ones). The same physics every way, up to float32 rounding. On one H200 at 8192 robots
+    'rows' steps the env 42 % faster than 'xla' (flat; mixed terrain 26 %) and trains NLM 13 % faster,
+    for 6-15 s more compile per program; 'unrolled' is about as fast but compiles 66-105 s longer
+    (docs/benchmarks.md, "Session 66" to "Session 68"). Off a GPU every value runs jax.scipy's routines
+    (LAPACK: faster there than the algorithm in XLA ops)."""
     joint_frictionloss: bool = True
     """Model the joints' dry friction (go1_facts); each joint adds a constraint row to every solve."""
     joint_limits: bool = True

@@ -364,7 +364,7 @@ class Go1Env:
                 tgt, data.qpos[7:], data.qvel[6:], cfg.kp, cfg.kd, d.kp_factor, d.kd_factor, d.motor_strength
             )
             xfrc = data.xfrc_applied.at[self._trunk, :3].set(jnp.where(i == 0, kick, 0.0))
-            with small_linalg.patched(small_linalg.use_unrolled(cfg.cholesky)):
+            with small_linalg.patched(small_linalg.kernel_form(cfg.cholesky)):
                 data = mjx.step(model, data.replace(ctrl=tau, xfrc_applied=xfrc))
             return data, tau
 
