@@ -64,16 +64,21 @@ def test_factor_and_solve_match_jax_scipy_under_nested_vmaps(impl, form, n):
 
 
 def test_what_the_kernels_do_not_take_goes_to_jax_scipy():
-    """The fallbacks to jax.scipy: the lower factor, a side past `MAX_N`, a matrix right-hand side; and
-    the one-line errors for a bad mode or implementation."""
+    """The fallbacks to jax.scipy: the lower factor, a side past `MAX_N`, a matrix right-hand side, and
+    off a GPU the default implementation; and the one-line errors for a bad mode, form or
+    implementation."""
     a = _spd(jax.random.PRNGKey(0), (), 6)
-    low, lower = sl.cho_factor(a, lower=True)
+    low, lower = sl.cho_factor(a, lower=True, impl="ops")
     assert lower and np.allclose(low @ low.T, a, atol=1e-5)
     big = _spd(jax.random.PRNGKey(1), (), sl.MAX_N + 1)
-    u, _ = sl.cho_factor(big)
+    u, _ = sl.cho_factor(big, impl="ops")
     np.testing.assert_allclose(u, jsl.cho_factor(big)[0], atol=1e-5)
     rhs = jnp.ones((6, 2))
-    np.testing.assert_allclose(sl.cho_solve(sl.cho_factor(a), rhs), jnp.linalg.solve(a, rhs), atol=1e-4)
+    got = sl.cho_solve(sl.cho_factor(a, impl="ops"), rhs, impl="ops")
+    np.testing.assert_allclose(got, jnp.linalg.solve(a, rhs), atol=1e-4)
+    # off a GPU the default is jax.scipy's own, bit for bit
+    assert sl.default_impl() == "xla"
+    np.testing.assert_array_equal(sl.cho_factor(a, form="rows")[0], jsl.cho_factor(a)[0])
     with pytest.raises(ValueError, match="cholesky must be one of"):
         sl.kernel_form("cusolver")
     assert (
