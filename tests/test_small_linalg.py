@@ -1,10 +1,10 @@
-"""The unrolled small Cholesky routines (`piploco.small_linalg`) against jax.scipy's, and in the physics.
+"""The small Cholesky routines (`piploco.small_linalg`) against jax.scipy's, and in the physics.
 
 On the CPU the algorithm runs as XLA ops at the Go1's size (18) and in the Pallas kernels, through
 Pallas' interpreter, at small ones (their arithmetic, loads, stores, padding to whole programs and
-batching over nested vmaps); MJX's step under the swap is checked against LAPACK's, and an env with
-``cholesky='unrolled'`` lowers for a GPU to Triton kernels and no cuSOLVER call (only Triton's own
-compile needs the GPU).
+batching over nested vmaps; 'rows' also at 18); MJX's step under the swap is checked against LAPACK's,
+and an env with either kernel form (``cholesky='rows'``, the default, or 'unrolled') lowers for a GPU to
+Triton kernels and no cuSOLVER call (only Triton's own compile needs the GPU).
 """
 
 from __future__ import annotations

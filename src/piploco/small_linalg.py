@@ -31,11 +31,11 @@ arithmetic in another order, so results agree with cuSOLVER's and LAPACK's to fl
 
 Off a GPU `patched` leaves jax.scipy's routines (LAPACK) in place, whatever the form: there they are
 faster than the algorithm in XLA ops. That form ('ops', a column's updates as one matrix-vector
-product) is what the CPU tests check against jax.scipy and inside MJX's step (tests/test_small_linalg.py);
-the kernels' arithmetic, loads, stores and batching are checked in Pallas' interpreter at small sizes
-(and the Go1's, for 'rows'), their lowering to Triton at the Go1's, and their results against
-cuSOLVER's on a GPU (experiments/bench_cholesky.py). The kernels are not differentiable (nothing differentiates through
-the physics here).
+product) is what the CPU tests check against jax.scipy and inside MJX's step
+(tests/test_small_linalg.py); the kernels' arithmetic, loads, stores and batching are checked in
+Pallas' interpreter at small sizes (and the Go1's, for 'rows'), their lowering to Triton at the Go1's,
+and their results against cuSOLVER's on a GPU (experiments/bench_cholesky.py). The kernels are not
+differentiable (nothing differentiates through the physics here).
 """
 
 from __future__ import annotations
@@ -51,7 +51,8 @@ from jax.experimental import pallas as pl
 from piploco.config import CHOLESKY
 
 MAX_N = 32
-"""The largest matrix side the kernels take (their code is unrolled: ~n^3 / 6 operations)."""
+"""The largest matrix side the kernels take (the 'unrolled' code grows as n^3 / 6; the 'rows' tile is
+32 wide)."""
 
 MODES = CHOLESKY
 """``EnvConfig.cholesky``'s values (`piploco.config.CHOLESKY`): see `kernel_form`."""
