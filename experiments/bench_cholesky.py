@@ -1,4 +1,4 @@
-"""MJX's small factorizations: `piploco.small_linalg`'s unrolled kernels against jax.scipy's routines.
+"""MJX's small factorizations: `piploco.small_linalg`'s kernels (both forms) against jax.scipy's routines.
 
     python experiments/bench_cholesky.py [--batches 8192 32768] [--kernels unrolled:64:2 rows:16:4]
                                          [--repeats 20] [--env-envs 8192] [--env-steps 5]
