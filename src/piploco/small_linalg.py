@@ -17,8 +17,9 @@ one robot's factorization is about a thousand multiply-adds. Two forms of kernel
   per program (session 68).
 - 'unrolled': one robot per lane (64 per program), every matrix entry a register, the algorithm as
   straight-line code of ~n^3 / 6 operations. About as fast (on one H100 2.44-2.49 ms per physics step
-  against 3.11-3.13, sessions 66 and 67), but each program holding the step compiles 66-105 s longer,
-  and not in ptxas: with ptxas at -O0 its factor kernel still took over 90 s (one H200, session 68).
+  against 3.11-3.13, sessions 66 and 67), but each program holding the step compiles 66-105 s longer.
+  ptxas at -O0 does not cure it: its factor and solve programs still took over 90 s (one H200, session
+  68).
 A tile form with one matrix per [32, 32] slice of a program's tile was slower than cuSOLVER's (one
 H200, session 66). docs/benchmarks.md, "Session 66" to "Session 68".
 
