@@ -238,13 +238,12 @@ def _call(kernel, out_shape, *args, interpret, per_program, warps):
 @functools.cache
 def _kernel(kind, form, n, interpret, per_program, warps):
     """The factor ('factor': a [B, n, n] -> U) or solve ('solve': U, b [B, n] -> x) kernel of ``form``
-    (`FORMS`) as one jitted
-    function, cached: every call site of a program then shares one traced kernel, so that its Triton
-    IR (which carries the source locations of its first trace) is the same string at every site and XLA
-    compiles it once per program (its kernel cache is keyed by that string), where six sites (the mass
-    matrix's and the Newton solver's factor and solve) otherwise made six kernels. The env's warm-up
-    barely moved with it (83.6-89.5 s against 89.7-128.4 on an H100, sessions 67 and 66): the six
-    compiles were not the cost, each kernel's own compile is."""
+    (`FORMS`) as one jitted function, cached: every call site of a program then shares one traced
+    kernel, so that its Triton IR (which carries the source locations of its first trace) is the same
+    string at every site and XLA compiles it once per program (its kernel cache is keyed by that
+    string), where six sites (the mass matrix's and the Newton solver's factor and solve) otherwise made
+    six kernels. The env's warm-up barely moved with it (83.6-89.5 s against 89.7-128.4 on an H100,
+    sessions 67 and 66): the six compiles were not the cost, each kernel's own compile is."""
     kernel = functools.partial(KERNELS[form][kind], n=n)
     if form == "rows":
         kernel = functools.partial(kernel, interpret=interpret)
@@ -342,11 +341,8 @@ def cho_factor(
     """``jax.scipy.linalg.cho_factor`` for float32 matrices up to `MAX_N` on a side, upper factor (MJX's
     use), by the textbook algorithm (``impl``: one of `IMPLS`, default `default_impl`; ``form``: the
     kernels', one of `FORMS`); anything else goes to jax.scipy's own."""
-    a = jnp.asarray(a)
-    if lower or not _supported(a):
-        return _xla(a, lower=lower, overwrite_a=overwrite_a, check_finite=check_finite)
-    impl, form = impl or default_impl(), _checked_form(form)
-    if impl == "xla":
+    a, impl, form = jnp.asarray(a), impl or default_impl(), _checked_form(form)
+    if lower or not _supported(a) or impl == "xla":
         return _xla(a, lower=lower, overwrite_a=overwrite_a, check_finite=check_finite)
     if impl == "ops":
         return _factor_ops(a), False
@@ -358,11 +354,8 @@ def cho_solve(c_and_lower, b, overwrite_b=False, check_finite=True, *, impl=None
     per matrix, by the textbook algorithm (``impl``, ``form``: as `cho_factor`'s); anything else goes to
     jax.scipy's own."""
     c, lower = c_and_lower
-    c, b = jnp.asarray(c), jnp.asarray(b)
-    if lower or not _supported(c) or b.shape != c.shape[:-1] or b.dtype != jnp.float32:
-        return _xla(c_and_lower, b, overwrite_b=overwrite_b, check_finite=check_finite)
-    impl, form = impl or default_impl(), _checked_form(form)
-    if impl == "xla":
+    c, b, impl, form = jnp.asarray(c), jnp.asarray(b), impl or default_impl(), _checked_form(form)
+    if lower or not _supported(c) or b.shape != c.shape[:-1] or b.dtype != jnp.float32 or impl == "xla":
         return _xla(c_and_lower, b, overwrite_b=overwrite_b, check_finite=check_finite)
     if impl == "ops":
         return _solve_ops(c, b)
