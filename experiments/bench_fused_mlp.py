@@ -1,18 +1,21 @@
 """The fused MLP kernels alone against XLA: the planner's dreamed step, 60 dependent steps in a row.
 
     python experiments/bench_fused_mlp.py [--robots 1 256] [--tiles 16 32 64] [--blocks 64] [--warps 0]
-                                          [--dtypes float32 bfloat16] [--steps 60] [--repeats 20] [--out FILE]
+                                          [--forms scratch] [--dtypes float32 bfloat16] [--steps 60]
+                                          [--repeats 20] [--out FILE]
 
 One dreamed step of one robot's planner runs the cloned policy ([512, 256, 128], o_t -> a_t) on its M_pi = 30
 policy rows and then the dynamics + reward networks (o_t + a_t -> o_t+1, r) on all M + M_pi = 530 rows; a plan
 at Table I settings is 60 such steps one after the other (N = 6 iterations x H = 10). This times exactly that
 chain, ``--steps`` steps in one jitted `lax.scan` (vmapped over ``--robots``), with XLA's kernels
 (`InternalModel.policy` and `dynamics_reward` on stacked heads, vmapped over the rows: the planner's default
-``kernel='xla'``) against the fused kernels (`policy_rows`, `dynamics_reward_rows`: ``kernel='pallas'``) at
-each ``--tiles`` rows per program, ``--blocks`` matmul block side and ``--warps`` warps per program (0:
-`fused_mlp`'s default; the planner's kernel uses block 64 and the default warps), and gives the largest
+``kernel='xla'``) against the fused kernels (`policy_rows`, `dynamics_reward_rows`: ``kernel='pallas'``) in
+each ``--forms`` form ('scratch', 'resident': `fused_mlp.FORMS`) at each ``--tiles`` rows per program,
+``--blocks`` matmul block side and ``--warps`` warps per program (0: `fused_mlp`'s default; the planner's
+kernel uses the default warps), and gives the largest
 difference of the last step's state from XLA's. Random weights (the cost does not depend on them); warmed up
-twice; medians of ``--repeats`` calls, each ending in ``block_until_ready``. A setting Triton cannot compile
+twice; medians of ``--repeats`` calls, each ending in ``block_until_ready``; ``first_call_s``: the first
+call's wall time, compile included. A setting Triton cannot compile
 (a block too large for shared memory, say) is recorded with its error's first line and the sweep goes on. On a
 CPU the fused kernel runs in Pallas' interpreter: only its arithmetic means anything there.
 """
@@ -23,14 +26,15 @@ import argparse
 import itertools
 import json
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from bench_planner import timed
 
-from piploco.config import ModelConfig, is_row_tile
-from piploco.fused_mlp import CHUNK, is_block
+from piploco.config import ModelConfig, is_block, is_row_tile
+from piploco.fused_mlp import CHUNK, FORMS
 from piploco.internal_model import InternalModel
 
 OBS, ACT, M, P = 45, 12, 500, 30
@@ -56,6 +60,7 @@ def main() -> None:
     p.add_argument("--tiles", type=int, nargs="+", default=[16, 32, 64])
     p.add_argument("--blocks", type=int, nargs="+", default=[CHUNK], help=f"fused_mlp's block: multiples of {CHUNK}")
     p.add_argument("--warps", type=int, nargs="+", default=[0], help="num_warps per program; 0: the default")
+    p.add_argument("--forms", nargs="+", default=["scratch"], choices=FORMS, help="fused_mlp's kernel forms")
     p.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"], choices=["float32", "bfloat16"])
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--repeats", type=int, default=20)
@@ -83,6 +88,7 @@ def main() -> None:
             rows = [
                 {
                     "kernel": "xla",
+                    "form": None,
                     "tile": None,
                     "block": None,
                     "warps": None,
@@ -90,19 +96,21 @@ def main() -> None:
                     "max_abs_diff_vs_xla": 0.0,
                 }
             ]
-            for tile, block, warps in itertools.product(args.tiles, args.blocks, args.warps):
-                kw = {"rows": tile, "block": block, "num_warps": warps or None}
+            for form, tile, block, warps in itertools.product(args.forms, args.tiles, args.blocks, args.warps):
+                kw = {"rows": tile, "block": block, "num_warps": warps or None, "form": form}
                 fused = chain(
                     lambda p, x, kw=kw: im.policy_rows(p, x, **kw),
                     lambda p, x, y, kw=kw: im.dynamics_reward_rows(p, x, y, **kw),
                     args.steps,
                 )
                 g = jax.jit(jax.vmap(fused, in_axes=(None, 0, 0)))
-                row = {"kernel": "pallas", "tile": tile, "block": block, "warps": warps or None}
+                row = {"kernel": "pallas", "form": form, "tile": tile, "block": block, "warps": warps or None}
                 try:
-                    err = float(jnp.max(jnp.abs(g(packed, o, a) - ref)))
+                    start = time.perf_counter()
+                    err = float(jnp.max(jnp.abs(g(packed, o, a) - ref)))  # the compile, then one call
+                    first = time.perf_counter() - start
                     t = float(np.median(timed(g, packed, o, a, repeats=args.repeats)))
-                    rows.append(row | {"median_ms": 1e3 * t, "max_abs_diff_vs_xla": err})
+                    rows.append(row | {"median_ms": 1e3 * t, "max_abs_diff_vs_xla": err, "first_call_s": first})
                 except Exception as e:  # noqa: BLE001 -- one setting's compile failure ends only its row
                     rows.append(row | {"median_ms": None, "error": str(e).strip().splitlines()[0][:200]})
             for row in rows:
@@ -114,7 +122,7 @@ def main() -> None:
             if args.out:
                 with open(args.out, "w") as fh:
                     json.dump(out, fh, indent=2)
-    cols = {"dtype": 9, "robots": 6, "kernel": 7, "tile": 5, "block": 5, "warps": 5}
+    cols = {"dtype": 9, "robots": 6, "kernel": 7, "form": 8, "tile": 5, "block": 5, "warps": 5}
     print("\n" + " ".join(f"{k:>{w}}" for k, w in (*cols.items(), ("ms", 9), ("us/step", 9), ("max diff", 9))))
     for r in out["rows"]:
         head = " ".join(f"{r[k] or '':>{w}}" for k, w in cols.items())

@@ -3,7 +3,8 @@
     python experiments/bench_planner.py [--batches 1 64 256 1024 4096] [--precision default highest bfloat16]
                                         [--other-batches 1 4096] [--sweep] [--unroll] [--repeats 30]
                                         [--max-fleet [--fleet-memory-gib G] [--fleet-step 256] [--fleet-headroom 0.03]]
-                                        [--fused-batches 1 4096 [--fused-rows 16 64]] [--out FILE]
+                                        [--fused-batches 1 4096 [--fused-rows 16 64] [--fused-form resident]
+                                         [--fused-block 128]] [--out FILE]
 
 One call plans for ``batch`` robots (``jax.vmap`` of `Planner.plan`) over the NLM Dreamer with the
 paper's [512, 256, 128] networks and Table I settings, under joint-limit, roll/pitch and command
@@ -19,7 +20,8 @@ compiled footprint, arguments + outputs + temporaries, is linear in the batch: t
 line, a third compile checks the batch it predicts) and times it; on a CPU, ``--fleet-memory-gib``
 gives the memory to fit. ``--fused-batches`` times ``PlannerConfig(kernel='pallas')`` (the policy and
 the dynamics + reward networks as one fused Pallas kernel each per dreamed step, `piploco.fused_mlp`)
-at each ``--fused-rows`` tile, and first checks its first actions against XLA's at each precision.
+at each ``--fused-rows`` tile (in ``--fused-form``, at ``--fused-block``: PlannerConfig's kernel_form
+and kernel_block), and first checks its first actions against XLA's at each precision.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from piploco.config import ModelConfig, is_row_tile
+from piploco.config import FUSED_CHUNK, FUSED_FORMS, ModelConfig, is_block, is_row_tile
 from piploco.deploy import model_fns
 from piploco.go1.obs import ObsLayout
 from piploco.internal_model import InternalModel
@@ -119,7 +121,7 @@ def make(cfg: PlannerConfig, hidden=(512, 256, 128), heads: str = "stacked"):
     params = im.init(jax.random.PRNGKey(0))
     layout = ObsLayout()
     cons = [joint_position_limits(layout), roll_pitch_bounds(layout), command_bounds([-2, -2, -1], [2, 2, 1])]
-    fns = model_fns(im, heads == "stacked", cfg.fused_rows)
+    fns = model_fns(im, heads == "stacked", cfg.fused_kernel)
     planner = Planner(fns, ACT, cfg, cons, layout.set_command)
     sizes = {
         "dynamics": (OBS + ACT, *hidden, OBS),
@@ -174,6 +176,8 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
         "heads": heads,
         "kernel": cfg.kernel,
         "kernel_rows": cfg.kernel_rows,
+        "kernel_form": cfg.kernel_form,
+        "kernel_block": cfg.kernel_block,
         "median_ms": 1e3 * med,
         "p99_ms": 1e3 * float(np.percentile(t, 99)),
         "plans_per_s": batch / med,
@@ -251,11 +255,11 @@ def precision_error(cfg: PlannerConfig, precision: str, batch: int = 64) -> floa
     return float(jnp.max(jnp.abs(ref - first_actions(*_setting(cfg, precision), batch))))
 
 
-def kernel_error(cfg: PlannerConfig, precision: str, rows: int, batch: int = 64) -> float:
-    """Max |first action| difference between the fused-kernel (``kernel='pallas'``) and XLA plans at
-    ``precision``, same keys."""
+def kernel_error(cfg: PlannerConfig, precision: str, fused: dict, batch: int = 64) -> float:
+    """Max |first action| difference between the fused-kernel (``kernel='pallas'`` with ``fused``'s
+    PlannerConfig fields) and XLA plans at ``precision``, same keys."""
     cfg, matmul = _setting(cfg, precision)
-    fused = dataclasses.replace(cfg, kernel="pallas", kernel_rows=rows)
+    fused = dataclasses.replace(cfg, kernel="pallas", **fused)
     return float(jnp.max(jnp.abs(first_actions(cfg, matmul, batch) - first_actions(fused, matmul, batch))))
 
 
@@ -285,6 +289,10 @@ def main() -> None:
         "--fused-rows)",
     )
     p.add_argument("--fused-rows", type=int, nargs="+", default=[16], help="kernel_rows of the --fused-batches rows")
+    p.add_argument(
+        "--fused-form", default=PlannerConfig.kernel_form, choices=FUSED_FORMS, help="kernel_form of the fused rows"
+    )
+    p.add_argument("--fused-block", type=int, default=PlannerConfig.kernel_block, help="kernel_block of the fused rows")
     p.add_argument("--fused-unroll", action="store_true", help="also time kernel='pallas' unrolled at batch 1")
     p.add_argument(
         "--max-fleet", action="store_true", help="find and time the largest batch that fits (first precision)"
@@ -310,6 +318,9 @@ def main() -> None:
         p.error(f"--fleet-headroom must be in [0, 1), got {args.fleet_headroom}")
     if not all(map(is_row_tile, args.fused_rows)):
         p.error(f"--fused-rows must be powers of two >= 16, got {args.fused_rows}")
+    if not is_block(args.fused_block):
+        p.error(f"--fused-block must be a positive multiple of {FUSED_CHUNK}, got {args.fused_block}")
+    fused_kw = {"kernel_form": args.fused_form, "kernel_block": args.fused_block}
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     base = PlannerConfig()
@@ -320,7 +331,7 @@ def main() -> None:
         errors = {prec: precision_error(base, prec) for prec in args.precision if prec != "highest"}
     if args.fused_batches or args.fused_unroll:  # the fused kernels against XLA's, same precision and keys
         for prec in args.precision:
-            errors[f"pallas_vs_xla_{prec}"] = kernel_error(base, prec, args.fused_rows[0])
+            errors[f"pallas_vs_xla_{prec}"] = kernel_error(base, prec, {"kernel_rows": args.fused_rows[0], **fused_kw})
     if errors:
         print("max |first action - reference plan|: " + ", ".join(f"{k} {v:.2e}" for k, v in errors.items()))
     rows, fleet = [], None
@@ -358,11 +369,11 @@ def main() -> None:
         add(bench(base, b, args.precision[0], args.repeats, peaks[args.precision[0]], heads="separate"))
     for prec in args.precision:
         for tile in args.fused_rows:
-            fused = dataclasses.replace(base, kernel="pallas", kernel_rows=tile)
+            fused = dataclasses.replace(base, kernel="pallas", kernel_rows=tile, **fused_kw)
             for b in args.fused_batches:
                 add(bench(fused, b, prec, args.repeats, peaks[prec]))
     if args.fused_unroll:
-        fused = dataclasses.replace(base, kernel="pallas", kernel_rows=args.fused_rows[0], unroll=True)
+        fused = dataclasses.replace(base, kernel="pallas", kernel_rows=args.fused_rows[0], unroll=True, **fused_kw)
         add(bench(fused, 1, args.precision[0], args.repeats, peaks[args.precision[0]]))
     if args.max_fleet:
         prec = args.precision[0]
@@ -391,7 +402,7 @@ def main() -> None:
         flags = (
             ("unrolled", r["unroll"]),
             ("separate-heads", r["heads"] != "stacked" and r["kernel"] == "xla"),
-            (f"pallas rows {r['kernel_rows']}", r["kernel"] == "pallas"),
+            (f"pallas {r['kernel_form']} rows {r['kernel_rows']} block {r['kernel_block']}", r["kernel"] == "pallas"),
             ("largest fleet", "max_fleet" in r),
         )
         variant = " ".join(v for v, on in flags if on)

@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from piploco.checkpoint import CheckpointError, load_policy, read_config
-from piploco.config import ConfigError, RandomizationConfig, TerrainConfig, run_path
+from piploco.config import FUSED_FORMS, ConfigError, RandomizationConfig, TerrainConfig, run_path
 from piploco.deploy import (
     Controller,
     cloned_policy_controller,
@@ -314,6 +314,18 @@ def parser() -> argparse.ArgumentParser:
         default=PlannerConfig.kernel_rows,
         help="with --planner-kernel pallas: rows per kernel program (PlannerConfig.kernel_rows)",
     )
+    ap.add_argument(
+        "--planner-kernel-form",
+        choices=FUSED_FORMS,
+        default=PlannerConfig.kernel_form,
+        help="with --planner-kernel pallas: the fused kernels' form (PlannerConfig.kernel_form)",
+    )
+    ap.add_argument(
+        "--planner-block",
+        type=int,
+        default=PlannerConfig.kernel_block,
+        help="with --planner-kernel pallas: the kernels' matmul block side (PlannerConfig.kernel_block)",
+    )
     ap.add_argument("--max-roll-pitch", type=float, default=0.3, help="the roll / pitch constraint bound (rad)")
     ap.add_argument(
         "--max-pitch", type=float, default=None, help="a separate pitch bound (rad; default: --max-roll-pitch)"
@@ -392,6 +404,8 @@ def checked_planner_config(args) -> PlannerConfig:
         compute_dtype=args.planner_dtype,
         kernel=args.planner_kernel,
         kernel_rows=args.planner_rows,
+        kernel_form=args.planner_kernel_form,
+        kernel_block=args.planner_block,
         act=args.act,
         governor_iterations=args.governor_iterations,
         governor_elites=args.governor_elites,

@@ -1,6 +1,6 @@
 """A planner setting's first-action tolerance on a trained checkpoint (issue 15's plan-quality check).
 
-    python experiments/planner_tolerance.py RUN_DIR [--setting NAME=DTYPE/KERNEL[/ROWS] ...] [--out FILE]
+    python experiments/planner_tolerance.py RUN_DIR [--setting NAME=DTYPE/KERNEL[/ROWS[/FORM[/BLOCK]]] ...] [--out FILE]
 
 With the same key, how far does each setting's first action move from the float32 XLA planner's? The
 stated tolerance is the sampling noise: the float32 planner's own first actions under two keys. A
@@ -8,7 +8,8 @@ setting passes where its distance is below that one. Distance: RMS over the 12 j
 observations dreamed by the cloned policy from standing under the extreme command (2, 2, 0.5), paper
 planner settings (`PlannerConfig`'s defaults), joint-limit constraints. Settings default to the bfloat16
 planner under XLA and under the fused kernel (``kernel='pallas'``, Triton on a GPU; elsewhere Pallas'
-interpreter, far slower), e.g. ``bf16_fused64=bfloat16/pallas/64``.
+interpreter, far slower), e.g. ``bf16_fused64=bfloat16/pallas/64`` or, in the resident form at block 128,
+``bf16_res=bfloat16/pallas/16/resident/128``.
 """
 
 from __future__ import annotations
@@ -31,16 +32,17 @@ DEFAULT_SETTINGS = ("bf16=bfloat16/xla", "bf16_fused16=bfloat16/pallas/16", "bf1
 
 
 def parse_setting(text: str) -> tuple[str, dict]:
-    """'NAME=DTYPE/KERNEL[/ROWS]' -> (NAME, PlannerConfig overrides); a one-line ConfigError otherwise."""
+    """'NAME=DTYPE/KERNEL[/ROWS[/FORM[/BLOCK]]]' -> (NAME, PlannerConfig overrides); a one-line
+    ConfigError otherwise."""
     name, _, spec = text.partition("=")
     parts = spec.split("/")
-    if not name or len(parts) not in (2, 3):
-        raise ConfigError(f"--setting takes NAME=DTYPE/KERNEL[/ROWS], got {text!r}")
+    if not name or not 2 <= len(parts) <= 5:
+        raise ConfigError(f"--setting takes NAME=DTYPE/KERNEL[/ROWS[/FORM[/BLOCK]]], got {text!r}")
     over = {"compute_dtype": parts[0], "kernel": parts[1]}
-    if len(parts) == 3:
-        if not parts[2].isdigit():
-            raise ConfigError(f"--setting {text!r}: ROWS must be an integer")
-        over["kernel_rows"] = int(parts[2])
+    for key, value in zip(("kernel_rows", "kernel_form", "kernel_block"), parts[2:]):
+        if key != "kernel_form" and not value.isdigit():
+            raise ConfigError(f"--setting {text!r}: ROWS and BLOCK must be integers")
+        over[key] = value if key == "kernel_form" else int(value)
     return name, over  # the values are PlannerConfig.validate's to check
 
 
@@ -98,7 +100,9 @@ def tolerance(run_dir, settings: dict[str, dict]) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("run_dir")
-    p.add_argument("--setting", nargs="+", default=list(DEFAULT_SETTINGS), metavar="NAME=DTYPE/KERNEL[/ROWS]")
+    p.add_argument(
+        "--setting", nargs="+", default=list(DEFAULT_SETTINGS), metavar="NAME=DTYPE/KERNEL[/ROWS[/FORM[/BLOCK]]]"
+    )
     p.add_argument("--out", default=None, help="write the result as JSON here")
     args = p.parse_args(argv)
     try:

@@ -8,6 +8,7 @@ GPU (the lowering runs here; only Triton's own compile needs the GPU).
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
@@ -38,40 +39,44 @@ def test_padded_widths_are_the_kernel_blocks():
     ]  # fmt: skip
 
 
-@pytest.mark.parametrize("rows", [16, 32])
-def test_two_mlps_on_one_input_equal_flax_on_every_row(rows):
+@pytest.mark.parametrize("form, rows", [("scratch", 16), ("scratch", 32), ("resident", 16)])
+def test_two_mlps_on_one_input_equal_flax_on_every_row(form, rows):
     """Odd widths everywhere (input 13, hidden 80 and 33, outputs 5 and 1) and a row count that is no
-    multiple of the tile: every padding path, against flax's MLP at float32 matmul precision."""
+    multiple of the tile: every padding path, against flax's MLP at float32 matmul precision, in both
+    forms (the resident one's hidden blocks summed block by block into the next layer)."""
     (n1, p1), (n2, p2) = _mlp((80, 33), 5, 13, 0), _mlp((80, 33), 1, 13, 1)
     x = jax.random.normal(jax.random.PRNGKey(2), (37, 13))
     with jax.default_matmul_precision("highest"):
-        a, b = fm.fused_mlp(x, (fm.pack(p1), fm.pack(p2)), rows=rows)
+        a, b = fm.fused_mlp(x, (fm.pack(p1), fm.pack(p2)), rows=rows, form=form)
         np.testing.assert_allclose(a, n1.apply(p1, x), rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(b, n2.apply(p2, x), rtol=1e-5, atol=1e-5)
     assert a.shape == (37, 5) and b.shape == (37, 1) and float(jnp.std(b)) > 1e-3
     assert [o.shape for o in fm.fused_mlp(x[:0], (fm.pack(p1),))] == [(0, 5)]
 
 
-def test_larger_blocks_compute_the_same_layers():
+@pytest.mark.parametrize("form", fm.FORMS)
+def test_larger_blocks_compute_the_same_layers(form):
     """``block`` 128: a 256-wide layer in two 128 blocks each way, a 192-wide one in 64 blocks (the
-    largest side dividing both), the narrow input and output whole: flax's MLP again."""
-    net, p = _mlp((200, 192), 5, 13, 5)
+    largest side dividing both), the narrow input and output whole: flax's MLP again. Four layers:
+    the resident form's two pairs."""
+    net, p = _mlp((200, 192, 40), 5, 13, 5)
     x = jax.random.normal(jax.random.PRNGKey(6), (21, 13))
     assert [fm._chunk(w, 128) for w in (16, 64, 192, 256)] == [16, 64, 64, 128]
     with jax.default_matmul_precision("highest"):
-        got = fm.fused_mlp(x, (fm.pack(p),), block=128)[0]
+        got = fm.fused_mlp(x, (fm.pack(p),), block=128, form=form)[0]
         np.testing.assert_allclose(got, net.apply(p, x), rtol=1e-5, atol=1e-5)
 
 
-def test_vmapped_over_robots_and_bfloat16_weights():
+@pytest.mark.parametrize("form", fm.FORMS)
+def test_vmapped_over_robots_and_bfloat16_weights(form):
     """vmap adds a grid axis (one robot per slice); bfloat16 weights compute each block in bfloat16
     and accumulate in float32, close to float32."""
     net, p = _mlp((64, 64), 7, 20, 3)
     x = jax.random.normal(jax.random.PRNGKey(4), (3, 40, 20))
     with jax.default_matmul_precision("highest"):
-        got = jax.vmap(lambda xi: fm.fused_mlp(xi, (fm.pack(p),))[0])(x)
+        got = jax.vmap(lambda xi: fm.fused_mlp(xi, (fm.pack(p),), form=form)[0])(x)
         np.testing.assert_allclose(got, net.apply(p, x), rtol=1e-5, atol=1e-5)
-    half = fm.fused_mlp(x[0], (fm.pack(p, jnp.bfloat16),))[0]
+    half = fm.fused_mlp(x[0], (fm.pack(p, jnp.bfloat16),), form=form)[0]
     assert half.dtype == jnp.float32
     err = float(jnp.max(jnp.abs(half - got[0])) / jnp.max(jnp.abs(got[0])))
     assert 0 < err < 0.03
@@ -85,27 +90,42 @@ def test_bad_inputs_are_refused():
         fm.fused_mlp(jnp.zeros((4, 30)), (fm.pack(p),))
     with pytest.raises(ValueError, match="block must be a positive multiple of 64, got 96"):
         fm.fused_mlp(jnp.zeros((4, 10)), (fm.pack(p),), block=96)
+    with pytest.raises(ValueError, match="form must be one of"):
+        fm.fused_mlp(jnp.zeros((4, 10)), (fm.pack(p),), form="registers")
+    with pytest.raises(ConfigError, match="kernel_form"):
+        PlannerConfig(kernel="pallas", kernel_form="registers").validate()
+    with pytest.raises(ConfigError, match="kernel_block must be a positive multiple of 64, got 100"):
+        PlannerConfig(kernel="pallas", kernel_block=100).validate()
     with pytest.raises(ConfigError, match="planner.kernel"):
         PlannerConfig(kernel="cuda").validate()
     with pytest.raises(ConfigError, match="kernel_rows"):
         PlannerConfig(kernel="pallas", kernel_rows=8).validate()
 
 
-def test_lowers_to_one_triton_kernel_for_a_gpu():
-    """The paper's [512, 256, 128] dynamics + reward networks lower, for CUDA, to one Triton call
-    over 544 / 16 = 34 programs: every op in the kernel body has a Triton lowering."""
+def _triton_calls(rows: int, block: int, form: str) -> list[tuple[str, str]]:
+    """The paper's [512, 256, 128] dynamics + reward pair on 530 rows, lowered for CUDA: each Triton
+    call's (result count, grid_x)."""
     (_, p1), (_, p2) = _mlp((512, 256, 128), 45, 57, 0), _mlp((512, 256, 128), 1, 57, 1)
-    f = jax.jit(lambda x: fm.fused_mlp(x, (fm.pack(p1), fm.pack(p2)), interpret=False))
+    f = jax.jit(lambda x: fm.fused_mlp(x, (fm.pack(p1), fm.pack(p2)), rows, block, interpret=False, form=form))
     text = f.trace(jnp.zeros((530, 57))).lower(lowering_platforms=("cuda",)).as_text()
-    assert text.count("xla.gpu.triton") == 1 and "grid_x = 34" in text
-    big = jax.jit(lambda x: fm.fused_mlp(x, (fm.pack(p1), fm.pack(p2)), rows=64, block=256, interpret=False))
-    text = big.trace(jnp.zeros((530, 57))).lower(lowering_platforms=("cuda",)).as_text()
-    assert text.count("xla.gpu.triton") == 1 and "grid_x = 9" in text  # 544 / 64 programs, 256-wide blocks
+    return re.findall(r":(\d+) = stablehlo.custom_call @__gpu\$xla.gpu.triton.*?grid_x = (\d+)", text)
 
 
-def test_planner_on_the_fused_kernels_plans_as_xla_does():
+def test_lowers_to_one_triton_kernel_for_a_gpu():
+    """The paper's dynamics + reward networks lower, for CUDA, to one Triton call over 544 / 16 = 34
+    programs (every op in the kernel body has a Triton lowering). The scratch form writes its 6
+    hidden activations out beside the 2 outputs; the resident form only the outputs."""
+    assert _triton_calls(16, 64, "scratch") == [("8", "34")]
+    assert _triton_calls(64, 256, "scratch") == [("8", "9")]  # 544 / 64 programs, 256-wide blocks
+    assert _triton_calls(16, 128, "resident") == [("2", "34")]
+    assert _triton_calls(64, 256, "resident") == [("2", "9")]
+
+
+@pytest.mark.parametrize("form", fm.FORMS)
+def test_planner_on_the_fused_kernels_plans_as_xla_does(form):
     """``kernel='pallas'`` (dynamics + reward and the cloned policy as fused kernels in the search and
-    the final comparison) gives XLA's plan, returns and dreams, one robot and a vmapped pair."""
+    the final comparison) gives XLA's plan, returns and dreams, one robot and a vmapped pair, in
+    either form."""
     im = InternalModel(ModelConfig(variant="nlm", hidden=(64, 32)), 45, 12)
     params = jax.tree.map(lambda x: x + 0.05 * jnp.sign(x), im.init(jax.random.PRNGKey(0)))
     layout = ObsLayout()
@@ -113,8 +133,8 @@ def test_planner_on_the_fused_kernels_plans_as_xla_does():
     cfg = PlannerConfig(horizon=4, iterations=2, num_samples=40, num_policy_samples=6, num_elites=8)
     out = []
     for kernel in ("xla", "pallas"):
-        c = dataclasses.replace(cfg, kernel=kernel)
-        pl = Planner(model_fns(im, fused_rows=c.fused_rows), 12, c, cons, layout.set_command)
+        c = dataclasses.replace(cfg, kernel=kernel, kernel_form=form)
+        pl = Planner(model_fns(im, fused=c.fused_kernel), 12, c, cons, layout.set_command)
         st = jax.tree.map(lambda x: jnp.stack([x, x]), pl.init_state())
         obs = jnp.zeros((2, 45)).at[:, 8].set(-1.0).at[1, 0].set(0.3)
         keys = jax.random.split(jax.random.PRNGKey(2), 2)

@@ -92,6 +92,19 @@ def is_row_tile(rows: int) -> bool:
     return rows >= 16 and rows & (rows - 1) == 0
 
 
+FUSED_CHUNK = 64
+"""The fused MLP kernels' unit of padded widths and smallest matmul block side (`fused_mlp.CHUNK`)."""
+
+FUSED_FORMS = ("scratch", "resident")
+"""The fused MLP kernels' forms (`fused_mlp.FORMS`, ``planner.kernel_form``)."""
+
+
+def is_block(block: int) -> bool:
+    """A fused kernel's matmul block side (``fused_mlp(block=)``, ``planner.kernel_block``): a positive
+    multiple of `FUSED_CHUNK`."""
+    return block >= FUSED_CHUNK and block % FUSED_CHUNK == 0
+
+
 def require_range(name: str, lo_hi: tuple[float, float]) -> None:
     lo, hi = lo_hi
     require(math.isfinite(lo) and math.isfinite(hi) and lo <= hi, f"{name}: need a finite range lo <= hi, got {lo_hi}")
@@ -833,11 +846,21 @@ class PlannerConfig:
     """With ``kernel='pallas'``: rows per kernel program (a power of two >= 16). 16 spreads one robot's
     ~530 rows over ~34 programs (SMs); a larger tile reads the weights fewer times per row. On an H200
     (session 57) 16 was the faster for one robot and 64 for 256 robots (level with XLA in bfloat16 only)."""
+    kernel_form: str = "scratch"
+    """With ``kernel='pallas'``: the fused kernels' form, 'scratch' (hidden activations through a
+    per-tile scratch output) or 'resident' (held in the program: no scratch, unrolled blocks;
+    `piploco.fused_mlp`)."""
+    kernel_block: int = 64
+    """With ``kernel='pallas'``: the side of the kernels' matmul blocks (a multiple of 64; `fused_mlp`'s
+    ``block``)."""
 
     @property
-    def fused_rows(self) -> int | None:
-        """``kernel_rows`` with ``kernel='pallas'``, else None (what `deploy.model_fns` takes)."""
-        return self.kernel_rows if self.kernel == "pallas" else None
+    def fused_kernel(self) -> dict | None:
+        """With ``kernel='pallas'``, `fused_mlp`'s settings (rows, block, form: what `deploy.model_fns`
+        takes), else None."""
+        if self.kernel != "pallas":
+            return None
+        return {"rows": self.kernel_rows, "block": self.kernel_block, "form": self.kernel_form}
 
     def validate(self) -> None:
         require(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")
@@ -845,6 +868,11 @@ class PlannerConfig:
         require(
             is_row_tile(self.kernel_rows),
             f"planner.kernel_rows must be a power of two >= 16, got {self.kernel_rows}",
+        )
+        require(self.kernel_form in FUSED_FORMS, f"planner.kernel_form: one of {FUSED_FORMS}, not {self.kernel_form!r}")
+        require(
+            is_block(self.kernel_block),
+            f"planner.kernel_block must be a positive multiple of {FUSED_CHUNK}, got {self.kernel_block}",
         )
         require(self.act in ("plan", "policy"), f"planner.act: 'plan' or 'policy', not {self.act!r}")
         require(

@@ -51,28 +51,29 @@ def layout_of(policy: Policy) -> ObsLayout:
     return ObsLayout(policy.config.env.use_ang_vel)
 
 
-def dreamer_fns(policy: Policy, stacked_heads: bool = True, fused_rows: int | None = None) -> ModelFns:
+def dreamer_fns(policy: Policy, stacked_heads: bool = True, fused: dict | None = None) -> ModelFns:
     """The NLM Dreamer's (dynamics, reward, value, cloned policy), the very functions trained.
 
     ``stacked_heads``: the search runs dynamics and reward as one stacked network
     (`InternalModel.stack_heads`), fewer launches for one robot; False runs them one after the other,
     faster for fleets (one H200, 4096 robots: 3,103 against 2,551 plans/s; docs/benchmarks.md). Same plans.
-    ``fused_rows``: also the row-batched fused kernels (`InternalModel.pack_fused`, that many rows per
-    program) that ``PlannerConfig.kernel='pallas'`` runs.
+    ``fused``: also the row-batched fused kernels (`InternalModel.pack_fused`) that
+    ``PlannerConfig.kernel='pallas'`` runs, with these `fused_mlp` settings (`PlannerConfig.fused_kernel`:
+    rows, block, form).
     """
-    return model_fns(policy.im, stacked_heads, fused_rows)
+    return model_fns(policy.im, stacked_heads, fused)
 
 
-def model_fns(im, stacked_heads: bool = True, fused_rows: int | None = None) -> ModelFns:
+def model_fns(im, stacked_heads: bool = True, fused: dict | None = None) -> ModelFns:
     """`dreamer_fns` of an `InternalModel` (a run's, or a random one's for benchmarks)."""
     if im.cfg.variant != "nlm":
         raise ValueError(f"the planner plans over the NLM Dreamer; this run trained {im.cfg.variant!r}")
     fns = ModelFns(im.dynamics, im.reward, im.value, im.policy)
-    if fused_rows is not None:
+    if fused is not None:
         return fns._replace(
             prepare=im.pack_fused,
-            policy_rows=functools.partial(im.policy_rows, rows=fused_rows),
-            dynamics_reward_rows=functools.partial(im.dynamics_reward_rows, rows=fused_rows),
+            policy_rows=functools.partial(im.policy_rows, **fused),
+            dynamics_reward_rows=functools.partial(im.dynamics_reward_rows, **fused),
         )
     return fns._replace(prepare=im.stack_heads, dynamics_reward=im.dynamics_reward) if stacked_heads else fns
 
@@ -94,7 +95,7 @@ def make_planner(
     kw.setdefault("obs_size", policy.obs_size)
     kw.setdefault("guard", tilt(layout))
     kw.setdefault("limit_distance", joint_limit_distance(layout))
-    fused = None if config is None else config.fused_rows
+    fused = None if config is None else config.fused_kernel
     return Planner(dreamer_fns(policy, stacked_heads, fused), policy.action_size, config, constraints=constraints, **kw)
 
 

@@ -10,10 +10,20 @@ dynamics + reward networks (one kernel for both: they share the input) and the c
 kernel's blocks: every width to a multiple of `CHUNK` (64) or, below it, to a power of two >= 16 (the
 Triton matmul's smallest side). Padded input columns meet zero weight rows, padded hidden units are
 ELU(0) = 0, padded output columns are cut off, so the result is the MLP's exactly (up to the matmul's
-summation order). Each layer is a loop over ``block``-wide (default `CHUNK`) column blocks of its
-output, each a loop over the input's (one dot per layer in the compiled kernel, whose weight loads
-Triton pipelines); a layer's output for the tile goes to a scratch output in the weights' dtype (a
-few tens of KiB per program, cache-resident) that the next layer reads after a barrier.
+summation order). Two forms (`FORMS`, ``fused_mlp(form=)``):
+- 'scratch' (default): each layer is a loop over ``block``-wide (default `CHUNK`) column blocks of its
+  output, each a loop over the input's (one dot per layer in the compiled kernel, whose weight loads
+  Triton pipelines); a layer's output for the tile goes to a scratch output in the weights' dtype (a
+  few tens of KiB per program, but written out in full: for a fleet, as many bytes as XLA's
+  activations) that the next layer reads after a barrier.
+- 'resident': the hidden activations never leave the program: only the tile's input and outputs
+  touch memory, with no scratch and no barrier. The layers go in pairs: a loop over the first
+  layer's ``block``-wide output column blocks, each block's activation consumed at once by the second
+  layer (added into its accumulator, the one value the loop carries); an odd last layer is one dot.
+  The paper's [512, 256, 128] networks are two such loops each (4 dots in the compiled kernel per
+  network, where session 56's first kernel unrolled every 64 x 64 block into 100 dots for the pair
+  and took minutes to compile). A program holds its tile's input and one accumulator (for the paper's
+  networks, rows x 256 float32).
 
 On a GPU the kernel compiles through Triton; elsewhere (CPU) it runs in Pallas' interpreter, slowly:
 the CPU path exists to test it against the XLA MLP (tests/test_fused_mlp.py), not to plan with.
@@ -29,16 +39,14 @@ import jax.numpy as jnp
 from flax import struct
 from jax.experimental import pallas as pl
 
-from piploco.config import is_row_tile
+from piploco.config import FUSED_CHUNK, FUSED_FORMS, is_block, is_row_tile
 
-CHUNK = 64
+FORMS = FUSED_FORMS
+"""`fused_mlp`'s kernel forms (the module docstring)."""
+
+CHUNK = FUSED_CHUNK
 """The unit of the padded widths, and the default side of every matmul block (rows of a layer's
-input and columns of its output; `fused_mlp`'s ``block``)."""
-
-
-def is_block(block: int) -> bool:
-    """A matmul block side (``fused_mlp(block=)``): a positive multiple of `CHUNK`."""
-    return block >= CHUNK and block % CHUNK == 0
+input and columns of its output; `fused_mlp`'s ``block``, checked by `config.is_block`)."""
 
 
 def padded(n: int) -> int:
@@ -123,6 +131,49 @@ def _kernel(depths, block, barrier, x_ref, *refs):
             src = dst
 
 
+def _pair(h, wa_ref, ba_ref, wb_ref, bb_ref, block: int):
+    """Two layers, a and b, on a tile's input h [rows, k] without a's output leaving the program: a
+    loop over a's ``block``-wide output column blocks t_j = elu(h @ wa[:, j] + ba[j]), each added
+    into b's accumulator as t_j @ wb[j, :]. Returns b's pre-activation [rows, b's width], float32."""
+    width = wa_ref.shape[1]
+    nc = _chunk(width, block)
+    h = h.astype(wa_ref.dtype)
+
+    def column(j, acc):
+        cols = pl.ds(pl.multiple_of(j * nc, nc), nc)
+        t = _elu(jnp.dot(h, wa_ref[:, cols], preferred_element_type=jnp.float32) + ba_ref[:, cols])
+        w = wb_ref[cols, :]
+        return acc + jnp.dot(t.astype(w.dtype), w, preferred_element_type=jnp.float32)
+
+    init = jnp.zeros((h.shape[0], wb_ref.shape[1]), jnp.float32) + bb_ref[...]
+    return jax.lax.fori_loop(0, width // nc, column, init)
+
+
+def _resident_kernel(depths, block, x_ref, *refs):
+    """One tile of rows through every MLP, its hidden activations held in the program (the
+    'resident' form): layers in pairs (`_pair`: the first's output consumed block by block by the
+    second), an odd last layer as one dot. ``refs``: every MLP's (kernel, bias) refs, then their
+    outputs."""
+    n_w = 2 * sum(depths)
+    w_refs, o_refs = refs[:n_w], refs[n_w:]
+    at = 0
+    for depth, o_ref in zip(depths, o_refs):
+        layers = [w_refs[at + 2 * i : at + 2 * i + 2] for i in range(depth)]
+        at += 2 * depth
+        h, i = x_ref[...], 0
+        while i < depth:
+            if i + 1 < depth:
+                h = _pair(h, *layers[i], *layers[i + 1], block)
+                i += 2
+            else:
+                w_ref, b_ref = layers[i]
+                h = jnp.dot(h.astype(w_ref.dtype), w_ref[...], preferred_element_type=jnp.float32) + b_ref[...]
+                i += 1
+            if i < depth:
+                h = _elu(h)
+        o_ref[...] = h.astype(o_ref.dtype)
+
+
 def fused_mlp(
     x: jax.Array,
     mlps: tuple[Packed, ...],
@@ -131,6 +182,7 @@ def fused_mlp(
     num_warps: int | None = None,
     num_stages: int = 3,
     interpret: bool | None = None,
+    form: str = "scratch",
 ) -> tuple[jax.Array, ...]:
     """Every MLP in ``mlps`` (`pack`'s, same input width) on ``x`` [n, in] in one kernel: their outputs
     [n, out_i], in x's dtype. ``rows``: the tile of rows per program (a power of two >= 16); one
@@ -139,7 +191,10 @@ def fused_mlp(
     program as it grows, more registers and shared memory per dot).
     ``num_warps`` (default rows / 16 within 4..8) and ``num_stages`` (the weight-load pipeline's
     depth): Triton's, per program.
-    ``interpret``: Pallas' interpreter instead of Triton (default: off a GPU)."""
+    ``interpret``: Pallas' interpreter instead of Triton (default: off a GPU).
+    ``form``: 'scratch' or 'resident' (`FORMS`; the module docstring)."""
+    if form not in FORMS:
+        raise ValueError(f"fused_mlp form must be one of {FORMS}, got {form!r}")
     if not is_row_tile(rows):
         raise ValueError(f"fused_mlp rows must be a power of two >= 16, got {rows}")
     if not is_block(block):
@@ -153,7 +208,9 @@ def fused_mlp(
     n_p = -(-n // rows) * rows
     xp = jnp.pad(x, ((0, n_p - n), (0, shapes[0][0] - fin)))
     weights = [a for m in mlps for layer in m.layers for a in layer]
+    depths = tuple(len(m.layers) for m in mlps)
     # Hidden activations in the weights' dtype: the next layer casts its input to it anyway.
+    # ('resident': none, the kernel holds them.)
     hidden = [jax.ShapeDtypeStruct((n_p, k.shape[1]), k.dtype) for m in mlps for k, _ in m.layers[:-1]]
     full = lambda a: pl.BlockSpec(a.shape, lambda i: (0, 0))  # noqa: E731
     tile = lambda a: pl.BlockSpec((rows, a.shape[1]), lambda i: (i, 0))  # noqa: E731
@@ -166,9 +223,13 @@ def fused_mlp(
         warps = num_warps or max(4, min(8, rows // 16))
         kw["compiler_params"] = plt.CompilerParams(num_warps=warps, num_stages=num_stages)
         barrier = plt.debug_barrier
+    if form == "resident":
+        hidden, kernel = [], functools.partial(_resident_kernel, depths, block)
+    else:
+        kernel = functools.partial(_kernel, depths, block, barrier)
     outputs = [jax.ShapeDtypeStruct((n_p, s[-1]), x.dtype) for s in shapes]
     outs = pl.pallas_call(
-        functools.partial(_kernel, tuple(len(m.layers) for m in mlps), block, barrier),
+        kernel,
         out_shape=(*outputs, *hidden),
         grid=(n_p // rows,),
         in_specs=[tile(xp), *(full(a) for a in weights)],

@@ -190,7 +190,7 @@ class InternalModel:
     def dynamics_reward_rows(self, params, feat, action, rows: int = 16, **kernel) -> tuple[jax.Array, jax.Array]:
         """`dynamics` and `reward` of every row of feat [n, f] and action [n, A], through one fused
         kernel (`pack_fused`'s params; ``rows`` per program; ``kernel``: `fused_mlp.fused_mlp`'s
-        ``block`` / ``num_warps`` / ``num_stages``)."""
+        ``block`` / ``form`` / ``num_warps`` / ``num_stages``)."""
         d, r = fused_mlp.fused_mlp(jnp.concatenate([feat, action], -1), params["fused"]["dyn_rew"], rows, **kernel)
         return feat[:, : self.obs_size] + d, r[:, 0]
 
