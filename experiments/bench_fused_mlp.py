@@ -1,7 +1,7 @@
 """The fused MLP kernels alone against XLA: the planner's dreamed step, 60 dependent steps in a row.
 
     python experiments/bench_fused_mlp.py [--robots 1 256] [--tiles 16 32 64] [--blocks 64] [--warps 0]
-                                          [--forms scratch] [--dtypes float32 bfloat16] [--steps 60]
+                                          [--stages 0] [--forms scratch] [--dtypes float32 bfloat16] [--steps 60]
                                           [--repeats 20] [--out FILE]
 
 One dreamed step of one robot's planner runs the cloned policy ([512, 256, 128], o_t -> a_t) on its M_pi = 30
@@ -11,8 +11,8 @@ chain, ``--steps`` steps in one jitted `lax.scan` (vmapped over ``--robots``), w
 (`InternalModel.policy` and `dynamics_reward` on stacked heads, vmapped over the rows: the planner's default
 ``kernel='xla'``) against the fused kernels (`policy_rows`, `dynamics_reward_rows`: ``kernel='pallas'``) in
 each ``--forms`` form ('scratch', 'resident': `fused_mlp.FORMS`) at each ``--tiles`` rows per program,
-``--blocks`` matmul block side and ``--warps`` warps per program (0: `fused_mlp`'s default; the planner's
-kernel uses the default warps), and gives the largest
+``--blocks`` matmul block side, ``--warps`` warps and ``--stages`` pipeline stages per program (0:
+`fused_mlp`'s default; the planner's kernel uses the defaults), and gives the largest
 difference of the last step's state from XLA's. Random weights (the cost does not depend on them); warmed up
 twice; medians of ``--repeats`` calls, each ending in ``block_until_ready``; ``first_call_s``: the first
 call's wall time, compile included. A setting Triton cannot compile
@@ -60,6 +60,7 @@ def main() -> None:
     p.add_argument("--tiles", type=int, nargs="+", default=[16, 32, 64])
     p.add_argument("--blocks", type=int, nargs="+", default=[CHUNK], help=f"fused_mlp's block: multiples of {CHUNK}")
     p.add_argument("--warps", type=int, nargs="+", default=[0], help="num_warps per program; 0: the default")
+    p.add_argument("--stages", type=int, nargs="+", default=[0], help="num_stages per program; 0: the default")
     p.add_argument("--forms", nargs="+", default=["scratch"], choices=FORMS, help="fused_mlp's kernel forms")
     p.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"], choices=["float32", "bfloat16"])
     p.add_argument("--steps", type=int, default=60)
@@ -68,8 +69,8 @@ def main() -> None:
     args = p.parse_args()
     if not all(map(is_row_tile, args.tiles)) or min(args.robots) < 1 or args.steps < 1:
         p.error("--tiles must be powers of two >= 16, --robots and --steps positive")
-    if not all(map(is_block, args.blocks)) or any(w < 0 for w in args.warps):
-        p.error(f"--blocks must be multiples of {CHUNK}, --warps >= 0")
+    if not all(map(is_block, args.blocks)) or min(args.warps) < 0 or min(args.stages) < 0:
+        p.error(f"--blocks must be multiples of {CHUNK}, --warps and --stages >= 0")
     im = InternalModel(ModelConfig(variant="nlm", hidden=(512, 256, 128)), OBS, ACT)
     params = im.init(jax.random.PRNGKey(0))
     dev = jax.devices()[0]
@@ -92,12 +93,16 @@ def main() -> None:
                     "tile": None,
                     "block": None,
                     "warps": None,
+                    "stages": None,
                     "median_ms": 1e3 * t,
                     "max_abs_diff_vs_xla": 0.0,
                 }
             ]
-            for form, tile, block, warps in itertools.product(args.forms, args.tiles, args.blocks, args.warps):
+            grid = itertools.product(args.forms, args.tiles, args.blocks, args.warps, args.stages)
+            for form, tile, block, warps, stages in grid:
                 kw = {"rows": tile, "block": block, "num_warps": warps or None, "form": form}
+                if stages:
+                    kw["num_stages"] = stages
                 fused = chain(
                     lambda p, x, kw=kw: im.policy_rows(p, x, **kw),
                     lambda p, x, y, kw=kw: im.dynamics_reward_rows(p, x, y, **kw),
@@ -105,6 +110,7 @@ def main() -> None:
                 )
                 g = jax.jit(jax.vmap(fused, in_axes=(None, 0, 0)))
                 row = {"kernel": "pallas", "form": form, "tile": tile, "block": block, "warps": warps or None}
+                row["stages"] = stages or None
                 try:
                     start = time.perf_counter()
                     err = float(jnp.max(jnp.abs(g(packed, o, a) - ref)))  # the compile, then one call
@@ -122,7 +128,7 @@ def main() -> None:
             if args.out:
                 with open(args.out, "w") as fh:
                     json.dump(out, fh, indent=2)
-    cols = {"dtype": 9, "robots": 6, "kernel": 7, "form": 8, "tile": 5, "block": 5, "warps": 5}
+    cols = {"dtype": 9, "robots": 6, "kernel": 7, "form": 8, "tile": 5, "block": 5, "warps": 5, "stages": 6}
     print("\n" + " ".join(f"{k:>{w}}" for k, w in (*cols.items(), ("ms", 9), ("us/step", 9), ("max diff", 9))))
     for r in out["rows"]:
         head = " ".join(f"{r[k] or '':>{w}}" for k, w in cols.items())

@@ -112,6 +112,11 @@ def matmul_rate(precision: str, n: int = 8192) -> float:
     return 2 * n**3 / float(np.median(t))
 
 
+FUSED_TRITON: dict = {}
+"""`fused_mlp`'s num_warps / num_stages for the fused rows (``--fused-warps`` / ``--fused-stages``: Triton's
+knobs, not PlannerConfig fields; empty: fused_mlp's defaults)."""
+
+
 def make(cfg: PlannerConfig, hidden=(512, 256, 128), heads: str = "stacked"):
     """The planner over a random NLM Dreamer; ``heads`` 'stacked': the dynamics and reward networks
     in one batched matmul per layer (`InternalModel.dynamics_reward`, what `deploy.dreamer_fns`
@@ -121,7 +126,8 @@ def make(cfg: PlannerConfig, hidden=(512, 256, 128), heads: str = "stacked"):
     params = im.init(jax.random.PRNGKey(0))
     layout = ObsLayout()
     cons = [joint_position_limits(layout), roll_pitch_bounds(layout), command_bounds([-2, -2, -1], [2, 2, 1])]
-    fns = model_fns(im, heads == "stacked", cfg.fused_kernel)
+    fused = cfg.fused_kernel
+    fns = model_fns(im, heads == "stacked", None if fused is None else fused | FUSED_TRITON)
     planner = Planner(fns, ACT, cfg, cons, layout.set_command)
     sizes = {
         "dynamics": (OBS + ACT, *hidden, OBS),
@@ -178,6 +184,7 @@ def bench(cfg: PlannerConfig, batch: int, precision: str, repeats: int, peak: fl
         "kernel_rows": cfg.kernel_rows,
         "kernel_form": cfg.kernel_form,
         "kernel_block": cfg.kernel_block,
+        "kernel_triton": FUSED_TRITON if cfg.kernel == "pallas" else None,
         "median_ms": 1e3 * med,
         "p99_ms": 1e3 * float(np.percentile(t, 99)),
         "plans_per_s": batch / med,
@@ -320,7 +327,10 @@ def main() -> None:
         p.error(f"--fused-rows must be powers of two >= 16, got {args.fused_rows}")
     if not is_block(args.fused_block):
         p.error(f"--fused-block must be a positive multiple of {FUSED_CHUNK}, got {args.fused_block}")
+    if args.fused_warps < 0 or args.fused_stages < 0:
+        p.error("--fused-warps and --fused-stages must be >= 0")
     fused_kw = {"kernel_form": args.fused_form, "kernel_block": args.fused_block}
+    FUSED_TRITON.update({k: v for k, v in (("num_warps", args.fused_warps), ("num_stages", args.fused_stages)) if v})
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     base = PlannerConfig()

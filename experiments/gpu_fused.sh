@@ -7,7 +7,8 @@
 #     beside XLA's in the same process: batch 1 at default precision (the 1-robot float32 chain's
 #     best), batch 1024 in bfloat16 and at default precision (the 256-robot chains' best in each dtype),
 #     each with the fused plan's first actions against XLA's (max |difference|, 64 robots, same keys).
-# FUSED_ARGS / FUSED_T and PLANNER_T (each planner process's limit) change them.
+# FUSED_ARGS / FUSED_T, PLANNERS (a subset of "batch1 fleet_bf16 fleet") and PLANNER_T (each planner
+# process's limit) change them.
 # Usage (device machine): bash experiments/gpu_fused.sh
 TAG=fused; source experiments/gpu_common.sh
 # grep -w: the fused benchmark's rows have a "warps" column, which the other scripts' `grep -v -i warp` would drop.
@@ -25,7 +26,8 @@ rows = [r for r in rows if r["kernel"] == "pallas" and r.get("median_ms") and r[
         and r["robots"] == int(sys.argv[3])]
 if rows:
     r = min(rows, key=lambda r: r["median_ms"])
-    print(f"--fused-rows {r['tile']} --fused-form {r['form']} --fused-block {r['block']}")
+    print(f"--fused-rows {r['tile']} --fused-form {r['form']} --fused-block {r['block']} "
+          f"--fused-warps {r.get('warps') or 0} --fused-stages {r.get('stages') or 0}")
 PY
 }
 run_planner() {  # NAME BATCH PRECISION DTYPE ROBOTS
@@ -36,6 +38,9 @@ run_planner() {  # NAME BATCH PRECISION DTYPE ROBOTS
     2>&1 | grep -v -i warp > "$OUT/bench_planner_$1.log"
   tail -4 "$OUT/bench_planner_$1.log"; pack
 }
-run_planner batch1 1 default float32 1
-run_planner fleet_bf16 1024 bfloat16 bfloat16 256
-run_planner fleet 1024 default float32 256
+# PLANNERS: which of the three to run (default all).
+for p in ${PLANNERS:-batch1 fleet_bf16 fleet}; do case $p in
+  batch1) run_planner batch1 1 default float32 1 ;;
+  fleet_bf16) run_planner fleet_bf16 1024 bfloat16 bfloat16 256 ;;
+  fleet) run_planner fleet 1024 default float32 256 ;;
+esac; done
