@@ -300,6 +300,12 @@ def main() -> None:
         "--fused-form", default=PlannerConfig.kernel_form, choices=FUSED_FORMS, help="kernel_form of the fused rows"
     )
     p.add_argument("--fused-block", type=int, default=PlannerConfig.kernel_block, help="kernel_block of the fused rows")
+    p.add_argument(
+        "--fused-warps", type=int, default=0, help="fused_mlp's num_warps for the fused rows (0: its default)"
+    )
+    p.add_argument(
+        "--fused-stages", type=int, default=0, help="fused_mlp's num_stages for the fused rows (0: its default)"
+    )
     p.add_argument("--fused-unroll", action="store_true", help="also time kernel='pallas' unrolled at batch 1")
     p.add_argument(
         "--max-fleet", action="store_true", help="find and time the largest batch that fits (first precision)"

@@ -15,7 +15,8 @@
 # off (extreme and step-down), plans applied only when feasible (extreme and step-down), the model-error gate
 # off (extreme and step-down), a stronger action prior, a tighter roll/pitch bound, a fallback margin,
 # the paper's shift warm start, the ramp with the planner's networks in bfloat16
-# (--planner-dtype bfloat16), the same through the fused kernel (--planner-kernel pallas), the ramp
+# (--planner-dtype bfloat16), the same through the fused kernel (--planner-kernel pallas; _resident: its
+# resident form at 64 rows a program, the fleet's fastest), the ramp
 # with the search varying only the calves, only the rear right calf (the one joint near a limit under
 # the policy), or thighs and calves (--searched-joints), or, per call, the
 # joints the policy plan's dream brings within 0.1 rad of a limit (--search-near-limit 0.1), and that
@@ -72,6 +73,7 @@ if [ "$VARIANTS" != 0 ]; then
            "extreme_shift --warm-start shift" \
            "extreme_ramp_2_bf16 --command-ramp 2 --planner-dtype bfloat16" \
            "extreme_ramp_2_bf16_fused --command-ramp 2 --planner-dtype bfloat16 --planner-kernel pallas" \
+           "extreme_ramp_2_bf16_resident --command-ramp 2 --planner-dtype bfloat16 --planner-kernel pallas --planner-kernel-form resident --planner-rows 64" \
            "extreme_ramp_2_search_calf --command-ramp 2 --searched-joints calf" \
            "extreme_ramp_2_search_RR_calf --command-ramp 2 --searched-joints RR_calf_joint" \
            "extreme_ramp_2_search_thigh_calf --command-ramp 2 --searched-joints thigh calf" \

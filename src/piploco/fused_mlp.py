@@ -180,7 +180,7 @@ def fused_mlp(
     rows: int = 16,
     block: int = CHUNK,
     num_warps: int | None = None,
-    num_stages: int = 3,
+    num_stages: int | None = None,
     interpret: bool | None = None,
     form: str = "scratch",
 ) -> tuple[jax.Array, ...]:
@@ -190,7 +190,8 @@ def fused_mlp(
     the side of the matmul blocks each layer loops over (a multiple of `CHUNK`; fewer, larger dots per
     program as it grows, more registers and shared memory per dot).
     ``num_warps`` (default rows / 16 within 4..8) and ``num_stages`` (the weight-load pipeline's
-    depth): Triton's, per program.
+    depth; default 3 for 'scratch', 2 for 'resident', whose 256-robot bfloat16 chain took 465 us a step
+    at 2 against 639 at 3 and 667 at 1 on an H200, session 69): Triton's, per program.
     ``interpret``: Pallas' interpreter instead of Triton (default: off a GPU).
     ``form``: 'scratch' or 'resident' (`FORMS`; the module docstring)."""
     if form not in FORMS:
@@ -221,7 +222,8 @@ def fused_mlp(
         from jax.experimental.pallas import triton as plt
 
         warps = num_warps or max(4, min(8, rows // 16))
-        kw["compiler_params"] = plt.CompilerParams(num_warps=warps, num_stages=num_stages)
+        stages = num_stages or (2 if form == "resident" else 3)
+        kw["compiler_params"] = plt.CompilerParams(num_warps=warps, num_stages=stages)
         barrier = plt.debug_barrier
     if form == "resident":
         hidden, kernel = [], functools.partial(_resident_kernel, depths, block)
