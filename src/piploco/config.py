@@ -840,8 +840,10 @@ class PlannerConfig:
     """How the dreams' networks run: 'xla' (default: XLA's matmul and elementwise kernels per layer) or
     'pallas': the cloned policy and the dynamics + reward networks as one fused Pallas kernel each per
     dreamed step (`piploco.fused_mlp`; Triton on a GPU, its slow interpreter elsewhere). Same plans up
-    to the matmuls' summation order, but slower than 'xla' on an H200 (session 57: 6.8 against 4.0 ms
-    per plan at batch 1, 598 against 408 ms at 1024; docs/benchmarks.md, "Planner")."""
+    to the matmuls' summation order. On an H200 it is slower than 'xla' for one robot and in float32
+    (session 69: 7.2 against 4.3 ms per plan at batch 1), and faster for a bfloat16 fleet in the
+    resident form (``kernel_form``; session 69: 166 against 207 ms at batch 1024, 64 rows a program;
+    docs/benchmarks.md, "Planner")."""
     kernel_rows: int = 16
     """With ``kernel='pallas'``: rows per kernel program (a power of two >= 16). 16 spreads one robot's
     ~530 rows over ~34 programs (SMs); a larger tile reads the weights fewer times per row. On an H200
