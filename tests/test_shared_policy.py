@@ -242,7 +242,7 @@ def test_gpu_planner_script_asks_only_for_runs_the_experiment_script_accepts(tmp
     it would make on the GPU parses, passes the script's own checks, and writes under a name of its own."""
     done, calls = stubbed_gpu_script(tmp_path, "gpu_planner.sh", {"VSEED": "1"})
     assert done.returncode == 0, done.stderr[-1500:]
-    assert len(calls) == 3 + 36  # three experiments, every variant
+    assert len(calls) == 3 + 37  # three experiments, every variant
     checked_tags(calls)
     assert all(a[a.index("--seed") + 1] == "1" for a in calls[3:])
 
