@@ -850,7 +850,7 @@ class PlannerConfig:
     (session 57) 16 was the faster for one robot and 64 for 256 robots (level with XLA in bfloat16 only)."""
     kernel_form: str = "scratch"
     """With ``kernel='pallas'``: the fused kernels' form, 'scratch' (hidden activations through a
-    per-tile scratch output) or 'resident' (held in the program: no scratch, unrolled blocks;
+    per-tile scratch output) or 'resident' (held in the program, the layers in pairs: no scratch;
     `piploco.fused_mlp`)."""
     kernel_block: int = 64
     """With ``kernel='pallas'``: the side of the kernels' matmul blocks (a multiple of 64; `fused_mlp`'s

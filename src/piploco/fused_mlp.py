@@ -191,7 +191,7 @@ def fused_mlp(
     program as it grows, more registers and shared memory per dot).
     ``num_warps`` (default rows / 16 within 4..8) and ``num_stages`` (the weight-load pipeline's
     depth; default 3 for 'scratch', 2 for 'resident', whose 256-robot bfloat16 chain took 465 us a step
-    at 2 against 639 at 3 and 667 at 1 on an H200, session 69): Triton's, per program.
+    at 2 against 667 at 1 in one run and 639 at 3 in another on an H200, session 69): Triton's, per program.
     ``interpret``: Pallas' interpreter instead of Triton (default: off a GPU).
     ``form``: 'scratch' or 'resident' (`FORMS`; the module docstring)."""
     if form not in FORMS:
