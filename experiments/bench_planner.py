@@ -2,7 +2,8 @@
 
     python experiments/bench_planner.py [--batches 1 64 256 1024 4096] [--precision default highest bfloat16]
                                         [--other-batches 1 4096] [--sweep] [--unroll] [--repeats 30]
-                                        [--max-fleet [--fleet-memory-gib G] [--fleet-step 256] [--fleet-headroom 0.03]]
+                                        [--max-fleet [--fleet-memory-gib G] [--fleet-step 256] [--fleet-headroom 0.03]
+                                         [--fleet-fused]]
                                         [--fused-batches 1 4096 [--fused-rows 16 64] [--fused-form resident]
                                          [--fused-block 128]] [--out FILE]
 
@@ -18,10 +19,11 @@ library calls, loops) in the compiled program: the profile behind the batch-1 la
 ``--max-fleet`` finds the largest batch that fits in the device memory free at that point (XLA's
 compiled footprint, arguments + outputs + temporaries, is linear in the batch: two probes give the
 line, a third compile checks the batch it predicts) and times it; on a CPU, ``--fleet-memory-gib``
-gives the memory to fit. ``--fused-batches`` times ``PlannerConfig(kernel='pallas')`` (the policy and
-the dynamics + reward networks as one fused Pallas kernel each per dreamed step, `piploco.fused_mlp`)
-at each ``--fused-rows`` tile (in ``--fused-form``, at ``--fused-block``: PlannerConfig's kernel_form
-and kernel_block), and first checks its first actions against XLA's at each precision.
+gives the memory to fit; ``--fleet-fused`` fits it with the fused kernels (below) instead of XLA's.
+``--fused-batches`` times ``PlannerConfig(kernel='pallas')`` (the policy and the dynamics + reward
+networks as one fused Pallas kernel each per dreamed step, `piploco.fused_mlp`) at each ``--fused-rows``
+tile (in ``--fused-form``, at ``--fused-block``: PlannerConfig's kernel_form and kernel_block), and first
+checks its first actions against XLA's at each precision.
 """
 
 from __future__ import annotations
@@ -315,6 +317,11 @@ def main() -> None:
     )
     p.add_argument("--fleet-step", type=int, default=256, help="the largest fleet is a multiple of this")
     p.add_argument(
+        "--fleet-fused",
+        action="store_true",
+        help="fit and time the largest fleet with kernel='pallas' (first --fused-rows, --fused-form, --fused-block)",
+    )
+    p.add_argument(
         "--fleet-headroom",
         type=float,
         default=0.03,
@@ -398,10 +405,13 @@ def main() -> None:
         else:  # what this process has not taken yet, under the allocator's limit
             stats = dev.memory_stats()
             free = stats["bytes_limit"] - stats["bytes_in_use"]
-        fleet = largest_fleet(base, prec, free * (1 - args.fleet_headroom), args.fleet_step)
-        print("largest fleet: " + json.dumps(fleet), flush=True)
+        # --fleet-fused: the fleet on the fused kernels (first --fused-rows, --fused-form / --fused-block).
+        fcfg = dataclasses.replace(base, kernel="pallas", kernel_rows=args.fused_rows[0], **fused_kw)
+        fcfg = fcfg if args.fleet_fused else base
+        fleet = largest_fleet(fcfg, prec, free * (1 - args.fleet_headroom), args.fleet_step)
+        print("largest fleet: " + json.dumps(fleet | {"kernel": fcfg.kernel}), flush=True)
         save()
-        row = time_fleet(base, fleet, prec, min(args.repeats, 5), peaks[prec], args.fleet_step)
+        row = time_fleet(fcfg, fleet, prec, min(args.repeats, 5), peaks[prec], args.fleet_step)
         fleet.update(timed_batch=row["batch"], out_of_memory_at=row["out_of_memory_at"])
         add(row)
     if args.sweep:

@@ -7,8 +7,8 @@
 #     beside XLA's in the same process: batch 1 at default precision (the 1-robot float32 chain's
 #     best), batch 1024 in bfloat16 and at default precision (the 256-robot chains' best in each dtype),
 #     each with the fused plan's first actions against XLA's (max |difference|, 64 robots, same keys).
-# FUSED_ARGS / FUSED_T, PLANNERS (a subset of "batch1 fleet_bf16 fleet") and PLANNER_T (each planner
-# process's limit) change them.
+# FUSED_ARGS / FUSED_T, PLANNERS (any of "batch1 fleet_bf16 fleet fleet_max_bf16", below) and PLANNER_T
+# (each planner process's limit) change them.
 # Usage (device machine): bash experiments/gpu_fused.sh
 TAG=fused; source experiments/gpu_common.sh
 # grep -w: the fused benchmark's rows have a "warps" column, which the other scripts' `grep -v -i warp` would drop.
@@ -30,17 +30,20 @@ if rows:
           f"--fused-warps {r.get('warps') or 0} --fused-stages {r.get('stages') or 0}")
 PY
 }
-run_planner() {  # NAME BATCH PRECISION DTYPE ROBOTS
+run_planner() {  # NAME BATCH PRECISION DTYPE ROBOTS [MORE bench_planner ARGS]
   local f; f=$(best "$4" "$5"); [ -z "$f" ] && { echo "== $1: no fused $4 row at $5 robots"; return; }
-  echo "== $1: batch $2, $3, $f"
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 timeout ${PLANNER_T:-110} python3 experiments/bench_planner.py --batches "$2" \
-    --precision "$3" --fused-batches "$2" $f --no-precision-error --repeats 20 --out "$OUT/bench_planner_$1.json" \
-    2>&1 | grep -v -i warp > "$OUT/bench_planner_$1.log"
-  tail -4 "$OUT/bench_planner_$1.log"; pack
+  local name=$1 batch=$2 prec=$3; shift 5
+  echo "== $name: batch $batch, $prec, $f $*"
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 timeout ${PLANNER_T:-110} python3 experiments/bench_planner.py --batches "$batch" \
+    --precision "$prec" --fused-batches "$batch" $f --no-precision-error --repeats 20 "$@" \
+    --out "$OUT/bench_planner_$name.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner_$name.log"
+  tail -5 "$OUT/bench_planner_$name.log"; pack
 }
-# PLANNERS: which of the three to run (default all).
+# PLANNERS: which to run (default the first three). fleet_max_bf16 (not by default: minutes): the largest
+# bfloat16 fleet on the fused kernels that fits the card (--max-fleet --fleet-fused), timed.
 for p in ${PLANNERS:-batch1 fleet_bf16 fleet}; do case $p in
   batch1) run_planner batch1 1 default float32 1 ;;
   fleet_bf16) run_planner fleet_bf16 1024 bfloat16 bfloat16 256 ;;
   fleet) run_planner fleet 1024 default float32 256 ;;
+  fleet_max_bf16) run_planner fleet_max_bf16 1024 bfloat16 bfloat16 256 --max-fleet --fleet-fused ;;
 esac; done
