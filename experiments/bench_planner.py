@@ -264,11 +264,10 @@ def precision_error(cfg: PlannerConfig, precision: str, batch: int = 64) -> floa
     return float(jnp.max(jnp.abs(ref - first_actions(*_setting(cfg, precision), batch))))
 
 
-def kernel_error(cfg: PlannerConfig, precision: str, fused: dict, batch: int = 64) -> float:
-    """Max |first action| difference between the fused-kernel (``kernel='pallas'`` with ``fused``'s
-    PlannerConfig fields) and XLA plans at ``precision``, same keys."""
-    cfg, matmul = _setting(cfg, precision)
-    fused = dataclasses.replace(cfg, kernel="pallas", **fused)
+def kernel_error(cfg: PlannerConfig, fused: PlannerConfig, precision: str, batch: int = 64) -> float:
+    """Max |first action| difference between the fused-kernel planner ``fused`` (``kernel='pallas'``) and
+    the XLA planner ``cfg`` at ``precision``, same keys."""
+    (cfg, matmul), (fused, _) = _setting(cfg, precision), _setting(fused, precision)
     return float(jnp.max(jnp.abs(first_actions(cfg, matmul, batch) - first_actions(fused, matmul, batch))))
 
 
@@ -342,11 +341,18 @@ def main() -> None:
         p.error(f"--fused-block must be a positive multiple of {FUSED_CHUNK}, got {args.fused_block}")
     if args.fused_warps < 0 or args.fused_stages < 0:
         p.error("--fused-warps and --fused-stages must be >= 0")
-    fused_kw = {"kernel_form": args.fused_form, "kernel_block": args.fused_block}
     FUSED_TRITON.update({k: v for k, v in (("num_warps", args.fused_warps), ("num_stages", args.fused_stages)) if v})
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     base = PlannerConfig()
+    # The fused rows' planners, one per --fused-rows tile (the first one also for the error, the unrolled
+    # row and --fleet-fused).
+    fused_cfgs = [
+        dataclasses.replace(
+            base, kernel="pallas", kernel_rows=t, kernel_form=args.fused_form, kernel_block=args.fused_block
+        )
+        for t in args.fused_rows
+    ]
     peaks = {prec: matmul_rate(prec, 8192 if jax.default_backend() == "gpu" else 2048) for prec in args.precision}
     print("measured matmul TFLOP/s: " + ", ".join(f"{k} {v / 1e12:.1f}" for k, v in peaks.items()), flush=True)
     errors = {}
@@ -354,7 +360,7 @@ def main() -> None:
         errors = {prec: precision_error(base, prec) for prec in args.precision if prec != "highest"}
     if args.fused_batches or args.fused_unroll:  # the fused kernels against XLA's, same precision and keys
         for prec in args.precision:
-            errors[f"pallas_vs_xla_{prec}"] = kernel_error(base, prec, {"kernel_rows": args.fused_rows[0], **fused_kw})
+            errors[f"pallas_vs_xla_{prec}"] = kernel_error(base, fused_cfgs[0], prec)
     if errors:
         print("max |first action - reference plan|: " + ", ".join(f"{k} {v:.2e}" for k, v in errors.items()))
     rows, fleet = [], None
@@ -391,12 +397,11 @@ def main() -> None:
     for b in args.separate_heads_batches:
         add(bench(base, b, args.precision[0], args.repeats, peaks[args.precision[0]], heads="separate"))
     for prec in args.precision:
-        for tile in args.fused_rows:
-            fused = dataclasses.replace(base, kernel="pallas", kernel_rows=tile, **fused_kw)
+        for fused in fused_cfgs:
             for b in args.fused_batches:
                 add(bench(fused, b, prec, args.repeats, peaks[prec]))
     if args.fused_unroll:
-        fused = dataclasses.replace(base, kernel="pallas", kernel_rows=args.fused_rows[0], unroll=True, **fused_kw)
+        fused = dataclasses.replace(fused_cfgs[0], unroll=True)
         add(bench(fused, 1, args.precision[0], args.repeats, peaks[args.precision[0]]))
     if args.max_fleet:
         prec = args.precision[0]
@@ -405,9 +410,7 @@ def main() -> None:
         else:  # what this process has not taken yet, under the allocator's limit
             stats = dev.memory_stats()
             free = stats["bytes_limit"] - stats["bytes_in_use"]
-        # --fleet-fused: the fleet on the fused kernels (first --fused-rows, --fused-form / --fused-block).
-        fcfg = dataclasses.replace(base, kernel="pallas", kernel_rows=args.fused_rows[0], **fused_kw)
-        fcfg = fcfg if args.fleet_fused else base
+        fcfg = fused_cfgs[0] if args.fleet_fused else base
         fleet = largest_fleet(fcfg, prec, free * (1 - args.fleet_headroom), args.fleet_step)
         print("largest fleet: " + json.dumps(fleet | {"kernel": fcfg.kernel}), flush=True)
         save()

@@ -106,6 +106,18 @@ def test_the_swap_lasts_only_while_patched_also_after_an_error():
             np.testing.assert_allclose(jsl.cho_factor(a)[0], orig[0](a)[0], atol=1e-6)
             raise RuntimeError("inside")
     assert (jsl.cho_factor, jsl.cho_solve) == orig
+    # Nested: no form, or 'xla', puts jax.scipy's own back for its block, and an inner patched keeps the
+    # nearest outer impl ('xla' too).
+    with sl.patched(impl="ops"):
+        with sl.patched(None):
+            assert (jsl.cho_factor, jsl.cho_solve) == orig
+            with sl.patched("rows"):
+                assert jsl.cho_factor is not orig[0], "the outer 'ops' kept"
+        with sl.patched("rows", impl="xla"):
+            with sl.patched("rows"):
+                assert (jsl.cho_factor, jsl.cho_solve) == orig
+        assert jsl.cho_factor is not orig[0]
+    assert (jsl.cho_factor, jsl.cho_solve) == orig
 
 
 def test_mjx_steps_on_the_kernels_as_on_xlas_routines(nominal):

@@ -329,15 +329,17 @@ def _supported(a: jax.Array) -> bool:
     return a.ndim >= 2 and a.shape[-1] == a.shape[-2] and 1 <= a.shape[-1] <= MAX_N and a.dtype == jnp.float32
 
 
+_JSL = jsl.cho_factor, jsl.cho_solve
+"""jax.scipy's own routines, bound at import: the fallbacks and what `patched`'s 'xla' puts back."""
+
+
 def _checked_form(form: str) -> str:
     if form not in FORMS:
         raise ValueError(f"small_linalg form must be one of {FORMS}, got {form!r}")
     return form
 
 
-def cho_factor(
-    a, lower=False, overwrite_a=False, check_finite=True, *, impl=None, form="unrolled", _xla=jsl.cho_factor
-):
+def cho_factor(a, lower=False, overwrite_a=False, check_finite=True, *, impl=None, form="unrolled", _xla=_JSL[0]):
     """``jax.scipy.linalg.cho_factor`` for float32 matrices up to `MAX_N` on a side, upper factor (MJX's
     use), by the textbook algorithm (``impl``: one of `IMPLS`, default `default_impl`; ``form``: the
     kernels', one of `FORMS`); anything else goes to jax.scipy's own."""
@@ -349,7 +351,7 @@ def cho_factor(
     return _batched("factor", form, impl == "interpret", *PROGRAM[form])(a), False
 
 
-def cho_solve(c_and_lower, b, overwrite_b=False, check_finite=True, *, impl=None, form="unrolled", _xla=jsl.cho_solve):
+def cho_solve(c_and_lower, b, overwrite_b=False, check_finite=True, *, impl=None, form="unrolled", _xla=_JSL[1]):
     """``jax.scipy.linalg.cho_solve`` for `cho_factor`'s upper factor and one right-hand-side vector
     per matrix, by the textbook algorithm (``impl``, ``form``: as `cho_factor`'s); anything else goes to
     jax.scipy's own."""
@@ -362,7 +364,7 @@ def cho_solve(c_and_lower, b, overwrite_b=False, check_finite=True, *, impl=None
     return _batched("solve", form, impl == "interpret", *PROGRAM[form])(c, b)
 
 
-_OPEN: list[str | None] = []
+_OPEN: list[str] = []
 """The ``impl`` of each `patched` now open, outermost first."""
 
 
@@ -372,24 +374,22 @@ def patched(form: str | None = "unrolled", impl: str | None = None):
     of `FORMS`; None leaves jax.scipy's in place): wrap the tracing of MJX's step in it (the env passes
     `kernel_form` of its ``EnvConfig.cholesky``). ``impl``: one of `IMPLS` (default `default_impl`); an inner
     `patched` that leaves it None keeps the outer one's, so that ``with patched(impl='triton')`` around
-    an env's step (whose physics opens its own) lowers the GPU kernels from any machine. Restores
-    jax.scipy's on exit, also after an error."""
+    an env's step (whose physics opens its own) lowers the GPU kernels from any machine. ``form`` None
+    or ``impl`` 'xla' put jax.scipy's own in place for the block, also inside an outer `patched`.
+    Restores the routines found on entry on exit, also after an error."""
     if impl is not None and impl not in IMPLS:
         raise ValueError(f"small_linalg impl must be one of {IMPLS}, got {impl!r}")
-    if form is None:
-        yield
-        return
-    _checked_form(form)
+    if form is not None:
+        _checked_form(form)
     if impl is None:
         impl = _OPEN[-1] if _OPEN else default_impl()
-    if impl == "xla":  # jax.scipy's own stay
-        yield
-        return
     orig = jsl.cho_factor, jsl.cho_solve
-    # (their fallbacks, the ``_xla`` defaults, are jax.scipy's own, bound when this module was imported)
-    jsl.cho_factor = functools.partial(cho_factor, impl=impl, form=form)
-    jsl.cho_solve = functools.partial(cho_solve, impl=impl, form=form)
-    _OPEN.append(impl)
+    if form is None or impl == "xla":  # jax.scipy's own, also inside an outer patched that swapped them
+        jsl.cho_factor, jsl.cho_solve = _JSL
+    else:
+        jsl.cho_factor = functools.partial(cho_factor, impl=impl, form=form)
+        jsl.cho_solve = functools.partial(cho_solve, impl=impl, form=form)
+    _OPEN.append(impl)  # also where nothing was swapped in: an inner patched keeps it
     try:
         yield
     finally:
