@@ -102,6 +102,25 @@ def test_bad_inputs_are_refused():
         PlannerConfig(kernel="pallas", kernel_rows=8).validate()
 
 
+def test_the_fleet_preset_is_bfloat16_on_the_resident_kernels_on_a_gpu_only():
+    """`PlannerConfig.fleet`: the measured fastest fleet setting on a GPU, the default planner elsewhere
+    (off a GPU the kernels run in the interpreter), overrides on top, checked like any config."""
+    gpu = PlannerConfig.fleet(horizon=5)
+    assert (gpu.compute_dtype, gpu.kernel, gpu.kernel_form, gpu.kernel_rows, gpu.kernel_block) == (
+        "bfloat16",
+        "pallas",
+        "resident",
+        64,
+        64,
+    )
+    assert gpu.horizon == 5 and gpu.fused_kernel == {"rows": 64, "block": 64, "form": "resident"}
+    assert PlannerConfig.fleet("cpu", horizon=5) == PlannerConfig(horizon=5)
+    with pytest.raises(ConfigError, match="backend 'gpu', 'cpu' or 'tpu', not 'cuda'"):
+        PlannerConfig.fleet("cuda")
+    with pytest.raises(ConfigError, match="kernel_rows must be a power of two >= 16, got 24"):
+        PlannerConfig.fleet(kernel_rows=24)
+
+
 def _triton_calls(rows: int, block: int, form: str) -> list[tuple[str, str]]:
     """The paper's [512, 256, 128] dynamics + reward pair on 530 rows, lowered for CUDA: each Triton
     call's (result count, grid_x)."""

@@ -105,6 +105,18 @@ def is_block(block: int) -> bool:
     return block >= FUSED_CHUNK and block % FUSED_CHUNK == 0
 
 
+FLEET_GPU = {
+    "compute_dtype": "bfloat16",
+    "kernel": "pallas",
+    "kernel_form": "resident",
+    "kernel_rows": 64,
+    "kernel_block": 64,
+}
+"""`PlannerConfig.fleet`'s fields on a GPU: the fastest fleet planner measured (one H200, session 70:
+the resident kernels at 64 rows and 64-wide blocks, 4 warps and 2 stages, against 128 rows, 128-wide
+blocks and 8 warps; docs/benchmarks.md, "Planner")."""
+
+
 def require_range(name: str, lo_hi: tuple[float, float]) -> None:
     lo, hi = lo_hi
     require(math.isfinite(lo) and math.isfinite(hi) and lo <= hi, f"{name}: need a finite range lo <= hi, got {lo_hi}")
@@ -842,8 +854,8 @@ class PlannerConfig:
     dreamed step (`piploco.fused_mlp`; Triton on a GPU, its slow interpreter elsewhere). Same plans up
     to the matmuls' summation order. On an H200 it is slower than 'xla' for one robot and in float32
     (session 69: 7.2 against 4.3 ms per plan at batch 1), and faster for a bfloat16 fleet in the
-    resident form (``kernel_form``; session 69: 166 against 207 ms at batch 1024, 64 rows a program;
-    docs/benchmarks.md, "Planner")."""
+    resident form (``kernel_form``; session 70: 124 against 212 ms at batch 1024, 64 rows a program;
+    docs/benchmarks.md, "Planner"): `fleet` sets that up."""
     kernel_rows: int = 16
     """With ``kernel='pallas'``: rows per kernel program (a power of two >= 16). 16 spreads one robot's
     ~530 rows over ~34 programs (SMs); a larger tile reads the weights fewer times per row. On an H200
@@ -863,6 +875,21 @@ class PlannerConfig:
         if self.kernel != "pallas":
             return None
         return {"rows": self.kernel_rows, "block": self.kernel_block, "form": self.kernel_form}
+
+    @classmethod
+    def fleet(cls, backend: str = "gpu", **overrides) -> PlannerConfig:
+        """The fastest measured setting for a fleet (hundreds of robots per call) on ``backend``, with
+        ``overrides`` on top. On a GPU: bfloat16 networks on the resident fused kernels, 64 rows a
+        program (`FLEET_GPU`; one H200, session 70: 8,254 against XLA bfloat16's 4,828 plans/s at
+        batch 1024, and the closed-loop extreme command within the float32 planner's same-card spread;
+        docs/planner.md, "Session 70"). Anywhere else the default planner: the fused kernels run in
+        Pallas' slow interpreter off a GPU, and a CPU's bfloat16 matmuls are no faster."""
+        require(
+            backend in ("gpu", "cpu", "tpu"), f"PlannerConfig.fleet: backend 'gpu', 'cpu' or 'tpu', not {backend!r}"
+        )
+        cfg = cls(**(FLEET_GPU if backend == "gpu" else {}) | overrides)
+        cfg.validate()
+        return cfg
 
     def validate(self) -> None:
         require(self.horizon >= 1 and self.iterations >= 1, "planner.horizon and iterations must be >= 1")

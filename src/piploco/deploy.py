@@ -88,7 +88,8 @@ def make_planner(
     policy: Policy, config: PlannerConfig | None = None, constraints=(), stacked_heads: bool = True, **kw
 ) -> Planner:
     """The planner over a run's NLM Dreamer, with the run's observation layout and tracking scales
-    (``stacked_heads``: `dreamer_fns`'; False for fleets)."""
+    (``stacked_heads``: `dreamer_fns`'; False for a fleet on XLA's kernels, unused on the fused ones).
+    For a fleet on a GPU, ``config=PlannerConfig.fleet()`` is the fastest setting measured."""
     layout = layout_of(policy)
     kw = {"set_command": layout.set_command, "set_last_action": layout.set_last_action} | kw
     kw.setdefault("tracking_scales", tracking_scales(policy))
