@@ -10,7 +10,7 @@ at Table I settings is 60 such steps one after the other (N = 6 iterations x H =
 chain, ``--steps`` steps in one jitted `lax.scan` (vmapped over ``--robots``), with XLA's kernels
 (`InternalModel.policy` and `dynamics_reward` on stacked heads, vmapped over the rows: the planner's default
 ``kernel='xla'``) against the fused kernels (`policy_rows`, `dynamics_reward_rows`: ``kernel='pallas'``) in
-each ``--forms`` form ('scratch', 'resident': `fused_mlp.FORMS`) at each ``--tiles`` rows per program,
+each ``--forms`` form ('scratch', 'resident', 'split': `fused_mlp.FORMS`) at each ``--tiles`` rows per program,
 ``--blocks`` matmul block side, ``--warps`` warps and ``--stages`` pipeline stages per program (0:
 `fused_mlp`'s default; the planner's kernel uses the defaults), and gives the largest
 difference of the last step's state from XLA's. Random weights (the cost does not depend on them); warmed up

@@ -1,18 +1,20 @@
 #!/usr/bin/env bash
 # Issue 15's fused MLP kernels on the GPU, one call:
 # (1) bench_fused_mlp.py, the planner's dreamed step alone (60 dependent steps of the cloned policy and
-#     the dynamics + reward networks at 1 and 256 robots): XLA against both kernel forms (scratch,
-#     resident) at row tiles 16 / 64, matmul blocks 64 / 128, float32 and bfloat16;
+#     the dynamics + reward networks at 1 and 256 robots): XLA against the resident form (the fleet's)
+#     and the split form (weights split over the programs: for one robot) at row tiles 16 / 64, matmul
+#     blocks 64 / 128, float32 and bfloat16 (FUSED_ARGS="--forms scratch ..." adds session 57's form);
 # (2) bench_planner.py, whole plans with the fastest fused setting (form, tile, block) the chain found,
-#     beside XLA's in the same process: batch 1 at default precision (the 1-robot float32 chain's
-#     best), batch 1024 in bfloat16 and at default precision (the 256-robot chains' best in each dtype),
-#     each with the fused plan's first actions against XLA's (max |difference|, 64 robots, same keys).
-# FUSED_ARGS / FUSED_T, PLANNERS (any of "batch1 fleet_bf16 fleet fleet_max_bf16", below) and PLANNER_T
-# (each planner process's limit) change them.
+#     beside XLA's in the same process: batch 1 at default precision and in bfloat16 (the 1-robot
+#     chains' best in each dtype; looped and unrolled, XLA's too: --fused-unroll --unroll), batch 1024
+#     in bfloat16 and at default precision (the 256-robot chains' best in each dtype), each with the
+#     fused plan's first actions against XLA's (max |difference|, 64 robots, same keys).
+# FUSED_ARGS / FUSED_T, PLANNERS (any of "batch1 batch1_bf16 fleet_bf16 fleet fleet_max_bf16", below) and
+# PLANNER_T (each planner process's limit) change them.
 # Usage (device machine): bash experiments/gpu_fused.sh
 TAG=fused; source experiments/gpu_common.sh
 # grep -w: the fused benchmark's rows have a "warps" column, which the other scripts' `grep -v -i warp` would drop.
-timeout ${FUSED_T:-220} python3 experiments/bench_fused_mlp.py ${FUSED_ARGS:---forms scratch resident --tiles 16 64 \
+timeout ${FUSED_T:-220} python3 experiments/bench_fused_mlp.py ${FUSED_ARGS:---forms resident split --tiles 16 64 \
   --blocks 64 128 --repeats 10} --out "$OUT/bench_fused_mlp.json" 2>&1 | grep -v -i -w warp > "$OUT/bench_fused_mlp.log"
 tail -34 "$OUT/bench_fused_mlp.log"; pack
 best() {  # DTYPE ROBOTS -> bench_planner's fused flags for the chain's fastest fused row ("" if none ran)
@@ -39,10 +41,11 @@ run_planner() {  # NAME BATCH PRECISION DTYPE ROBOTS [MORE bench_planner ARGS]
     --out "$OUT/bench_planner_$name.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner_$name.log"
   tail -5 "$OUT/bench_planner_$name.log"; pack
 }
-# PLANNERS: which to run (default the first three). fleet_max_bf16 (not by default: minutes): the largest
+# PLANNERS: which to run (default the first four). fleet_max_bf16 (not by default: minutes): the largest
 # bfloat16 fleet on the fused kernels that fits the card (--max-fleet --fleet-fused), timed.
-for p in ${PLANNERS:-batch1 fleet_bf16 fleet}; do case $p in
-  batch1) run_planner batch1 1 default float32 1 ;;
+for p in ${PLANNERS:-batch1 batch1_bf16 fleet_bf16 fleet}; do case $p in
+  batch1) run_planner batch1 1 default float32 1 --fused-unroll --unroll --unroll-batches 1 ;;
+  batch1_bf16) run_planner batch1_bf16 1 bfloat16 bfloat16 1 --fused-unroll --unroll --unroll-batches 1 ;;
   fleet_bf16) run_planner fleet_bf16 1024 bfloat16 bfloat16 256 ;;
   fleet) run_planner fleet 1024 default float32 256 ;;
   fleet_max_bf16) run_planner fleet_max_bf16 1024 bfloat16 bfloat16 256 --max-fleet --fleet-fused ;;

@@ -39,11 +39,12 @@ def test_padded_widths_are_the_kernel_blocks():
     ]  # fmt: skip
 
 
-@pytest.mark.parametrize("form, rows", [("scratch", 16), ("scratch", 32), ("resident", 16)])
+@pytest.mark.parametrize("form, rows", [("scratch", 16), ("scratch", 32), ("resident", 16), ("split", 16)])
 def test_two_mlps_on_one_input_equal_flax_on_every_row(form, rows):
     """Odd widths everywhere (input 13, hidden 80 and 33, outputs 5 and 1) and a row count that is no
     multiple of the tile: every padding path, against flax's MLP at float32 matmul precision, in both
-    forms (the resident one's hidden blocks summed block by block into the next layer)."""
+    forms (the resident one's hidden blocks summed block by block into the next layer; the split one's
+    partial sums added up by the next call)."""
     (n1, p1), (n2, p2) = _mlp((80, 33), 5, 13, 0), _mlp((80, 33), 1, 13, 1)
     x = jax.random.normal(jax.random.PRNGKey(2), (37, 13))
     with jax.default_matmul_precision("highest"):
@@ -138,6 +139,38 @@ def test_lowers_to_one_triton_kernel_for_a_gpu():
     assert _triton_calls(64, 256, "scratch") == [("8", "9")]  # 544 / 64 programs, 256-wide blocks
     assert _triton_calls(16, 128, "resident") == [("2", "34")]
     assert _triton_calls(64, 256, "resident") == [("2", "9")]
+
+
+def test_the_split_form_lowers_to_one_triton_kernel_per_pair_of_layers():
+    """The split form spreads one robot's weights over the programs: per pair of layers one Triton call
+    over (row tiles) x (the pair's first-layer column blocks) x (the two networks, which share it),
+    34 x 8 x 2 for the [512, 256] pair at 16 rows and 64-wide blocks, then 34 x 2 x 2 for [128, out]
+    reading the 8 partial sums; each program reads 1/8 (then 1/2) of one network's pair."""
+    (_, p1), (_, p2) = _mlp((512, 256, 128), 45, 57, 0), _mlp((512, 256, 128), 1, 57, 1)
+    f = jax.jit(lambda x: fm.fused_mlp(x, (fm.pack(p1), fm.pack(p2)), 16, 64, interpret=False, form="split"))
+    text = f.trace(jnp.zeros((530, 57))).lower(lowering_platforms=("cuda",)).as_text()
+    calls = [line for line in text.splitlines() if "@__gpu$xla.gpu.triton" in line]
+    grids = [tuple(re.findall(r"grid_[xyz] = (\d+)", line)) for line in calls]
+    assert grids == [("34", "8", "2"), ("34", "2", "2")]
+    assert [re.search(r"%\d+:(\d+) = ", line).group(1) for line in calls] == ["2", "2"]  # one output per network
+    operands = [len(re.search(r"triton\(([^)]*)\)", line).group(1).split(",")) for line in calls]
+    assert operands == [8, 24]  # per network: the rows and 3 weights; 8 partial sums, their bias, 3 weights
+
+
+def test_the_split_form_runs_unlike_networks_one_after_the_other():
+    """Networks of different depths or block counts cannot share a split call: each runs its own
+    chain of calls (2 + 1 and 2 + 2 calls, against 2 shared by like ones), with flax's results."""
+    (n1, p1), (n2, p2) = _mlp((80, 33), 5, 13, 0), _mlp((200,), 3, 13, 1)  # 3 layers against 2
+    (n3, p3) = _mlp((200, 33), 2, 13, 2)  # the first pair's blocks: 4 (256 / 64) against 2
+    (n4, p4) = _mlp((100, 60), 1, 13, 3)  # like (80, 33) once padded: 2 blocks, then 1
+    x = jax.random.normal(jax.random.PRNGKey(3), (19, 13))
+    with jax.default_matmul_precision("highest"):
+        for (na, pa), (nb, pb), calls in (((n1, p1), (n2, p2), 3), ((n1, p1), (n3, p3), 4), ((n1, p1), (n4, p4), 2)):
+            f = lambda x, pa=pa, pb=pb: fm.fused_mlp(x, (fm.pack(pa), fm.pack(pb)), form="split")  # noqa: E731
+            assert str(jax.make_jaxpr(f)(x)).count("pallas_call[") == calls
+            a, b = f(x)
+            np.testing.assert_allclose(a, na.apply(pa, x), rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(b, nb.apply(pb, x), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("form", fm.FORMS)

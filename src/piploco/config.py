@@ -95,7 +95,7 @@ def is_row_tile(rows: int) -> bool:
 FUSED_CHUNK = 64
 """The fused MLP kernels' unit of padded widths and smallest matmul block side (`fused_mlp.CHUNK`)."""
 
-FUSED_FORMS = ("scratch", "resident")
+FUSED_FORMS = ("scratch", "resident", "split")
 """The fused MLP kernels' forms (`fused_mlp.FORMS`, ``planner.kernel_form``)."""
 
 
@@ -862,8 +862,10 @@ class PlannerConfig:
     (session 57) 16 was the faster for one robot and 64 for 256 robots (level with XLA in bfloat16 only)."""
     kernel_form: str = "scratch"
     """With ``kernel='pallas'``: the fused kernels' form, 'scratch' (hidden activations through a
-    per-tile scratch output) or 'resident' (held in the program, the layers in pairs: no scratch;
-    `piploco.fused_mlp`)."""
+    per-tile scratch output), 'resident' (held in the program, the layers in pairs: no scratch; the
+    fleet's, `fleet`) or 'split' (each pair of layers one kernel whose programs take a column block
+    of its weights each, partial sums between the pairs: for one robot, whose few row tiles otherwise
+    each read every weight; not yet timed on a GPU). `piploco.fused_mlp` has all three."""
     kernel_block: int = 64
     """With ``kernel='pallas'``: the side of the kernels' matmul blocks (a multiple of 64; `fused_mlp`'s
     ``block``)."""

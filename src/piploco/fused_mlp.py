@@ -24,6 +24,17 @@ summation order). Two forms (`FORMS`, ``fused_mlp(form=)``):
   network, where session 56's first kernel unrolled every 64 x 64 block into 100 dots for the pair
   and took minutes to compile). A program holds its tile's input and one accumulator (for the paper's
   networks, rows x 256 float32).
+- 'split': for one robot, where the other forms' programs each read every weight (one robot's ~530
+  rows make only a few tiles) and the step is bound by one SM's weight reads. The weights are split
+  across programs instead: each pair of layers is one kernel over (row tiles) x (the first layer's
+  ``block``-wide column blocks). Program (i, j) computes its block t_j = elu(h @ wa[:, j] + ba[j]) and
+  writes t_j @ wb[j, :], its share of the second layer's pre-activation, as float32 partial sums
+  [blocks, rows, width]; the next kernel (or, after the last layer, XLA in the caller's fusion) adds
+  them up with the bias. So each program reads 1 / blocks of the pair's weights, and an MLP is one
+  kernel per pair (the paper's networks: 2), MLPs of one shape sharing it (a third grid axis: the
+  dynamics and reward networks), with the partial sums between the kernels in memory. That is
+  negligible for one robot but a fleet's activations times the block count: the form is for the
+  latency-bound single robot.
 
 On a GPU the kernel compiles through Triton; elsewhere (CPU) it runs in Pallas' interpreter, slowly:
 the CPU path exists to test it against the XLA MLP (tests/test_fused_mlp.py), not to plan with.
@@ -174,6 +185,97 @@ def _resident_kernel(depths, block, x_ref, *refs):
         o_ref[...] = h.astype(o_ref.dtype)
 
 
+def _split_body(n_parts: int, pair: bool, *refs) -> None:
+    """One program of a 'split' layer call for one MLP: its input is the tile's rows (``n_parts`` 0)
+    or the previous call's ``n_parts`` partial sums and bias, summed, biased and activated here.
+    ``pair``: the refs are the first layer's column block (kernel, bias) and the second's matching row
+    block, and the output is that block's share of the second layer's pre-activation; otherwise one
+    layer's whole kernel, and its pre-activation without the bias."""
+    if n_parts:
+        p_refs, bp_ref, refs = refs[:n_parts], refs[n_parts], refs[n_parts + 1 :]
+        h = _elu(sum(r[...] for r in p_refs[1:]) + p_refs[0][...] + bp_ref[...])
+    else:
+        (x_ref, *refs) = refs
+        h = x_ref[...]
+    if pair:
+        wa_ref, ba_ref, wb_ref, o_ref = refs
+        t = _elu(jnp.dot(h.astype(wa_ref.dtype), wa_ref[...], preferred_element_type=jnp.float32) + ba_ref[...])
+        o_ref[...] = jnp.dot(t.astype(wb_ref.dtype), wb_ref[...], preferred_element_type=jnp.float32)
+    else:
+        w_ref, o_ref = refs
+        o_ref[...] = jnp.dot(h.astype(w_ref.dtype), w_ref[...], preferred_element_type=jnp.float32)
+
+
+def _split_kernel(bodies: tuple[tuple[int, bool, int], ...], *refs) -> None:
+    """One program of a 'split' layer call over several MLPs (the grid's third axis: which MLP):
+    ``bodies`` has each MLP's (n_parts, pair, input ref count); ``refs``: every MLP's inputs, then
+    every MLP's output. A program runs its own MLP's `_split_body` and stores only that output."""
+    n = len(bodies)
+    ins, outs, at = refs[:-n], refs[-n:], 0
+    for k, (n_parts, pair, count) in enumerate(bodies):
+        body = functools.partial(_split_body, n_parts, pair, *ins[at : at + count], outs[k])
+        at += count
+        if n == 1:
+            body()
+        else:
+            pl.when(pl.program_id(2) == k)(body)
+
+
+def _split_stage(parts, layers, xp, rows: int, block: int):
+    """One MLP's next 'split' call: (its inputs, their BlockSpecs, its column block count, output width,
+    the layer consumed count, the output's bias, n_parts, pair). ``parts``: the previous call's
+    partial sums and bias, or None for the first call on ``xp``."""
+    if parts is None:
+        args, specs, n_parts = [xp], [pl.BlockSpec((rows, xp.shape[1]), lambda r, j, m: (r, 0))], 0
+    else:
+        (p, bias) = parts
+        n_parts, width = p.shape[0], p.shape[2]
+        args = [p] * n_parts + [bias]
+        specs = [pl.BlockSpec((None, rows, width), lambda r, j, m, k=k: (k, r, 0)) for k in range(n_parts)]
+        specs.append(pl.BlockSpec(bias.shape, lambda r, j, m: (0, 0)))
+    if len(layers) > 1:
+        (wa, ba), (wb, bias) = layers[:2]
+        nc = _chunk(wa.shape[1], block)
+        args += [wa, ba, wb]
+        specs += [
+            pl.BlockSpec((wa.shape[0], nc), lambda r, j, m: (0, j)),
+            pl.BlockSpec((1, nc), lambda r, j, m: (0, j)),
+            pl.BlockSpec((nc, wb.shape[1]), lambda r, j, m: (j, 0)),
+        ]
+        return args, specs, wa.shape[1] // nc, wb.shape[1], 2, bias, n_parts, True
+    (w, bias) = layers[0]
+    args.append(w)
+    specs.append(pl.BlockSpec(w.shape, lambda r, j, m: (0, 0)))
+    return args, specs, 1, w.shape[1], 1, bias, n_parts, False
+
+
+def _split_mlps(xp: jax.Array, mlps: tuple[Packed, ...], rows: int, block: int, call: dict) -> list[jax.Array]:
+    """Packed MLPs on the padded rows ``xp`` in the 'split' form (the module docstring): one
+    pallas_call per pair of layers (and one for an odd last layer), float32 partial sums between
+    them. MLPs of one depth whose pairs split into the same block counts (the dynamics and reward
+    networks) share each call, the MLP a third grid axis. Returns each padded output, float32."""
+    depths = {len(m.layers) for m in mlps}
+    if len(mlps) > 1 and len(depths) > 1:
+        return [_split_mlps(xp, (m,), rows, block, call)[0] for m in mlps]
+    n_p, parts, at = xp.shape[0], [None] * len(mlps), 0
+    while at < len(mlps[0].layers):
+        stages = [_split_stage(p, m.layers[at:], xp, rows, block) for p, m in zip(parts, mlps)]
+        if len({st[2] for st in stages}) > 1:  # the MLPs' blocks differ: one call chain each
+            return [_split_mlps(xp, (m,), rows, block, call)[0] for m in mlps]
+        blocks = stages[0][2]
+        outs = pl.pallas_call(
+            functools.partial(_split_kernel, tuple((st[6], st[7], len(st[0])) for st in stages)),
+            out_shape=[jax.ShapeDtypeStruct((blocks, n_p, st[3]), jnp.float32) for st in stages],
+            grid=(n_p // rows, blocks, len(mlps)),
+            in_specs=[spec for st in stages for spec in st[1]],
+            out_specs=[pl.BlockSpec((None, rows, st[3]), lambda r, j, m: (j, r, 0)) for st in stages],
+            **call,
+        )(*(a for st in stages for a in st[0]))
+        parts = [(o, st[5]) for o, st in zip(outs, stages)]
+        at += stages[0][4]
+    return [p.sum(0) + bias for p, bias in parts]
+
+
 def fused_mlp(
     x: jax.Array,
     mlps: tuple[Packed, ...],
@@ -193,7 +295,7 @@ def fused_mlp(
     depth; default 3 for 'scratch', 2 for 'resident', whose 256-robot bfloat16 chain took 465 us a step
     at 2 against 667 at 1 in one run and 639 at 3 in another on an H200, session 69): Triton's, per program.
     ``interpret``: Pallas' interpreter instead of Triton (default: off a GPU).
-    ``form``: 'scratch' or 'resident' (`FORMS`; the module docstring)."""
+    ``form``: 'scratch', 'resident' or 'split' (`FORMS`; the module docstring)."""
     if form not in FORMS:
         raise ValueError(f"fused_mlp form must be one of {FORMS}, got {form!r}")
     if not is_row_tile(rows):
@@ -225,6 +327,9 @@ def fused_mlp(
         stages = num_stages or (2 if form == "resident" else 3)
         kw["compiler_params"] = plt.CompilerParams(num_warps=warps, num_stages=stages)
         barrier = plt.debug_barrier
+    if form == "split":
+        call = {"interpret": interpret, **kw}
+        return tuple(o[:n, : m.out].astype(x.dtype) for o, m in zip(_split_mlps(xp, mlps, rows, block, call), mlps))
     if form == "resident":
         hidden, kernel = [], functools.partial(_resident_kernel, depths, block)
     else:
