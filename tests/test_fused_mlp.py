@@ -105,8 +105,10 @@ def test_bad_inputs_are_refused():
 
 def test_the_fleet_preset_is_bfloat16_on_the_resident_kernels_on_a_gpu_only():
     """`PlannerConfig.fleet`: the measured fastest fleet setting on a GPU, the default planner elsewhere
-    (off a GPU the kernels run in the interpreter), overrides on top, checked like any config."""
-    gpu = PlannerConfig.fleet(horizon=5)
+    (off a GPU the kernels run in the interpreter), by default for jax's default backend, overrides on
+    top, checked like any config."""
+    assert PlannerConfig.fleet(horizon=5) == PlannerConfig.fleet(jax.default_backend(), horizon=5)
+    gpu = PlannerConfig.fleet("gpu", horizon=5)
     assert (gpu.compute_dtype, gpu.kernel, gpu.kernel_form, gpu.kernel_rows, gpu.kernel_block) == (
         "bfloat16",
         "pallas",
@@ -119,7 +121,7 @@ def test_the_fleet_preset_is_bfloat16_on_the_resident_kernels_on_a_gpu_only():
     with pytest.raises(ConfigError, match="backend 'gpu', 'cpu' or 'tpu', not 'cuda'"):
         PlannerConfig.fleet("cuda")
     with pytest.raises(ConfigError, match="kernel_rows must be a power of two >= 16, got 24"):
-        PlannerConfig.fleet(kernel_rows=24)
+        PlannerConfig.fleet("gpu", kernel_rows=24)
 
 
 def _triton_calls(rows: int, block: int, form: str) -> list[tuple[str, str]]:

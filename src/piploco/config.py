@@ -879,13 +879,18 @@ class PlannerConfig:
         return {"rows": self.kernel_rows, "block": self.kernel_block, "form": self.kernel_form}
 
     @classmethod
-    def fleet(cls, backend: str = "gpu", **overrides) -> PlannerConfig:
-        """The fastest measured setting for a fleet (hundreds of robots per call) on ``backend``, with
-        ``overrides`` on top. On a GPU: bfloat16 networks on the resident fused kernels, 64 rows a
+    def fleet(cls, backend: str | None = None, **overrides) -> PlannerConfig:
+        """The fastest measured setting for a fleet (hundreds of robots per call) on ``backend`` ('gpu',
+        'cpu' or 'tpu'; default: jax's default backend), with ``overrides`` on top. On a GPU: bfloat16
+        networks on the resident fused kernels, 64 rows a
         program (`FLEET_GPU`; one H200, session 70: 8,254 against XLA bfloat16's 4,828 plans/s at
         batch 1024, and the closed-loop extreme command within the float32 planner's same-card spread;
         docs/planner.md, "Session 70"). Anywhere else the default planner: the fused kernels run in
         Pallas' slow interpreter off a GPU, and a CPU's bfloat16 matmuls are no faster."""
+        if backend is None:
+            import jax
+
+            backend = jax.default_backend()
         require(
             backend in ("gpu", "cpu", "tpu"), f"PlannerConfig.fleet: backend 'gpu', 'cpu' or 'tpu', not {backend!r}"
         )

@@ -10,7 +10,7 @@ dynamics + reward networks (one kernel for both: they share the input) and the c
 kernel's blocks: every width to a multiple of `CHUNK` (64) or, below it, to a power of two >= 16 (the
 Triton matmul's smallest side). Padded input columns meet zero weight rows, padded hidden units are
 ELU(0) = 0, padded output columns are cut off, so the result is the MLP's exactly (up to the matmul's
-summation order). Two forms (`FORMS`, ``fused_mlp(form=)``):
+summation order). Three forms (`FORMS`, ``fused_mlp(form=)``):
 - 'scratch' (default): each layer is a loop over ``block``-wide (default `CHUNK`) column blocks of its
   output, each a loop over the input's (one dot per layer in the compiled kernel, whose weight loads
   Triton pipelines); a layer's output for the tile goes to a scratch output in the weights' dtype (a
@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -221,10 +222,33 @@ def _split_kernel(bodies: tuple[tuple[int, bool, int], ...], *refs) -> None:
             pl.when(pl.program_id(2) == k)(body)
 
 
-def _split_stage(parts, layers, xp, rows: int, block: int):
-    """One MLP's next 'split' call: (its inputs, their BlockSpecs, its column block count, output width,
-    the layer consumed count, the output's bias, n_parts, pair). ``parts``: the previous call's
-    partial sums and bias, or None for the first call on ``xp``."""
+class _Stage(NamedTuple):
+    """One MLP's share of a 'split' call: its operands and their BlockSpecs, its first layer's column
+    block count (the grid's second axis), its output width, the layers it consumes, the output's bias
+    (added by the next call), and `_split_body`'s n_parts and pair."""
+
+    args: list
+    specs: list
+    blocks: int
+    width: int
+    layers: int
+    bias: jax.Array
+    n_parts: int
+    pair: bool
+
+
+def _split_blocks(mlp: Packed, block: int) -> tuple[int, ...]:
+    """An MLP's 'split' calls, as each call's column block count (1 for an odd last layer)."""
+    layers = mlp.layers
+    return tuple(
+        layers[i][0].shape[1] // _chunk(layers[i][0].shape[1], block) if i + 1 < len(layers) else 1
+        for i in range(0, len(layers), 2)
+    )
+
+
+def _split_stage(parts, layers, xp, rows: int, block: int) -> _Stage:
+    """One MLP's next 'split' call on ``layers`` (those left). ``parts``: the previous call's partial
+    sums and bias, or None for the first call, on the padded rows ``xp``."""
     if parts is None:
         args, specs, n_parts = [xp], [pl.BlockSpec((rows, xp.shape[1]), lambda r, j, m: (r, 0))], 0
     else:
@@ -242,37 +266,34 @@ def _split_stage(parts, layers, xp, rows: int, block: int):
             pl.BlockSpec((1, nc), lambda r, j, m: (0, j)),
             pl.BlockSpec((nc, wb.shape[1]), lambda r, j, m: (j, 0)),
         ]
-        return args, specs, wa.shape[1] // nc, wb.shape[1], 2, bias, n_parts, True
+        return _Stage(args, specs, wa.shape[1] // nc, wb.shape[1], 2, bias, n_parts, True)
     (w, bias) = layers[0]
     args.append(w)
     specs.append(pl.BlockSpec(w.shape, lambda r, j, m: (0, 0)))
-    return args, specs, 1, w.shape[1], 1, bias, n_parts, False
+    return _Stage(args, specs, 1, w.shape[1], 1, bias, n_parts, False)
 
 
 def _split_mlps(xp: jax.Array, mlps: tuple[Packed, ...], rows: int, block: int, call: dict) -> list[jax.Array]:
     """Packed MLPs on the padded rows ``xp`` in the 'split' form (the module docstring): one
     pallas_call per pair of layers (and one for an odd last layer), float32 partial sums between
-    them. MLPs of one depth whose pairs split into the same block counts (the dynamics and reward
-    networks) share each call, the MLP a third grid axis. Returns each padded output, float32."""
-    depths = {len(m.layers) for m in mlps}
-    if len(mlps) > 1 and len(depths) > 1:
+    them. MLPs whose calls split into the same block counts (one depth and widths alike: the dynamics
+    and reward networks) share each call, the MLP a third grid axis; others run one chain each.
+    Returns each padded output, float32."""
+    if len({_split_blocks(m, block) for m in mlps}) > 1:
         return [_split_mlps(xp, (m,), rows, block, call)[0] for m in mlps]
     n_p, parts, at = xp.shape[0], [None] * len(mlps), 0
     while at < len(mlps[0].layers):
         stages = [_split_stage(p, m.layers[at:], xp, rows, block) for p, m in zip(parts, mlps)]
-        if len({st[2] for st in stages}) > 1:  # the MLPs' blocks differ: one call chain each
-            return [_split_mlps(xp, (m,), rows, block, call)[0] for m in mlps]
-        blocks = stages[0][2]
         outs = pl.pallas_call(
-            functools.partial(_split_kernel, tuple((st[6], st[7], len(st[0])) for st in stages)),
-            out_shape=[jax.ShapeDtypeStruct((blocks, n_p, st[3]), jnp.float32) for st in stages],
-            grid=(n_p // rows, blocks, len(mlps)),
-            in_specs=[spec for st in stages for spec in st[1]],
-            out_specs=[pl.BlockSpec((None, rows, st[3]), lambda r, j, m: (j, r, 0)) for st in stages],
+            functools.partial(_split_kernel, tuple((st.n_parts, st.pair, len(st.args)) for st in stages)),
+            out_shape=[jax.ShapeDtypeStruct((st.blocks, n_p, st.width), jnp.float32) for st in stages],
+            grid=(n_p // rows, stages[0].blocks, len(mlps)),
+            in_specs=[spec for st in stages for spec in st.specs],
+            out_specs=[pl.BlockSpec((None, rows, st.width), lambda r, j, m: (j, r, 0)) for st in stages],
             **call,
-        )(*(a for st in stages for a in st[0]))
-        parts = [(o, st[5]) for o, st in zip(outs, stages)]
-        at += stages[0][4]
+        )(*(a for st in stages for a in st.args))
+        parts = [(o, st.bias) for o, st in zip(outs, stages)]
+        at += stages[0].layers
     return [p.sum(0) + bias for p, bias in parts]
 
 
