@@ -100,9 +100,13 @@ def main() -> None:
             ]
             grid = itertools.product(args.forms, args.tiles, args.blocks, args.warps, args.stages)
             for form, tile, block, warps, stages in grid:
-                kw = {"rows": tile, "block": block, "num_warps": warps or None, "form": form}
-                if stages:
-                    kw["num_stages"] = stages
+                kw = {
+                    "rows": tile,
+                    "block": block,
+                    "num_warps": warps or None,
+                    "num_stages": stages or None,
+                    "form": form,
+                }
                 fused = chain(
                     lambda p, x, kw=kw: im.policy_rows(p, x, **kw),
                     lambda p, x, y, kw=kw: im.dynamics_reward_rows(p, x, y, **kw),

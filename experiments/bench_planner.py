@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from piploco.config import FUSED_CHUNK, FUSED_FORMS, ModelConfig, is_block, is_row_tile
+from piploco.config import FUSED_FORMS, ConfigError, ModelConfig
 from piploco.deploy import model_fns
 from piploco.go1.obs import ObsLayout
 from piploco.internal_model import InternalModel
@@ -335,24 +335,25 @@ def main() -> None:
         p.error("--fleet-step and --fleet-memory-gib must be positive")
     if not 0 <= args.fleet_headroom < 1:
         p.error(f"--fleet-headroom must be in [0, 1), got {args.fleet_headroom}")
-    if not all(map(is_row_tile, args.fused_rows)):
-        p.error(f"--fused-rows must be powers of two >= 16, got {args.fused_rows}")
-    if not is_block(args.fused_block):
-        p.error(f"--fused-block must be a positive multiple of {FUSED_CHUNK}, got {args.fused_block}")
     if args.fused_warps < 0 or args.fused_stages < 0:
         p.error("--fused-warps and --fused-stages must be >= 0")
     FUSED_TRITON.update({k: v for k, v in (("num_warps", args.fused_warps), ("num_stages", args.fused_stages)) if v})
-    dev = jax.devices()[0]
-    print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     base = PlannerConfig()
     # The fused rows' planners, one per --fused-rows tile (the first one also for the error, the unrolled
-    # row and --fleet-fused).
+    # row and --fleet-fused), checked by PlannerConfig's own rules before anything compiles.
     fused_cfgs = [
         dataclasses.replace(
             base, kernel="pallas", kernel_rows=t, kernel_form=args.fused_form, kernel_block=args.fused_block
         )
         for t in args.fused_rows
     ]
+    try:
+        for fused in fused_cfgs:
+            fused.validate()
+    except ConfigError as e:
+        p.error(f"--fused-rows / --fused-block: {e}")
+    dev = jax.devices()[0]
+    print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     peaks = {prec: matmul_rate(prec, 8192 if jax.default_backend() == "gpu" else 2048) for prec in args.precision}
     print("measured matmul TFLOP/s: " + ", ".join(f"{k} {v / 1e12:.1f}" for k, v in peaks.items()), flush=True)
     errors = {}

@@ -95,6 +95,11 @@ def _elu(x):
     return jnp.where(x > 0, x, jnp.exp(jnp.minimum(x, 0.0)) - 1.0)
 
 
+def _dot(h, w):
+    """h @ w with h cast to w's dtype (the weights' dtype is the compute dtype), accumulated in float32."""
+    return jnp.dot(h.astype(w.dtype), w, preferred_element_type=jnp.float32)
+
+
 def _chunk(width: int, block: int) -> int:
     """The block side along a padded width: the largest divisor of it that divides ``block`` (a
     multiple of `CHUNK`, as every padded width above `CHUNK` is), or the whole width up to `CHUNK`."""
@@ -113,8 +118,7 @@ def _layer(in_ref, w_ref, b_ref, out_ref, act: bool, block: int) -> None:
 
         def add_block(k, acc):
             ks = pl.ds(pl.multiple_of(k * kc, kc), kc)
-            w = w_ref[ks, cols]
-            return acc + jnp.dot(in_ref[:, ks].astype(w.dtype), w, preferred_element_type=jnp.float32)
+            return acc + _dot(in_ref[:, ks], w_ref[ks, cols])
 
         acc = jax.lax.fori_loop(0, k_w // kc, add_block, jnp.zeros((rows, nc), jnp.float32) + b_ref[:, cols])
         out_ref[:, cols] = (_elu(acc) if act else acc).astype(out_ref.dtype)
@@ -149,13 +153,12 @@ def _pair(h, wa_ref, ba_ref, wb_ref, bb_ref, block: int):
     into b's accumulator as t_j @ wb[j, :]. Returns b's pre-activation [rows, b's width], float32."""
     width = wa_ref.shape[1]
     nc = _chunk(width, block)
-    h = h.astype(wa_ref.dtype)
+    h = h.astype(wa_ref.dtype)  # once, outside the loop
 
     def column(j, acc):
         cols = pl.ds(pl.multiple_of(j * nc, nc), nc)
-        t = _elu(jnp.dot(h, wa_ref[:, cols], preferred_element_type=jnp.float32) + ba_ref[:, cols])
-        w = wb_ref[cols, :]
-        return acc + jnp.dot(t.astype(w.dtype), w, preferred_element_type=jnp.float32)
+        t = _elu(_dot(h, wa_ref[:, cols]) + ba_ref[:, cols])
+        return acc + _dot(t, wb_ref[cols, :])
 
     init = jnp.zeros((h.shape[0], wb_ref.shape[1]), jnp.float32) + bb_ref[...]
     return jax.lax.fori_loop(0, width // nc, column, init)
@@ -179,7 +182,7 @@ def _resident_kernel(depths, block, x_ref, *refs):
                 i += 2
             else:
                 w_ref, b_ref = layers[i]
-                h = jnp.dot(h.astype(w_ref.dtype), w_ref[...], preferred_element_type=jnp.float32) + b_ref[...]
+                h = _dot(h, w_ref[...]) + b_ref[...]
                 i += 1
             if i < depth:
                 h = _elu(h)
@@ -194,17 +197,16 @@ def _split_body(n_parts: int, pair: bool, *refs) -> None:
     layer's whole kernel, and its pre-activation without the bias."""
     if n_parts:
         p_refs, bp_ref, refs = refs[:n_parts], refs[n_parts], refs[n_parts + 1 :]
-        h = _elu(sum(r[...] for r in p_refs[1:]) + p_refs[0][...] + bp_ref[...])
+        h = _elu(sum((r[...] for r in p_refs[1:]), p_refs[0][...]) + bp_ref[...])
     else:
         (x_ref, *refs) = refs
         h = x_ref[...]
     if pair:
         wa_ref, ba_ref, wb_ref, o_ref = refs
-        t = _elu(jnp.dot(h.astype(wa_ref.dtype), wa_ref[...], preferred_element_type=jnp.float32) + ba_ref[...])
-        o_ref[...] = jnp.dot(t.astype(wb_ref.dtype), wb_ref[...], preferred_element_type=jnp.float32)
+        o_ref[...] = _dot(_elu(_dot(h, wa_ref[...]) + ba_ref[...]), wb_ref[...])
     else:
         w_ref, o_ref = refs
-        o_ref[...] = jnp.dot(h.astype(w_ref.dtype), w_ref[...], preferred_element_type=jnp.float32)
+        o_ref[...] = _dot(h, w_ref[...])
 
 
 def _split_kernel(bodies: tuple[tuple[int, bool, int], ...], *refs) -> None:
@@ -331,13 +333,6 @@ def fused_mlp(
         return tuple(jnp.zeros((0, m.out), x.dtype) for m in mlps)
     n_p = -(-n // rows) * rows
     xp = jnp.pad(x, ((0, n_p - n), (0, shapes[0][0] - fin)))
-    weights = [a for m in mlps for layer in m.layers for a in layer]
-    depths = tuple(len(m.layers) for m in mlps)
-    # Hidden activations in the weights' dtype: the next layer casts its input to it anyway.
-    # ('resident': none, the kernel holds them.)
-    hidden = [jax.ShapeDtypeStruct((n_p, k.shape[1]), k.dtype) for m in mlps for k, _ in m.layers[:-1]]
-    full = lambda a: pl.BlockSpec(a.shape, lambda i: (0, 0))  # noqa: E731
-    tile = lambda a: pl.BlockSpec((rows, a.shape[1]), lambda i: (i, 0))  # noqa: E731
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     kw, barrier = {}, lambda: None  # the interpreter runs a program's ops in order
@@ -351,6 +346,13 @@ def fused_mlp(
     if form == "split":
         call = {"interpret": interpret, **kw}
         return tuple(o[:n, : m.out].astype(x.dtype) for o, m in zip(_split_mlps(xp, mlps, rows, block, call), mlps))
+    weights = [a for m in mlps for layer in m.layers for a in layer]
+    depths = tuple(len(m.layers) for m in mlps)
+    # Hidden activations in the weights' dtype: the next layer casts its input to it anyway.
+    # ('resident': none, the kernel holds them.)
+    hidden = [jax.ShapeDtypeStruct((n_p, k.shape[1]), k.dtype) for m in mlps for k, _ in m.layers[:-1]]
+    full = lambda a: pl.BlockSpec(a.shape, lambda i: (0, 0))  # noqa: E731
+    tile = lambda a: pl.BlockSpec((rows, a.shape[1]), lambda i: (i, 0))  # noqa: E731
     if form == "resident":
         hidden, kernel = [], functools.partial(_resident_kernel, depths, block)
     else:
