@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from piploco.config import FUSED_FORMS, ConfigError, ModelConfig
+from piploco.config import PLANNER_FORMS, ConfigError, ModelConfig
 from piploco.deploy import model_fns
 from piploco.go1.obs import ObsLayout
 from piploco.internal_model import InternalModel
@@ -298,7 +298,7 @@ def main() -> None:
     )
     p.add_argument("--fused-rows", type=int, nargs="+", default=[16], help="kernel_rows of the --fused-batches rows")
     p.add_argument(
-        "--fused-form", default=PlannerConfig.kernel_form, choices=FUSED_FORMS, help="kernel_form of the fused rows"
+        "--fused-form", default=PlannerConfig.kernel_form, choices=PLANNER_FORMS, help="kernel_form of the fused rows"
     )
     p.add_argument("--fused-block", type=int, default=PlannerConfig.kernel_block, help="kernel_block of the fused rows")
     p.add_argument(

@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from piploco.checkpoint import CheckpointError, load_policy, read_config
-from piploco.config import FUSED_FORMS, ConfigError, RandomizationConfig, TerrainConfig, run_path
+from piploco.config import PLANNER_FORMS, ConfigError, RandomizationConfig, TerrainConfig, run_path
 from piploco.deploy import (
     Controller,
     cloned_policy_controller,
@@ -316,7 +316,7 @@ def parser() -> argparse.ArgumentParser:
     )
     ap.add_argument(
         "--planner-kernel-form",
-        choices=FUSED_FORMS,
+        choices=PLANNER_FORMS,
         default=PlannerConfig.kernel_form,
         help="with --planner-kernel pallas: the fused kernels' form (PlannerConfig.kernel_form)",
     )

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from piploco import fused_mlp as fm
-from piploco.config import ConfigError, ModelConfig, PlannerConfig
+from piploco.config import PLANNER_FORMS, ConfigError, ModelConfig, PlannerConfig
 from piploco.deploy import model_fns
 from piploco.go1.obs import ObsLayout
 from piploco.internal_model import InternalModel
@@ -175,7 +175,7 @@ def test_the_split_form_runs_unlike_networks_one_after_the_other():
             np.testing.assert_allclose(b, nb.apply(pb, x), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("form", fm.FORMS)
+@pytest.mark.parametrize("form", PLANNER_FORMS)
 def test_planner_on_the_fused_kernels_plans_as_xla_does(form):
     """``kernel='pallas'`` (dynamics + reward and the cloned policy as fused kernels in the search and
     the final comparison) gives XLA's plan, returns and dreams, one robot and a vmapped pair, in
@@ -202,3 +202,94 @@ def test_planner_on_the_fused_kernels_plans_as_xla_does(form):
     np.testing.assert_allclose(i0["dream"], i1["dream"], rtol=1e-4, atol=1e-4)
     with pytest.raises(ConfigError, match="policy_rows"):
         Planner(model_fns(im), 12, PlannerConfig(kernel="pallas"), cons, layout.set_command)
+
+
+def _horizon_inputs(n: int, n_given: int, horizon: int, reference: bool = True, obs: int = 45, act: int = 12):
+    """`fused_mlp.rollout`'s inputs for n rows (the first n_given with given actions, the rest the
+    policy's plus noise) under slot writes like the Go1's (commands scaled into 3 slots, the last
+    action into 12), and (``reference``) the step-by-step reference of the same dream."""
+    width = 64
+    (nd, pd), (npi, ppi) = _mlp((64, 32), obs, obs + act, 0), _mlp((64, 32), act, obs, 1)
+    k = jax.random.split(jax.random.PRNGKey(3), 4)
+    o0, cmd = jax.random.normal(k[0], (n, obs)), jax.random.normal(k[1], (n, 3))
+    acts = jnp.concatenate(
+        [jax.random.normal(k[2], (horizon, n_given, act)), 0.1 * jax.random.normal(k[3], (horizon, n - n_given, act))],
+        1,
+    )
+    set_cmd = lambda o, c: o.at[..., 6:9].set(2.0 * c)  # noqa: E731
+    set_la = lambda o, a: o.at[..., obs - act :].set(a)  # noqa: E731
+
+    def dream(i):
+        o, traj, taken = o0[i], [], []
+        for t in range(horizon):
+            o = set_cmd(o, cmd[i])
+            a = jnp.clip(npi.apply(ppi, o) + acts[t, i], -1, 1) if i >= n_given else acts[t, i]
+            traj.append(o), taken.append(a)
+            o = set_la(o + nd.apply(pd, jnp.concatenate([o, a])), a)
+        return jnp.stack(traj), jnp.stack(taken), set_cmd(o, cmd[i])
+
+    ref = None
+    if reference:
+        with jax.default_matmul_precision("highest"):
+            ref = [jnp.stack(x, 1 if j < 2 else 0) for j, x in enumerate(zip(*map(dream, range(n))))]
+    z, c0 = jnp.zeros(obs), jnp.zeros(3)
+    keep, keep_la = set_cmd(jnp.ones(obs), c0) - set_cmd(z, c0), set_la(jnp.ones(obs), jnp.zeros(act))
+    place = jax.vmap(lambda e: set_la(z, e))(jnp.eye(act))
+    wide = lambda x, v=0.0: jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, width - obs)], constant_values=v)  # noqa: E731
+    args = (
+        wide(o0),
+        jnp.zeros((horizon, n, width)).at[..., obs : obs + act].set(acts),
+        n_given,
+        wide(jax.vmap(set_cmd)(jnp.zeros((n, obs)), cmd)),
+        wide(keep, 1.0),
+        wide(keep_la, 1.0),
+        jnp.zeros((width, width)).at[obs : obs + act, :obs].set(place),
+        jnp.zeros(width),
+        fm.pack(pd),
+        fm.shifted(fm.pack(ppi), obs, width),
+        (-1.0, 1.0),
+    )
+    return args, ref
+
+
+def test_the_horizon_kernel_dreams_every_row_as_the_step_loop_does():
+    """`fused_mlp.rollout` takes each row through the whole horizon in one kernel: the command
+    written before every step, a given row's actions or a policy row's clip(pi(o) + noise), the
+    dynamics' residual and the last action written after it. 37 rows, 21 given (2 tiles of 16, the
+    second part padding) and 16 policy rows, against flax's networks step by step; the padded
+    columns stay zero."""
+    args, (traj_r, acts_r, last_r) = _horizon_inputs(37, 21, 4)
+    with jax.default_matmul_precision("highest"):
+        traj, acts, last = fm.rollout(*args)
+    np.testing.assert_allclose(traj[..., :45], traj_r, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(acts[..., 45:57], acts_r, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(last[:, :45], last_r, rtol=1e-4, atol=1e-4)
+    assert float(jnp.abs(traj[..., 45:]).max()) == 0.0 and float(jnp.abs(acts[..., :45]).max()) == 0.0
+    assert float(jnp.std(acts_r[:, 21:])) > 0.05  # the policy rows act: not just their noise
+    with pytest.raises(ValueError, match="n_given must be in 0..37"):
+        fm.rollout(args[0], args[1], 38, *args[3:])
+    with pytest.raises(ValueError, match="policy's output must be 64 wide"):
+        fm.rollout(*args[:9], fm.pack(_mlp((64, 32), 12, 45, 1)[1]), args[10])
+
+
+def test_the_horizon_kernel_lowers_to_one_triton_call_for_a_gpu():
+    """One robot's search dream at paper size (500 given rows, 30 policy rows, H = 10, [512, 256,
+    128] networks) is one Triton call over 32 + 2 = 34 row tiles of 16 for the whole horizon."""
+    args, _ = _horizon_inputs(530, 500, 10, reference=False)
+    (_, pd), (_, ppi) = _mlp((512, 256, 128), 45, 57, 0), _mlp((512, 256, 128), 12, 45, 1)
+    nets = (fm.pack(pd), fm.shifted(fm.pack(ppi), 45, 64))
+    f = jax.jit(lambda *x: fm.rollout(*x[:2], 500, *x[2:], *nets, (-1.0, 1.0), interpret=False))
+    text = f.trace(*args[:2], *args[3:8]).lower(lowering_platforms=("cuda",)).as_text()
+    assert re.findall(r":(\d+) = stablehlo.custom_call @__gpu\$xla.gpu.triton.*?grid_x = (\d+)", text) == [("3", "34")]
+
+
+def test_the_horizon_form_refuses_a_set_command_that_is_no_slot_write():
+    """The 'horizon' kernel applies set_command and set_last_action as slot writes; the planner
+    checks that they are before it plans (here: a command that scales the observation, not one
+    written into it)."""
+    im = InternalModel(ModelConfig(variant="nlm", hidden=(16,)), 45, 12)
+    cfg = PlannerConfig(kernel="pallas", kernel_form="horizon")
+    fns = model_fns(im, fused=cfg.fused_kernel)
+    Planner(fns, 12, cfg, set_command=ObsLayout().set_command, obs_size=45)  # a slot write: accepted
+    with pytest.raises(ConfigError, match="write slots"):
+        Planner(fns, 12, cfg, set_command=lambda o, nu: o * (1.0 + nu.sum()), obs_size=45)

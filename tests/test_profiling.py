@@ -10,7 +10,8 @@ from piploco.profiling import compiled_footprint_bytes, format_report, op_names,
 
 def test_profile_splits_a_program_by_named_scope():
     """`piploco.profiling` reads the jax.profiler trace back per op: a scan's loop op is not counted
-    twice, and the scope doing 16x the matmul work takes most of the time."""
+    twice, an op in the loop body runs once per iteration, and the scope doing 16x the matmul work
+    takes most of the time."""
 
     def f(x, y):
         def body(c, _):
@@ -25,6 +26,11 @@ def test_profile_splits_a_program_by_named_scope():
     x, y = jnp.ones((256, 256)), jnp.ones((512, 512)) * 1e-3
     rep = profile(f, (x, y), repeats=2, scopes=("small", "big"))
     assert rep["num_ops_timed"] > 0 and all(o["opcode"] != "while" for o in rep["ops"])
+    # The small scope's ops depend on the carry: they run once per iteration, 4 times a call.
+    small = [o for o in rep["ops"] if o["scope"] == "small"]
+    assert small and all(o["runs"] == 4 for o in small), small
+    assert len(rep["ops"]) == rep["num_ops_timed"]  # fewer than top=25: every op is listed
+    assert rep["launches_per_call"] == sum(o["runs"] for o in rep["ops"])
     assert rep["scopes"]["big"]["share"] > 0.5, rep["scopes"]
     assert abs(sum(v["share"] for v in rep["scopes"].values()) - 1) < 1e-6
     assert "big" in format_report("toy", rep)

@@ -96,7 +96,11 @@ FUSED_CHUNK = 64
 """The fused MLP kernels' unit of padded widths and smallest matmul block side (`fused_mlp.CHUNK`)."""
 
 FUSED_FORMS = ("scratch", "resident", "split")
-"""The fused MLP kernels' forms (`fused_mlp.FORMS`, ``planner.kernel_form``)."""
+"""The fused MLP kernels' forms (`fused_mlp.FORMS`)."""
+
+PLANNER_FORMS = (*FUSED_FORMS, "horizon")
+"""``planner.kernel_form``'s values: a `FUSED_FORMS` form per network and dreamed step, or 'horizon'
+(`fused_mlp.rollout`: a whole dreamed horizon in one kernel)."""
 
 
 def is_block(block: int) -> bool:
@@ -864,8 +868,12 @@ class PlannerConfig:
     """With ``kernel='pallas'``: the fused kernels' form, 'scratch' (hidden activations through a
     per-tile scratch output), 'resident' (held in the program, the layers in pairs: no scratch; the
     fleet's, `fleet`) or 'split' (each pair of layers one kernel whose programs take a column block
-    of its weights each, partial sums between the pairs: for one robot, whose few row tiles otherwise
-    each read every weight; not yet timed on a GPU). `piploco.fused_mlp` has all three."""
+    of its weights each, partial sums between the pairs: built for one robot, whose few row tiles
+    otherwise each read every weight, but 9.4x slower than XLA there in float32 on an H200, session 71).
+    `piploco.fused_mlp` has all three. Or 'horizon' (session 71): the dynamics and the cloned policy
+    through a whole dreamed horizon in one kernel per dream (`fused_mlp.rollout`: H dependent model
+    steps in one launch, each program a tile of rows through every step), the reward network after
+    it on every step's rows at once, in the resident form; not yet timed on a GPU."""
     kernel_block: int = 64
     """With ``kernel='pallas'``: the side of the kernels' matmul blocks (a multiple of 64; `fused_mlp`'s
     ``block``)."""
@@ -905,7 +913,9 @@ class PlannerConfig:
             is_row_tile(self.kernel_rows),
             f"planner.kernel_rows must be a power of two >= 16, got {self.kernel_rows}",
         )
-        require(self.kernel_form in FUSED_FORMS, f"planner.kernel_form: one of {FUSED_FORMS}, not {self.kernel_form!r}")
+        require(
+            self.kernel_form in PLANNER_FORMS, f"planner.kernel_form: one of {PLANNER_FORMS}, not {self.kernel_form!r}"
+        )
         require(
             is_block(self.kernel_block),
             f"planner.kernel_block must be a positive multiple of {FUSED_CHUNK}, got {self.kernel_block}",

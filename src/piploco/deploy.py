@@ -70,10 +70,16 @@ def model_fns(im, stacked_heads: bool = True, fused: dict | None = None) -> Mode
         raise ValueError(f"the planner plans over the NLM Dreamer; this run trained {im.cfg.variant!r}")
     fns = ModelFns(im.dynamics, im.reward, im.value, im.policy)
     if fused is not None:
+        # 'horizon': the dreams in one kernel each (`rollout_rows`), every other network call resident.
+        horizon = fused["form"] == "horizon"
+        rows = fused | {"form": "resident"} if horizon else fused
+        rollout = {k: v for k, v in fused.items() if k != "form"}
         return fns._replace(
             prepare=im.pack_fused,
-            policy_rows=functools.partial(im.policy_rows, **fused),
-            dynamics_reward_rows=functools.partial(im.dynamics_reward_rows, **fused),
+            policy_rows=functools.partial(im.policy_rows, **rows),
+            dynamics_reward_rows=functools.partial(im.dynamics_reward_rows, **rows),
+            reward_rows=functools.partial(im.reward_rows, **rows),
+            rollout_rows=functools.partial(im.rollout_rows, **rollout) if horizon else None,
         )
     return fns._replace(prepare=im.stack_heads, dynamics_reward=im.dynamics_reward) if stacked_heads else fns
 

@@ -33,8 +33,21 @@ summation order). Three forms (`FORMS`, ``fused_mlp(form=)``):
   them up with the bias. So each program reads 1 / blocks of the pair's weights, and an MLP is one
   kernel per pair (the paper's networks: 2), MLPs of one shape sharing it (a third grid axis: the
   dynamics and reward networks), with the partial sums between the kernels in memory. That is
-  negligible for one robot but a fleet's activations times the block count: the form is for the
-  latency-bound single robot.
+  negligible for one robot but a fleet's activations times the block count: the form was built for
+  the latency-bound single robot. Measured there it does not pay: on one H200 (session 71, float32,
+  16 rows) its dreamed step took 438 us against XLA's 46.8 and the resident form's 89.5, not yet
+  profiled (docs/planner.md).
+
+`rollout` is the planner's 'horizon' form (``PlannerConfig.kernel_form``, session 71): not one MLP
+call but a whole dreamed horizon in one kernel. The rows of one dream are independent until its
+elites are ranked, so each program takes its tile of rows through all H steps (the cloned policy on
+the policy rows' tiles, then the dynamics, each network `_resident_mlp`), the dreamed state held in
+the program. A plan's dependent model steps become one launch per dream instead of two per step.
+The reward network is off that chain (nothing in the dream depends on it): the planner runs it after
+the kernel on every step's rows at once. The command and last-action slots are written in the kernel
+as o * keep + fill and o * keep_la + a @ place + c_la (the planner's `planner.slot_writes`). The
+actions live in the dynamics input's action columns of the padded observation (the Go1's 45 + 12 fit
+64), so the dynamics input needs no concatenation (`shifted` writes the policy's outputs there).
 
 On a GPU the kernel compiles through Triton; elsewhere (CPU) it runs in Pallas' interpreter, slowly:
 the CPU path exists to test it against the XLA MLP (tests/test_fused_mlp.py), not to plan with.
@@ -164,29 +177,39 @@ def _pair(h, wa_ref, ba_ref, wb_ref, bb_ref, block: int):
     return jax.lax.fori_loop(0, width // nc, column, init)
 
 
+def _resident_mlp(h, layers, block: int):
+    """One MLP on a tile's rows h with its hidden activations held in the program: layers in pairs
+    (`_pair`: the first's output consumed block by block by the second), an odd last layer as one
+    dot. ``layers``: its (kernel, bias) refs. Returns the output pre-activation, float32."""
+    depth, i = len(layers), 0
+    while i < depth:
+        if i + 1 < depth:
+            h = _pair(h, *layers[i], *layers[i + 1], block)
+            i += 2
+        else:
+            w_ref, b_ref = layers[i]
+            h = _dot(h, w_ref[...]) + b_ref[...]
+            i += 1
+        if i < depth:
+            h = _elu(h)
+    return h
+
+
+def _layer_refs(refs, depth: int, at: int) -> list:
+    """``depth`` (kernel, bias) ref pairs from ``refs[at:]``."""
+    return [refs[at + 2 * i : at + 2 * i + 2] for i in range(depth)]
+
+
 def _resident_kernel(depths, block, x_ref, *refs):
     """One tile of rows through every MLP, its hidden activations held in the program (the
-    'resident' form): layers in pairs (`_pair`: the first's output consumed block by block by the
-    second), an odd last layer as one dot. ``refs``: every MLP's (kernel, bias) refs, then their
+    'resident' form, `_resident_mlp`). ``refs``: every MLP's (kernel, bias) refs, then their
     outputs."""
     n_w = 2 * sum(depths)
     w_refs, o_refs = refs[:n_w], refs[n_w:]
     at = 0
     for depth, o_ref in zip(depths, o_refs):
-        layers = [w_refs[at + 2 * i : at + 2 * i + 2] for i in range(depth)]
+        o_ref[...] = _resident_mlp(x_ref[...], _layer_refs(w_refs, depth, at), block).astype(o_ref.dtype)
         at += 2 * depth
-        h, i = x_ref[...], 0
-        while i < depth:
-            if i + 1 < depth:
-                h = _pair(h, *layers[i], *layers[i + 1], block)
-                i += 2
-            else:
-                w_ref, b_ref = layers[i]
-                h = _dot(h, w_ref[...]) + b_ref[...]
-                i += 1
-            if i < depth:
-                h = _elu(h)
-        o_ref[...] = h.astype(o_ref.dtype)
 
 
 def _split_body(n_parts: int, pair: bool, *refs) -> None:
@@ -368,3 +391,138 @@ def fused_mlp(
         **kw,
     )(xp, *weights)
     return tuple(o[:n, : m.out] for o, m in zip(outs, mlps))
+
+
+def shifted(mlp: Packed, offset: int, width: int) -> Packed:
+    """``mlp`` with its output columns moved to ``offset`` .. ``offset + out`` of a ``width``-wide
+    output (zeros elsewhere): the cloned policy's actions written straight into the dynamics input's
+    action columns, for `rollout`."""
+    if offset + mlp.out > width:
+        raise ValueError(f"shifted: {mlp.out} outputs at {offset} do not fit {width} columns")
+    k, b = mlp.layers[-1]
+    k2 = jnp.zeros((k.shape[0], width), k.dtype).at[:, offset : offset + mlp.out].set(k[:, : mlp.out])
+    b2 = jnp.zeros((1, width), b.dtype).at[:, offset : offset + mlp.out].set(b[:, : mlp.out])
+    return Packed((*mlp.layers[:-1], (k2, b2)), width)
+
+
+def _rollout_kernel(
+    horizon, policy_from, depths, block, bounds, o_ref, f_ref, e_ref, kc_ref, kl_ref, pm_ref, cl_ref, *refs
+):
+    """One tile of rows through ``horizon`` dreamed steps (`rollout`). Per step: the command slots
+    written (o * keep + fill), the action (a policy tile's: clip(pi(o) + noise); a given tile's: its
+    given action), the dynamics' residual on o + a (the action in the input's action columns), then
+    the last-action slots written (o * keep_la + a @ place + c_la). ``refs``: the dynamics' and the
+    policy's (kernel, bias) refs, then the outputs: o per step, a per step, o after the last step."""
+    d_depth, p_depth = depths
+    dyn, pol = _layer_refs(refs, d_depth, 0), _layer_refs(refs, p_depth, 2 * d_depth)
+    traj_ref, act_ref, oh_ref = refs[2 * (d_depth + p_depth) :]
+    lo, hi = bounds
+    fill, keep = f_ref[...], kc_ref[...]
+    is_policy = pl.program_id(0) >= policy_from
+
+    def step(t, o):
+        o = o * keep + fill
+        traj_ref[t] = o
+        e = e_ref[t]
+        a = jax.lax.cond(is_policy, lambda: jnp.clip(_resident_mlp(o, pol, block) + e, lo, hi), lambda: e)
+        act_ref[t] = a
+        o = o + _resident_mlp(o + a, dyn, block)
+        exact = jnp.dot(a, pm_ref[...], precision=jax.lax.Precision.HIGHEST, preferred_element_type=jnp.float32)
+        return o * kl_ref[...] + exact + cl_ref[...]
+
+    o = jax.lax.fori_loop(0, horizon, step, o_ref[...])
+    oh_ref[...] = o * keep + fill
+
+
+def rollout(
+    o0: jax.Array,
+    acts: jax.Array,
+    n_given: int,
+    fill: jax.Array,
+    keep: jax.Array,
+    keep_la: jax.Array,
+    place: jax.Array,
+    c_la: jax.Array,
+    dyn: Packed,
+    pol: Packed,
+    bounds: tuple[float, float],
+    rows: int = 16,
+    block: int = CHUNK,
+    num_warps: int | None = None,
+    num_stages: int | None = None,
+    interpret: bool | None = None,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """A whole dreamed horizon of every row in one kernel (the planner's 'horizon' form): each
+    program takes a tile of rows through all H steps, its hidden activations and the dreamed state
+    held in the program (`_resident_mlp`), so a plan's H dependent model steps are one launch
+    instead of two or more per step. Rows are independent within a horizon: nothing but the
+    weights is shared between programs.
+
+    Everything is in one ``W``-wide layout, ``W`` the dynamics' padded output width (the observation
+    padded, zeros beyond it): ``o0`` [n, W] the rows' start; ``acts`` [H, n, W], the first
+    ``n_given`` rows' given actions and the rest's policy noise, each in the dynamics input's action
+    columns; ``fill`` [n, W] and ``keep`` [W]: the command slots' writes (o * keep + fill);
+    ``keep_la`` [W], ``place`` [W, W] and ``c_la`` [W]: the last-action slots' (o * keep_la + a @ place
+    + c_la, exactly, in float32); ``dyn``: the dynamics network (`pack`'s, input and output ``W``
+    wide, its output a residual on o); ``pol``: the cloned policy (`shifted` into the action
+    columns); ``bounds``: the actions' clip. Returns the rows' o at each step after the command write
+    [H, n, W], their actions [H, n, W] and o after the last step [n, W], float32."""
+    H, n, W = acts.shape
+    if dyn.layers[0][0].shape[0] != W or dyn.layers[-1][0].shape[1] != W or pol.layers[0][0].shape[0] != W:
+        raise ValueError(f"rollout: the dynamics' input and output and the policy's input must be {W} wide")
+    if pol.layers[-1][0].shape[1] != W:
+        raise ValueError(f"rollout: the policy's output must be {W} wide (`shifted`)")
+    if not is_row_tile(rows):
+        raise ValueError(f"rollout rows must be a power of two >= 16, got {rows}")
+    if not is_block(block):
+        raise ValueError(f"rollout block must be a positive multiple of {CHUNK}, got {block}")
+    if not 0 <= n_given <= n:
+        raise ValueError(f"rollout: n_given must be in 0..{n}, got {n_given}")
+    ceil = lambda k: -(-k // rows) * rows  # noqa: E731
+    g_p, p_p = ceil(n_given), ceil(n - n_given)  # given rows, then policy rows, each in whole tiles
+
+    def lay(x, axis):  # rows n -> g_p + p_p along ``axis``: the given rows, then the policy rows, padded
+        groups = ((0, n_given, g_p), (n_given, n, p_p))
+        parts = [jax.lax.slice_in_dim(x, a, b, axis=axis) for a, b, _ in groups]
+        widths = [
+            [(0, k - y.shape[axis]) if d == axis else (0, 0) for d in range(x.ndim)]
+            for y, (*_, k) in zip(parts, groups)
+        ]
+        return jnp.concatenate([jnp.pad(y, w) for y, w in zip(parts, widths)], axis)
+
+    def back(x, axis):  # the inverse of ``lay``
+        return jnp.concatenate(
+            [
+                jax.lax.slice_in_dim(x, 0, n_given, axis=axis),
+                jax.lax.slice_in_dim(x, g_p, g_p + n - n_given, axis=axis),
+            ],
+            axis,
+        )
+
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plt
+
+        kw["compiler_params"] = plt.CompilerParams(
+            num_warps=num_warps or max(4, min(8, rows // 16)), num_stages=num_stages or 2
+        )
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    row = lambda x: f32(x).reshape(1, W)  # noqa: E731
+    weights = [a for m in (dyn, pol) for layer in m.layers for a in layer]
+    full = lambda a: pl.BlockSpec(a.shape, lambda i: (0,) * a.ndim)  # noqa: E731
+    tile = pl.BlockSpec((rows, W), lambda i: (i, 0))
+    steps = pl.BlockSpec((H, rows, W), lambda i: (0, i, 0))
+    small = [row(keep), row(keep_la), f32(place), row(c_la)]
+    n_p = g_p + p_p
+    traj, a, o_h = pl.pallas_call(
+        functools.partial(_rollout_kernel, H, g_p // rows, (len(dyn.layers), len(pol.layers)), block, bounds),
+        out_shape=[jax.ShapeDtypeStruct((H, n_p, W), jnp.float32)] * 2 + [jax.ShapeDtypeStruct((n_p, W), jnp.float32)],
+        grid=(n_p // rows,),
+        in_specs=[tile, tile, steps, *(full(x) for x in small), *(full(x) for x in weights)],
+        out_specs=[steps, steps, tile],
+        interpret=interpret,
+        **kw,
+    )(lay(f32(o0), 0), lay(f32(fill), 0), lay(f32(acts), 1), *small, *weights)
+    return back(traj, 1), back(a, 1), back(o_h, 0)

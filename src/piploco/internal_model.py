@@ -199,6 +199,39 @@ class InternalModel:
         ``kernel`` as in `dynamics_reward_rows`)."""
         return fused_mlp.fused_mlp(feat, params["fused"]["pi"], rows, **kernel)[0]
 
+    def reward_rows(self, params, feat, action, rows: int = 16, **kernel) -> jax.Array:
+        """`reward` of every row of feat [n, f] and action [n, A] through one fused kernel
+        (`pack_fused`'s params; ``kernel`` as in `dynamics_reward_rows`)."""
+        return fused_mlp.fused_mlp(jnp.concatenate([feat, action], -1), params["fused"]["dyn_rew"][1:], rows, **kernel)[
+            0
+        ][:, 0]
+
+    def rollout_rows(self, params, o0, acts, n_given: int, slots, bounds, rows: int = 16, **kernel):
+        """A dreamed horizon of every row of o0 [n, obs] through one fused kernel (`fused_mlp.rollout`,
+        `pack_fused`'s params): the first ``n_given`` rows follow their given actions, the others the
+        cloned policy plus their noise (``acts`` [H, n, A]: the given actions, then the noise), clipped
+        to ``bounds``. ``slots`` = (fill [n, obs], keep [obs], keep_la [obs], place [A, obs], c_la [obs]):
+        the command write o * keep + fill before each step and the last-action write o * keep_la +
+        a @ place + c_la after it. Returns (o per step after the command write [H, n, obs], actions
+        [H, n, A], o after the last step, command written [n, obs]). ``kernel``: `fused_mlp.rollout`'s
+        ``block`` / ``num_warps`` / ``num_stages``."""
+        obs, A = self.obs_size, self.action_size
+        dyn, pi = params["fused"]["dyn_rew"][0], params["fused"]["pi"][0]
+        W = dyn.layers[-1][0].shape[1]
+        if o0.shape[-1] != obs or fused_mlp.padded(obs + A) != W:
+            raise ValueError(
+                f"rollout_rows: the features must be the {obs} observations and {obs} + {A} actions fit {W} columns"
+            )
+        fill, keep, keep_la, place, c_la = slots
+        wide = lambda x, v=0.0: jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, W - obs)], constant_values=v)  # noqa: E731
+        acts_w = jnp.zeros((*acts.shape[:-1], W), jnp.float32).at[..., obs : obs + A].set(acts)
+        place_w = jnp.zeros((W, W), jnp.float32).at[obs : obs + A, :obs].set(place)
+        traj, a, o_h = fused_mlp.rollout(
+            wide(o0), acts_w, n_given, wide(fill), wide(keep, 1.0), wide(keep_la, 1.0), place_w, wide(c_la),
+            dyn, fused_mlp.shifted(pi, obs, W), bounds, rows, **kernel,
+        )  # fmt: skip
+        return traj[..., :obs], a[..., obs : obs + A], o_h[:, :obs]
+
     def value(self, params, feat) -> jax.Array:
         return self._apply(params, "val", feat)[0]
 

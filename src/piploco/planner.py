@@ -45,6 +45,10 @@ class ModelFns(NamedTuple):
     # (params, o [n, obs], a [n, A]) -> (o' [n, obs], r [n]), one fused kernel each on ``prepare``'s params.
     policy_rows: Callable | None = None
     dynamics_reward_rows: Callable | None = None
+    # Optional (``kernel_form='horizon'``): (params, o [n, obs], a [n, A]) -> r [n] in one fused kernel, and
+    # `InternalModel.rollout_rows`: a whole dreamed horizon of n rows in one kernel.
+    reward_rows: Callable | None = None
+    rollout_rows: Callable | None = None
 
 
 @struct.dataclass
@@ -139,6 +143,30 @@ def rank_elites(ret: jax.Array, viol: jax.Array, num_elites: int, budget: float)
     return order[:num_elites], feasible
 
 
+def slot_writes(set_command, set_last_action, obs_size: int, action_size: int) -> tuple[np.ndarray, ...]:
+    """``set_command`` and ``set_last_action`` as the slot writes the 'horizon' kernel applies:
+    (keep [obs], keep_la [obs], place [A, obs], c_la [obs]) such that set_command(o, nu) = o * keep +
+    set_command(0, nu) and set_last_action(o, a) = o * keep_la + a @ place + c_la, each keep 0 or 1
+    (checked on random inputs; a `ConfigError` otherwise)."""
+    z, one, zc, za = np.zeros(obs_size), np.ones(obs_size), np.zeros(3), np.zeros(action_size)
+    f64 = lambda x: np.asarray(x, np.float64)  # noqa: E731
+    keep = f64(set_command(one, zc)) - f64(set_command(z, zc))
+    c_la = f64(set_last_action(z, za))
+    keep_la = f64(set_last_action(one, za)) - c_la
+    place = np.stack([f64(set_last_action(z, e)) - c_la for e in np.eye(action_size)])
+    rng = np.random.default_rng(0)
+    o, nu, a = rng.normal(size=obs_size), rng.normal(size=3), rng.normal(size=action_size)
+    ok = all(np.isin(k, (0.0, 1.0)).all() for k in (keep, keep_la))
+    ok &= np.allclose(f64(set_command(o, nu)), o * keep + f64(set_command(z, nu)), atol=1e-5)
+    ok &= np.allclose(f64(set_last_action(o, a)), o * keep_la + a @ place + c_la, atol=1e-5)
+    if not ok:
+        raise ConfigError(
+            "planner.kernel_form 'horizon' needs set_command and set_last_action that write slots "
+            "(o * keep + what they write, keep 0 or 1)"
+        )
+    return tuple(x.astype(np.float32) for x in (keep, keep_la, place, c_la))
+
+
 class Planner:
     """Algorithm 1 for one robot; ``jax.vmap(planner.plan, in_axes=(None, 0, 0, 0, 0))`` for a fleet.
 
@@ -194,14 +222,30 @@ class Planner:
             raise ConfigError(
                 "planner.kernel 'pallas' needs ModelFns' policy_rows and dynamics_reward_rows (make_planner has them)"
             )
+        self.horizon_kernel = config.kernel == "pallas" and config.kernel_form == "horizon"
+        if self.horizon_kernel and (fns.rollout_rows is None or fns.reward_rows is None):
+            raise ConfigError(
+                "planner.kernel_form 'horizon' needs ModelFns' rollout_rows and reward_rows (make_planner has them)"
+            )
         self.fns, self.cfg, self.action_size = fns, config, action_size
         self.constraints = tuple(constraints)
         self.set_command = set_command or ObsLayout().set_command
         self.set_last_action = set_last_action or (lambda o, a: o)
+        self._slots: dict[int, tuple] = {}
+        if self.horizon_kernel and obs_size is not None:  # checked here, else at the first plan's trace
+            self.slots(obs_size)
         self.extra_reward = extra_reward
         self.reward_weight = reward_weight
         self.action_bounds = action_bounds
         self.tracking_scales = tuple(float(x) for x in tracking_scales)
+
+    def slots(self, obs_size: int) -> tuple:
+        """`slot_writes` of this planner's set_command and set_last_action (the 'horizon' kernel's),
+        computed once per observation size."""
+        if obs_size not in self._slots:
+            with jax.ensure_compile_time_eval():
+                self._slots[obs_size] = slot_writes(self.set_command, self.set_last_action, obs_size, self.action_size)
+        return self._slots[obs_size]
 
     @property
     def _unroll(self) -> int:
@@ -232,6 +276,11 @@ class Planner:
         (with ``dream``: and the dreamed o_{t+1..t+H} [H, obs], ``nu`` in their command slots as in
         `evaluate_batch`'s dreams)."""
         lo, hi = self.action_bounds
+        if self.horizon_kernel:  # one kernel: a single policy row
+            fill = self.set_command(jnp.zeros((1, obs.shape[-1])), nu)
+            slots = (fill, *self.slots(obs.shape[-1]))
+            traj, acts, o_h = self.fns.rollout_rows(params, obs[None], noise[:, None], 0, slots, (lo, hi))
+            return (acts[:, 0], jnp.concatenate([traj[1:, 0], o_h])) if dream else acts[:, 0]
 
         def step(o, eps):
             o = self.set_command(o, nu)
@@ -284,12 +333,61 @@ class Planner:
         the command governor and the violation the trust region, and with a ``prior`` [H, A] (the
         policy plan) the return pays ``action_prior`` for the distance from it, and with an
         ``offset`` [obs] the constraints see each dreamed observation plus it (offset-free
-        constraints). Equal to `evaluate` on each row.
+        constraints). Equal to `evaluate` on each row. With ``kernel_form='horizon'`` the dream is one
+        kernel instead of the scan (`_dream_horizon`), with the same results up to the matmuls'
+        summation order.
         """
+        cfg = self.cfg
+        nus = jnp.concatenate([cmds, p_cmds])
+        violation = jax.vmap(lambda o, a, nu: total_violation(self.constraints, o, a, nu))
+        if self.horizon_kernel:
+            rs, cs, a_pol, traj, o_h, disc = self._dream_horizon(params, obs, acts, noise, nus, offset, violation)
+        else:
+            rs, cs, a_pol, traj, o_h, disc = self._dream_steps(params, obs, acts, noise, nus, offset, violation)
+        viol = jnp.sum(cs, axis=0)
+        with jax.named_scope("value"):
+            ret = jnp.sum(rs, axis=0) + disc * jax.vmap(self.fns.value, in_axes=(None, 0))(params, o_h)
+        all_acts = jnp.concatenate([acts, jnp.swapaxes(a_pol, 0, 1)])
+        if target is not None:
+            viol = viol + self.command_violation(nus, target)
+            ret = ret + self.governor(nus, target)
+        if prior is not None and cfg.action_prior > 0:
+            disc_h = cfg.gamma ** jnp.arange(acts.shape[1])
+            ret = ret - cfg.action_prior * jnp.einsum("h,nh->n", disc_h, jnp.sum(jnp.square(all_acts - prior), -1))
+        ret = ret - cfg.constraint_weight * viol
+        dreams = jnp.concatenate([jnp.swapaxes(traj, 0, 1), o_h[:, None]], 1)
+        return ret, viol, all_acts, dreams
+
+    def _dream_horizon(self, params, obs, acts, noise, nus, offset, violation):
+        """`_dream_steps`' outputs through the 'horizon' kernel: the dynamics and the cloned policy over
+        the whole horizon in one kernel (`InternalModel.rollout_rows`), then the reward network on
+        every step's rows at once and the constraints on every step's next observation."""
+        cfg = self.cfg
+        (M, H, _), n = acts.shape, nus.shape[0]
+        fill = jax.vmap(self.set_command)(jnp.zeros((n, obs.shape[-1])), nus)
+        o0 = jnp.broadcast_to(obs, (n, obs.shape[-1]))
+        given = jnp.concatenate([jnp.swapaxes(acts, 0, 1), jnp.swapaxes(noise, 0, 1)], 1)  # [H, n, A]
+        with jax.named_scope("dynamics"):
+            slots = (fill, *self.slots(obs.shape[-1]))
+            traj, a, o_h = self.fns.rollout_rows(params, o0, given, M, slots, self.action_bounds)
+        with jax.named_scope("reward"):
+            flat = lambda x: x.reshape(H * n, x.shape[-1])  # noqa: E731
+            r = self.reward_weight * self.fns.reward_rows(params, flat(traj), flat(a)).reshape(H, n)
+            if self.extra_reward is not None:
+                r = r + jax.vmap(jax.vmap(self.extra_reward), in_axes=(0, 0, None))(traj, a, nus)
+        o_next = jnp.concatenate([traj[1:], o_h[None]])  # the command written, as the steps' carry has it
+        with jax.named_scope("constraints"):
+            c = jax.vmap(violation, in_axes=(0, 0, None))(o_next if offset is None else o_next + offset, a, nus)
+        disc = jnp.concatenate([jnp.ones(1), jnp.cumprod(jnp.full(H, cfg.gamma, jnp.float32))])
+        return disc[:H, None] * r, disc[:H, None] * c, a[:, M:], traj, o_h, disc[H]
+
+    def _dream_steps(self, params, obs, acts, noise, nus, offset, violation):
+        """The dream of `evaluate_batch`'s rows, one model step after another: (discounted rewards
+        [H, n], discounted violations [H, n], the policy rows' actions [H, P, A], o per step [H, n, obs],
+        o after the last step [n, obs], gamma^H)."""
         cfg = self.cfg
         lo, hi = self.action_bounds
         M = acts.shape[0]
-        nus = jnp.concatenate([cmds, p_cmds])
         set_cmd = jax.vmap(self.set_command)
         if cfg.kernel == "pallas":  # one fused kernel per network stack and step
             policy, dyn_rew = self.fns.policy_rows, self.fns.dynamics_reward_rows
@@ -301,7 +399,6 @@ class Planner:
                 dynamics = jax.vmap(self.fns.dynamics, in_axes=(None, 0, 0))
                 reward = jax.vmap(self.fns.reward, in_axes=(None, 0, 0))
                 dyn_rew = lambda p, o, a: (dynamics(p, o, a), reward(p, o, a))  # noqa: E731
-        violation = jax.vmap(lambda o, a, nu: total_violation(self.constraints, o, a, nu))
 
         def step(carry, xs):
             o, disc = carry
@@ -321,22 +418,10 @@ class Planner:
                 c = violation(o_next if offset is None else o_next + offset, a, nus)
             return (o_next, disc * cfg.gamma), (disc * r, disc * c, a_pol, o)
 
-        o0 = jnp.broadcast_to(obs, (M + p_cmds.shape[0], obs.shape[-1]))
+        o0 = jnp.broadcast_to(obs, (nus.shape[0], obs.shape[-1]))
         xs = (jnp.swapaxes(acts, 0, 1), jnp.swapaxes(noise, 0, 1))
         (o_h, disc), (rs, cs, a_pol, traj) = jax.lax.scan(step, (o0, jnp.ones(())), xs, unroll=self._unroll)
-        viol = jnp.sum(cs, axis=0)
-        with jax.named_scope("value"):
-            ret = jnp.sum(rs, axis=0) + disc * jax.vmap(self.fns.value, in_axes=(None, 0))(params, o_h)
-        all_acts = jnp.concatenate([acts, jnp.swapaxes(a_pol, 0, 1)])
-        if target is not None:
-            viol = viol + self.command_violation(nus, target)
-            ret = ret + self.governor(nus, target)
-        if prior is not None and cfg.action_prior > 0:
-            disc_h = cfg.gamma ** jnp.arange(acts.shape[1])
-            ret = ret - cfg.action_prior * jnp.einsum("h,nh->n", disc_h, jnp.sum(jnp.square(all_acts - prior), -1))
-        ret = ret - cfg.constraint_weight * viol
-        dreams = jnp.concatenate([jnp.swapaxes(traj, 0, 1), o_h[:, None]], 1)
-        return ret, viol, all_acts, dreams
+        return rs, cs, a_pol, traj, o_h, disc
 
     def evaluate(self, params, obs, actions, nu, target=None):
         """(return R, violation C, dreamed observations [H+1, obs]) of one candidate."""

@@ -3,9 +3,11 @@
     report = profile(fn, args, repeats=3, scopes=("env_step", "internal_model", "ppo"))
 
 ``report["ops"]`` lists the compiled program's ops (fusions, library calls) by device time per call,
-each with its named-scope path from the HLO metadata. ``report["scopes"]`` sums them by the first of
-``scopes`` on that path (``jax.named_scope`` in the code). The backward pass keeps the scope inside
-``transpose(jvp(...))``, and a fusion carries the scope of its root op.
+each with its named-scope path from the HLO metadata and its runs per call: an op in a loop body runs
+once per iteration, and on a GPU each run is a kernel launch (``report["launches_per_call"]``: their
+sum). ``report["scopes"]`` sums them by the first of ``scopes`` on that path (``jax.named_scope`` in
+the code). The backward pass keeps the scope inside ``transpose(jvp(...))``, and a fusion carries
+the scope of its root op.
 
 The trace is the Chrome-format ``*.trace.json.gz`` that ``jax.profiler`` writes beside its xplane, so
 nothing beyond jax is needed to read it. On a GPU the ops are the device plane's "XLA Ops" line
@@ -52,8 +54,9 @@ def scope_of(op_name: str, scopes: Sequence[str]) -> str:
     return next((s for s in scopes if s in parts), "other")
 
 
-def read_trace(trace_dir: str, module: str | None = None) -> tuple[dict[str, float], str]:
-    """(total microseconds per HLO op, which events were read) from the trace under ``trace_dir``."""
+def read_trace(trace_dir: str, module: str | None = None) -> tuple[dict[str, float], dict[str, int], str]:
+    """(total microseconds per HLO op, events per HLO op, which events were read) from the trace under
+    ``trace_dir``. On a GPU an event is one kernel launch (an op inside a loop: one per iteration)."""
     paths = sorted(glob.glob(f"{trace_dir}/**/*.trace.json.gz", recursive=True))
     if not paths:
         raise FileNotFoundError(f"no *.trace.json.gz under {trace_dir}")
@@ -77,12 +80,15 @@ def read_trace(trace_dir: str, module: str | None = None) -> tuple[dict[str, flo
         chosen = pick(lambda e: "hlo_op" in e.get("args", {}))
         source = "host thunks"
     totals: dict[str, float] = collections.defaultdict(float)
+    counts: dict[str, int] = collections.defaultdict(int)
     for e in chosen:
         args = e.get("args", {})
         if module and args.get("hlo_module", module) != module:
             continue
-        totals[args.get("hlo_op", e["name"])] += float(e["dur"])
-    return dict(totals), source
+        op = args.get("hlo_op", e["name"])
+        totals[op] += float(e["dur"])
+        counts[op] += 1
+    return dict(totals), dict(counts), source
 
 
 def profile(fn, args: tuple, repeats: int = 3, scopes: Sequence[str] = (), top: int = 25) -> dict:
@@ -100,8 +106,9 @@ def profile(fn, args: tuple, repeats: int = 3, scopes: Sequence[str] = (), top: 
             jax.block_until_ready(compiled(*args))
         wall = (time.perf_counter() - t0) / repeats
         jax.profiler.stop_trace()
-        totals, source = read_trace(tmp, module.group(1) if module else None)
+        totals, counts, source = read_trace(tmp, module.group(1) if module else None)
     per_call = {op: us / repeats for op, us in totals.items() if names.get(op, ("",))[0] not in CONTAINERS}
+    runs = {op: counts[op] / repeats for op in per_call}
     total = sum(per_call.values())
     by_scope: dict[str, float] = collections.defaultdict(float)
     for op, us in per_call.items():
@@ -113,6 +120,7 @@ def profile(fn, args: tuple, repeats: int = 3, scopes: Sequence[str] = (), top: 
         "wall_us_per_call": wall * 1e6,
         "op_us_per_call": total,
         "num_ops_timed": len(per_call),
+        "launches_per_call": sum(runs.values()),
         "scopes": {
             s: {"us": us, "share": us / max(total, 1e-9)} for s, us in sorted(by_scope.items(), key=lambda kv: -kv[1])
         },
@@ -121,6 +129,7 @@ def profile(fn, args: tuple, repeats: int = 3, scopes: Sequence[str] = (), top: 
                 "op": op,
                 "opcode": names.get(op, ("", ""))[0],
                 "us": us,
+                "runs": runs[op],
                 "share": us / max(total, 1e-9),
                 "scope": scope_of(names.get(op, ("", ""))[1], scopes),
                 "op_name": names.get(op, ("", ""))[1],
@@ -144,11 +153,10 @@ def format_report(name: str, report: dict, top: int = 12) -> str:
     wall, ops = report["wall_us_per_call"] / 1e3, report["op_us_per_call"] / 1e3
     head = f"== {name} on {report['device']} ({report['source']}): wall {wall:.2f} ms per call"
     lines = [
-        f"{head}, ops {ops:.2f} ms over {report['num_ops_timed']} ops",
+        f"{head}, ops {ops:.2f} ms over {report['num_ops_timed']} ops, {report['launches_per_call']:.0f} runs",
         "   by scope: " + ", ".join(f"{s} {v['share']:.0%}" for s, v in report["scopes"].items()),
     ]
     for o in report["ops"][:top]:
-        lines.append(
-            f"   {o['us'] / 1e3:9.3f} ms {o['share']:6.1%}  {o['op']:<32} {o['scope']:<14} {o['op_name'][-70:]}"
-        )
+        head = f"   {o['us'] / 1e3:9.3f} ms {o['share']:6.1%} x{o['runs']:<5g}"
+        lines.append(f"{head} {o['op']:<32} {o['scope']:<14} {o['op_name'][-64:]}")
     return "\n".join(lines)
