@@ -23,7 +23,8 @@ gives the memory to fit; ``--fleet-fused`` fits it with the fused kernels (below
 ``--fused-batches`` times ``PlannerConfig(kernel='pallas')`` (the policy and the dynamics + reward
 networks as one fused Pallas kernel each per dreamed step, `piploco.fused_mlp`) at each ``--fused-rows``
 tile (in ``--fused-form``, at ``--fused-block``: PlannerConfig's kernel_form and kernel_block), and first
-checks its first actions against XLA's at each precision.
+checks its first actions against XLA's at each precision (``--kernel-error-batch`` robots, default 64; 0
+skips the check, which in Pallas' CPU interpreter takes many minutes).
 """
 
 from __future__ import annotations
@@ -281,6 +282,13 @@ def main() -> None:
     p.add_argument("--unroll-batches", type=int, nargs="+", default=[1, 1024])
     p.add_argument("--no-precision-error", action="store_true")
     p.add_argument(
+        "--kernel-error-batch",
+        type=int,
+        default=64,
+        help="robots of the fused plans' first-action check against XLA's (0: skip it; in Pallas' CPU "
+        "interpreter 64 robots take many minutes)",
+    )
+    p.add_argument(
         "--separate-heads-batches",
         type=int,
         nargs="*",
@@ -337,6 +345,8 @@ def main() -> None:
         p.error(f"--fleet-headroom must be in [0, 1), got {args.fleet_headroom}")
     if args.fused_warps < 0 or args.fused_stages < 0:
         p.error("--fused-warps and --fused-stages must be >= 0")
+    if args.kernel_error_batch < 0:
+        p.error("--kernel-error-batch must be >= 0")
     FUSED_TRITON.update({k: v for k, v in (("num_warps", args.fused_warps), ("num_stages", args.fused_stages)) if v})
     base = PlannerConfig()
     # The fused rows' planners, one per --fused-rows tile (the first one also for the error, the unrolled
@@ -359,9 +369,9 @@ def main() -> None:
     errors = {}
     if not args.no_precision_error:
         errors = {prec: precision_error(base, prec) for prec in args.precision if prec != "highest"}
-    if args.fused_batches or args.fused_unroll:  # the fused kernels against XLA's, same precision and keys
-        for prec in args.precision:
-            errors[f"pallas_vs_xla_{prec}"] = kernel_error(base, fused_cfgs[0], prec)
+    if (args.fused_batches or args.fused_unroll) and args.kernel_error_batch:  # the fused kernels against XLA's
+        for prec in args.precision:  # same precision and keys
+            errors[f"pallas_vs_xla_{prec}"] = kernel_error(base, fused_cfgs[0], prec, args.kernel_error_batch)
     if errors:
         print("max |first action - reference plan|: " + ", ".join(f"{k} {v:.2e}" for k, v in errors.items()))
     rows, fleet = [], None
