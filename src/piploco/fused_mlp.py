@@ -465,8 +465,10 @@ def rollout(
     ``keep_la`` [W], ``place`` [W, W] and ``c_la`` [W]: the last-action slots' (o * keep_la + a @ place
     + c_la, exactly, in float32); ``dyn``: the dynamics network (`pack`'s, input and output ``W``
     wide, its output a residual on o); ``pol``: the cloned policy (`shifted` into the action
-    columns); ``bounds``: the actions' clip. Returns the rows' o at each step after the command write
-    [H, n, W], their actions [H, n, W] and o after the last step [n, W], float32."""
+    columns); ``bounds``: the actions' clip. ``rows``, ``block``, ``num_warps``, ``interpret``: as in
+    `fused_mlp`; ``num_stages`` defaults to 2, the resident form's. Returns the rows' o at each step
+    after the command write [H, n, W], their actions [H, n, W] and o after the last step [n, W],
+    float32."""
     H, n, W = acts.shape
     if dyn.layers[0][0].shape[0] != W or dyn.layers[-1][0].shape[1] != W or pol.layers[0][0].shape[0] != W:
         raise ValueError(f"rollout: the dynamics' input and output and the policy's input must be {W} wide")
