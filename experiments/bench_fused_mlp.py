@@ -30,6 +30,7 @@ where a form's time goes: its Pallas kernels (custom calls) against the XLA glue
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import json
 import sys
@@ -41,6 +42,7 @@ import numpy as np
 from bench_planner import timed
 
 from piploco.config import PLANNER_FORMS, ModelConfig, is_block, is_row_tile
+from piploco.deploy import model_fns
 from piploco.fused_mlp import CHUNK
 from piploco.internal_model import InternalModel
 from piploco.profiling import profile
@@ -186,19 +188,12 @@ def main() -> None:
                     "num_stages": stages or None,
                     "form": form,
                 }
-                if form == "horizon":  # the dreams' kernels, the reward resident
-                    roll = {k: v for k, v in kw.items() if k != "form"}
-                    fused = horizon_chain(
-                        lambda p, x, y, roll=roll: im.rollout_rows(p, x, y, M, identity, (-10.0, 10.0), **roll),
-                        lambda p, x, y, kw=kw: im.reward_rows(p, x, y, **(kw | {"form": "resident"})),
-                        args.steps,
-                    )
+                fns = model_fns(im, fused=kw)  # the planner's kernels for this setting
+                if form == "horizon":  # the dreams' kernels, the reward after them
+                    rollout = functools.partial(fns.rollout_rows, n_given=M, slots=identity, bounds=(-10.0, 10.0))
+                    fused = horizon_chain(rollout, fns.reward_rows, args.steps)
                 else:
-                    fused = chain(
-                        lambda p, x, kw=kw: im.policy_rows(p, x, **kw),
-                        lambda p, x, y, kw=kw: im.dynamics_reward_rows(p, x, y, **kw),
-                        args.steps,
-                    )
+                    fused = chain(fns.policy_rows, fns.dynamics_reward_rows, args.steps)
                 vfused = jax.vmap(fused, in_axes=(None, 0, 0))
                 g = jax.jit(vfused)
                 row = {"kernel": "pallas", "form": form, "tile": tile, "block": block, "warps": warps or None}

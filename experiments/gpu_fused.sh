@@ -43,8 +43,9 @@ run_planner() {  # NAME BATCH PRECISION DTYPE ROBOTS [MORE bench_planner ARGS]
     --out "$OUT/bench_planner_$name.json" 2>&1 | grep -v -i warp > "$OUT/bench_planner_$name.log"
   tail -5 "$OUT/bench_planner_$name.log"; pack
 }
-# PLANNERS: which to run (default the first four; "none": the chain alone). fleet_max_bf16 (not by default: minutes): the largest
-# bfloat16 fleet on the fused kernels that fits the card (--max-fleet --fleet-fused), timed.
+# PLANNERS: which to run (default the first four; "none": the chain alone). fleet_max_bf16 (not by
+# default: minutes): the largest bfloat16 fleet on the fused kernels that fits the card (--max-fleet
+# --fleet-fused), timed.
 for p in ${PLANNERS:-batch1 batch1_bf16 fleet_bf16 fleet}; do case $p in
   batch1) run_planner batch1 1 default float32 1 --fused-unroll --unroll --unroll-batches 1 ;;
   batch1_bf16) run_planner batch1_bf16 1 bfloat16 bfloat16 1 --fused-unroll --unroll --unroll-batches 1 ;;

@@ -182,10 +182,22 @@ class InternalModel:
 
     def pack_fused(self, params) -> dict:
         """``params`` plus ``"fused"``: the dynamics, reward and policy networks padded for
-        `fused_mlp` (dynamics and reward share one kernel), in their weights' dtype. The planner packs
-        once per call (``ModelFns.prepare``), outside its loops."""
-        dr = (fused_mlp.pack(params["dyn"]), fused_mlp.pack(params["rew"]))
-        return {**params, "fused": {"dyn_rew": dr, "pi": (fused_mlp.pack(params["pi"]),)}}
+        `fused_mlp` (dynamics and reward share one kernel), in their weights' dtype, and where the
+        actions fit the padded observation's spare columns (`rollout_fits`) the policy `shifted` into
+        them for `rollout_rows`. The planner packs once per call (``ModelFns.prepare``), outside its
+        loops."""
+        dr, pi = (fused_mlp.pack(params["dyn"]), fused_mlp.pack(params["rew"])), fused_mlp.pack(params["pi"])
+        fused = {"dyn_rew": dr, "pi": (pi,)}
+        if self.rollout_fits:
+            fused["pi_wide"] = fused_mlp.shifted(pi, self.obs_size, fused_mlp.padded(self.obs_size))
+        return {**params, "fused": fused}
+
+    @property
+    def rollout_fits(self) -> bool:
+        """Whether `rollout_rows` applies: the features are the observation, and the actions fit its
+        padded width beside it (the Go1's 45 + 12 in 64)."""
+        obs = self.obs_size
+        return self.feature_size == obs and fused_mlp.padded(obs + self.action_size) == fused_mlp.padded(obs)
 
     def dynamics_reward_rows(self, params, feat, action, rows: int = 16, **kernel) -> tuple[jax.Array, jax.Array]:
         """`dynamics` and `reward` of every row of feat [n, f] and action [n, A], through one fused
@@ -202,9 +214,8 @@ class InternalModel:
     def reward_rows(self, params, feat, action, rows: int = 16, **kernel) -> jax.Array:
         """`reward` of every row of feat [n, f] and action [n, A] through one fused kernel
         (`pack_fused`'s params; ``kernel`` as in `dynamics_reward_rows`)."""
-        return fused_mlp.fused_mlp(jnp.concatenate([feat, action], -1), params["fused"]["dyn_rew"][1:], rows, **kernel)[
-            0
-        ][:, 0]
+        (r,) = fused_mlp.fused_mlp(jnp.concatenate([feat, action], -1), params["fused"]["dyn_rew"][1:], rows, **kernel)
+        return r[:, 0]
 
     def rollout_rows(self, params, o0, acts, n_given: int, slots, bounds, rows: int = 16, **kernel):
         """A dreamed horizon of every row of o0 [n, obs] through one fused kernel (`fused_mlp.rollout`,
@@ -213,12 +224,12 @@ class InternalModel:
         to ``bounds``. ``slots`` = (fill [n, obs], keep [obs], keep_la [obs], place [A, obs], c_la [obs]):
         the command write o * keep + fill before each step and the last-action write o * keep_la +
         a @ place + c_la after it. Returns (o per step after the command write [H, n, obs], actions
-        [H, n, A], o after the last step, command written [n, obs]). ``kernel``: `fused_mlp.rollout`'s
-        ``block`` / ``num_warps`` / ``num_stages``."""
+        [H, n, A], o after the last step with the command written [n, obs]). ``kernel``:
+        `fused_mlp.rollout`'s ``block`` / ``num_warps`` / ``num_stages``."""
         obs, A = self.obs_size, self.action_size
-        dyn, pi = params["fused"]["dyn_rew"][0], params["fused"]["pi"][0]
+        dyn = params["fused"]["dyn_rew"][0]
         W = dyn.layers[-1][0].shape[1]
-        if o0.shape[-1] != obs or fused_mlp.padded(obs + A) != W:
+        if not self.rollout_fits or o0.shape[-1] != obs:
             raise ValueError(
                 f"rollout_rows: the features must be the {obs} observations and {obs} + {A} actions fit {W} columns"
             )
@@ -228,7 +239,7 @@ class InternalModel:
         place_w = jnp.zeros((W, W), jnp.float32).at[obs : obs + A, :obs].set(place)
         traj, a, o_h = fused_mlp.rollout(
             wide(o0), acts_w, n_given, wide(fill), wide(keep, 1.0), wide(keep_la, 1.0), place_w, wide(c_la),
-            dyn, fused_mlp.shifted(pi, obs, W), bounds, rows, **kernel,
+            dyn, params["fused"]["pi_wide"], bounds, rows, **kernel,
         )  # fmt: skip
         return traj[..., :obs], a[..., obs : obs + A], o_h[:, :obs]
 
